@@ -1,0 +1,57 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong in geometry code; each variant names the offending value.
+#[derive(Debug, thiserror::Error)]
+pub enum GeomError {
+    #[error("point {index} of the cloud has a non-finite coordinate ({x}, {y}, {z})")]
+    NonFinitePoint {
+        index: usize,
+        x: f32,
+        y: f32,
+        z: f32,
+    },
+    #[error(
+        "invalid workspace bounds: min {min:?} must be finite and strictly below max {max:?} on every axis"
+    )]
+    InvalidBounds { min: [f32; 3], max: [f32; 3] },
+    #[error("{what}: expected {expected} values, got {actual}")]
+    WrongLength {
+        what: &'static str,
+        expected: usize,
+        actual: usize,
+    },
+    #[error("{what} must be finite, got {value}")]
+    NonFinite { what: &'static str, value: f32 },
+    #[error("{what} must be positive, got {value}")]
+    NotPositive { what: &'static str, value: f64 },
+    #[error(
+        "pose matrix is not rigid: its 3x3 block is {deviation} away from orthonormal, determinant {determinant}"
+    )]
+    NotRigid { deviation: f32, determinant: f32 },
+    #[error("quaternion {0:?} (xyzw) has zero or non-finite norm")]
+    DegenerateQuaternion([f64; 4]),
+    #[error("rotation bin {bin} on axis {axis} is outside 0..{bins}")]
+    BinOutOfRange {
+        axis: usize,
+        bin: usize,
+        bins: usize,
+    },
+    #[error("heatmap of view {view} has a non-finite value {value} at pixel {index}")]
+    NonFiniteHeatmap {
+        view: &'static str,
+        index: usize,
+        value: f32,
+    },
+    #[error(
+        "target at pixel ({u:.2}, {v:.2}) lies outside the {size}x{size} view: its heatmap would be empty"
+    )]
+    TargetOutsideView { u: f32, v: f32, size: usize },
+    #[error("{path}: {message}")]
+    Ply { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
