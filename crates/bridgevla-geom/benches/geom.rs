@@ -45,6 +45,10 @@ fn bench(c: &mut Criterion) {
     c.bench_function("render_3x224_65k_points", |b| {
         b.iter(|| renderer.render(black_box(&cloud)))
     });
+    let mut images = renderer.render(&cloud);
+    c.bench_function("render_into_3x224_65k_points", |b| {
+        b.iter(|| renderer.render_into(black_box(&cloud), &mut images))
+    });
     let maps = predicted_maps();
     c.bench_function("decode_224_separable", |b| {
         b.iter(|| decode(black_box(&maps)))

@@ -41,6 +41,16 @@ impl View {
         }
     }
 
+    /// `(u, v, depth)` of a cube point in cube units: the camera frame of the view.
+    #[inline(always)]
+    fn axes(self, p: Vec3) -> (f32, f32, f32) {
+        match self {
+            View::Top => (p.x, -p.y, 1.0 - p.z),
+            View::Front => (p.y, -p.z, 1.0 - p.x),
+            View::Right => (-p.x, -p.z, 1.0 - p.y),
+        }
+    }
+
     /// Position in [`View::ALL`].
     pub fn index(self) -> usize {
         self as usize
@@ -51,11 +61,7 @@ impl View {
     #[inline]
     pub fn project(self, p: Vec3, size: usize) -> (PixelCoord, f32) {
         let f = size as f32 * 0.5;
-        let (u, v, depth) = match self {
-            View::Top => (p.x, -p.y, 1.0 - p.z),
-            View::Front => (p.y, -p.z, 1.0 - p.x),
-            View::Right => (-p.x, -p.z, 1.0 - p.y),
-        };
+        let (u, v, depth) = self.axes(p);
         (
             PixelCoord {
                 u: u * f + f,
@@ -158,61 +164,166 @@ impl Renderer {
 
     /// Renders the three views of a cube-coordinate cloud, one thread per view.
     pub fn render(&self, cloud: &PointCloud<Cube>) -> [ViewImage; 3] {
-        let (top, (front, right)) = rayon::join(
-            || self.render_view(cloud, View::Top),
+        let mut images = View::ALL.map(|view| ViewImage::empty(view, 0));
+        self.render_into(cloud, &mut images);
+        images
+    }
+
+    /// [`Renderer::render`] into existing images, reusing their memory: the form for
+    /// hot loops (fresh page-sized buffers cost page faults on every call).
+    pub fn render_into(&self, cloud: &PointCloud<Cube>, images: &mut [ViewImage; 3]) {
+        let [top, front, right] = images;
+        rayon::join(
+            || self.render_view_into(cloud, View::Top, top),
             || {
                 rayon::join(
-                    || self.render_view(cloud, View::Front),
-                    || self.render_view(cloud, View::Right),
+                    || self.render_view_into(cloud, View::Front, front),
+                    || self.render_view_into(cloud, View::Right, right),
                 )
             },
         );
-        [top, front, right]
     }
 
     /// Renders a single view.
     pub fn render_view(&self, cloud: &PointCloud<Cube>, view: View) -> ViewImage {
-        let n = self.size;
-        let points = cloud.points();
-        // A key packs (depth bits, point index): depth >= 0 so its f32 bits order like
-        // the value, and the smallest key is the nearest point, lowest index on ties.
-        let mut zbuf = vec![u64::MAX; n * n];
-        for (i, &p) in points.iter().enumerate() {
-            if !in_cube(p) {
-                continue;
-            }
-            let (pc, depth) = view.project(p, n);
-            if let Some((col, row)) = pc.pixel(n) {
-                let key = pack(depth, i);
-                let slot = &mut zbuf[row * n + col];
-                if key < *slot {
-                    *slot = key;
-                }
-            }
-        }
-        let radius_px = self.splat_radius * n as f32 * 0.5;
-        let keys = if radius_px > 0.0 {
-            splat(&zbuf, points, view, n, radius_px)
-        } else {
-            zbuf
-        };
-        let colors = cloud.colors();
-        let mut image = ViewImage {
-            view,
-            size: n,
-            rgb: vec![[0; 3]; n * n],
-            depth: vec![-1.0; n * n],
-            mask: vec![false; n * n],
-        };
-        for (px, &key) in keys.iter().enumerate() {
-            if key != u64::MAX {
-                let (depth, i) = unpack(key);
-                image.rgb[px] = colors[i];
-                image.depth[px] = depth;
-                image.mask[px] = true;
-            }
-        }
+        let mut image = ViewImage::empty(view, 0);
+        self.render_view_into(cloud, view, &mut image);
         image
+    }
+
+    /// Renders a single view into an existing image (resized as needed).
+    pub fn render_view_into(&self, cloud: &PointCloud<Cube>, view: View, image: &mut ViewImage) {
+        let n = self.size;
+        let radius_px = self.splat_radius * n as f32 * 0.5;
+        // Buffers are padded by the splat's reach so that the splat needs no border checks.
+        let pad = if radius_px > 0.0 {
+            (radius_px + 0.5).floor() as usize
+        } else {
+            0
+        };
+        SCRATCH.with_borrow_mut(|scratch| {
+            let grid = Grid { n, pad };
+            // One monomorphised z-buffer loop per view keeps the projection branch-free.
+            let points = cloud.points();
+            match view {
+                View::Top => zbuffer(points, grid, scratch, |p| View::Top.axes(p)),
+                View::Front => zbuffer(points, grid, scratch, |p| View::Front.axes(p)),
+                View::Right => zbuffer(points, grid, scratch, |p| View::Right.axes(p)),
+            }
+            let keys = if radius_px > 0.0 {
+                splat(grid, scratch, radius_px);
+                &scratch.splatted
+            } else {
+                &scratch.zbuf
+            };
+            image.fill(view, grid, keys, cloud.colors());
+        });
+    }
+}
+
+impl ViewImage {
+    fn empty(view: View, size: usize) -> Self {
+        Self {
+            view,
+            size,
+            rgb: vec![[0; 3]; size * size],
+            depth: vec![-1.0; size * size],
+            mask: vec![false; size * size],
+        }
+    }
+
+    /// Overwrites the image from the packed key of each pixel (padded layout).
+    fn fill(&mut self, view: View, grid: Grid, keys: &[u64], colors: &[[u8; 3]]) {
+        let n = grid.n;
+        self.view = view;
+        self.size = n;
+        self.rgb.resize(n * n, [0; 3]);
+        self.depth.resize(n * n, -1.0);
+        self.mask.resize(n * n, false);
+        for row in 0..n {
+            let start = grid.padded(0, row);
+            let line = &keys[start..start + n];
+            let out = row * n..(row + 1) * n;
+            let rgb = &mut self.rgb[out.clone()];
+            let depth = &mut self.depth[out.clone()];
+            let mask = &mut self.mask[out];
+            for (col, &key) in line.iter().enumerate() {
+                let hit = key != u64::MAX;
+                let (d, i) = unpack(key);
+                mask[col] = hit;
+                depth[col] = if hit { d } else { -1.0 };
+                rgb[col] = if hit { colors[i] } else { [0; 3] };
+            }
+        }
+    }
+}
+
+/// Per-thread working memory of the renderer, kept between calls.
+#[derive(Default)]
+struct Scratch {
+    /// Packed key (see [`pack`]) of each pixel's nearest point, padded layout.
+    zbuf: Vec<u64>,
+    /// Sub-pixel position of each pixel's nearest point, padded layout.
+    frac: Vec<(f32, f32)>,
+    /// Keys after splatting, padded layout.
+    splatted: Vec<u64>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// An `n` x `n` view stored with `pad` empty pixels around it.
+#[derive(Clone, Copy)]
+struct Grid {
+    n: usize,
+    pad: usize,
+}
+
+impl Grid {
+    fn width(self) -> usize {
+        self.n + 2 * self.pad
+    }
+
+    #[inline]
+    fn padded(self, col: usize, row: usize) -> usize {
+        (row + self.pad) * self.width() + col + self.pad
+    }
+}
+
+/// Fills `scratch.zbuf` and `scratch.frac`: the nearest point of each pixel and its
+/// sub-pixel position. `axes` maps a cube point to `(u, v, depth)` in cube units, as
+/// in [`View::project`].
+fn zbuffer(
+    points: &[Vec3],
+    grid: Grid,
+    scratch: &mut Scratch,
+    axes: impl Fn(Vec3) -> (f32, f32, f32),
+) {
+    let n = grid.n;
+    let w = grid.width();
+    scratch.zbuf.clear();
+    scratch.zbuf.resize(w * w, u64::MAX);
+    scratch.frac.resize(w * w, (0.0, 0.0));
+    let (zbuf, frac) = (&mut scratch.zbuf, &mut scratch.frac);
+    let f = n as f32 * 0.5;
+    for (i, &p) in points.iter().enumerate() {
+        if !in_cube(p) {
+            continue;
+        }
+        let (a, b, depth) = axes(p);
+        let (u, v) = (a * f + f, b * f + f);
+        // In the cube, u and v lie in [0, n]: truncation is floor. (Casting through
+        // i32 is a single instruction; a float-to-usize cast is not.)
+        let (col, row) = (u as i32 as usize, v as i32 as usize);
+        if col < n && row < n {
+            let key = pack(depth, i);
+            let px = grid.padded(col, row);
+            if key < zbuf[px] {
+                zbuf[px] = key;
+                frac[px] = (u - col as f32, v - row as f32);
+            }
+        }
     }
 }
 
@@ -222,6 +333,8 @@ fn in_cube(p: Vec3) -> bool {
     p.abs().cmple(Vec3::ONE).all()
 }
 
+/// A key packs (depth bits, point index): depth >= 0 so its f32 bits order like the
+/// value, and the smallest key is the nearest point, lowest index on ties.
 #[inline]
 fn pack(depth: f32, index: usize) -> u64 {
     ((depth.max(0.0).to_bits() as u64) << 32) | index as u64
@@ -235,34 +348,50 @@ fn unpack(key: u64) -> (f32, usize) {
     )
 }
 
-/// Screen-space splatting: every z-buffer winner covers the pixels whose centres lie
-/// within `radius` pixels of its exact projection (and always its own pixel); each
-/// pixel keeps the smallest key among the discs covering it.
-fn splat(zbuf: &[u64], points: &[Vec3], view: View, n: usize, radius: f32) -> Vec<u64> {
-    let mut out = zbuf.to_vec();
+/// Screen-space splatting into `scratch.splatted`: every z-buffer winner covers the
+/// pixels whose centres lie within `radius` pixels of its exact projection (its own
+/// pixel keeps it anyway); each pixel keeps the smallest key among the discs covering it.
+///
+/// A neighbour at offset `(dc, dr)` has its centre at `(dc + 0.5 - fu, dr + 0.5 - fv)`
+/// from a point at sub-pixel `(fu, fv)`, so only `|dc|, |dr| <= floor(radius + 0.5)` (the
+/// padding) can be covered: 1 at the reference's 1.34 px, a 3x3 window. The window is
+/// tested without branches; the padding means borders need no checks.
+fn splat(grid: Grid, scratch: &mut Scratch, radius: f32) {
     let r2 = radius * radius;
-    let max_px = n as i64 - 1;
-    for &key in zbuf.iter().filter(|&&k| k != u64::MAX) {
-        let (_, i) = unpack(key);
-        let (pc, _) = view.project(points[i], n);
-        // Rows whose centre (row + 0.5) is within the radius of v.
-        let row_lo = ((pc.v - 0.5 - radius).ceil() as i64).max(0);
-        let row_hi = ((pc.v - 0.5 + radius).floor() as i64).min(max_px);
-        for row in row_lo..=row_hi {
-            let dy = row as f32 + 0.5 - pc.v;
-            let half = (r2 - dy * dy).max(0.0).sqrt();
-            let col_lo = ((pc.u - 0.5 - half).ceil() as i64).max(0);
-            let col_hi = ((pc.u - 0.5 + half).floor() as i64).min(max_px);
-            let base = row as usize * n;
-            for col in col_lo..=col_hi {
-                let slot = &mut out[base + col as usize];
-                if key < *slot {
-                    *slot = key;
+    let (n, reach, w) = (grid.n, grid.pad, grid.width());
+    let Scratch {
+        zbuf,
+        frac,
+        splatted,
+    } = scratch;
+    splatted.clear();
+    splatted.extend_from_slice(zbuf);
+    let offsets: Vec<f32> = (0..=2 * reach)
+        .map(|d| d as f32 - reach as f32 + 0.5)
+        .collect();
+    for row in 0..n {
+        for col in 0..n {
+            let px = grid.padded(col, row);
+            let key = zbuf[px];
+            if key == u64::MAX {
+                continue;
+            }
+            let (fu, fv) = frac[px];
+            // Top-left corner of the window.
+            let corner = row * w + col;
+            for (dr, &oy) in offsets.iter().enumerate() {
+                let dy = oy - fv;
+                let start = corner + dr * w;
+                let line = &mut splatted[start..start + offsets.len()];
+                for (slot, &ox) in line.iter_mut().zip(&offsets) {
+                    let dx = ox - fu;
+                    // Branch-free: the candidate is `key` where covered, the empty key elsewhere.
+                    let covered = (dx * dx + dy * dy <= r2) as u64;
+                    *slot = (*slot).min(key | covered.wrapping_sub(1));
                 }
             }
         }
     }
-    out
 }
 
 #[cfg(test)]
@@ -345,7 +474,7 @@ mod tests {
         let c = cloud(&[(Vec3::new(x, y, 0.0), [1, 2, 3])]);
         let top = r.render_view(&c, View::Top);
         assert_eq!(top.coverage(), 5);
-        // Off-centre, the disc reaches up to two pixels away: never outside a 5x5 kernel.
+        // Off-centre, the disc never reaches beyond the 3x3 neighbourhood (1.34 + 0.5 < 2).
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         for _ in 0..50 {
             let p = Vec3::new(
@@ -358,7 +487,7 @@ mod tests {
             for (px, &m) in img.mask.iter().enumerate() {
                 if m {
                     let (c2, r2) = (px % 224, px / 224);
-                    assert!(c2.abs_diff(col) <= 2 && r2.abs_diff(row) <= 2);
+                    assert!(c2.abs_diff(col) <= 1 && r2.abs_diff(row) <= 1);
                 }
             }
             assert!((3..=9).contains(&img.coverage()), "{}", img.coverage());
@@ -418,10 +547,9 @@ mod tests {
             for view in View::ALL {
                 let expect = brute_force(&c, view, n, radius * n as f32 * 0.5);
                 let img = r.render_view(&c, view);
-                for px in 0..n * n {
-                    let key = expect[px];
+                for (px, &key) in expect.iter().enumerate() {
                     if key == u64::MAX {
-                        assert!(!img.mask[px]);
+                        assert!(!img.mask[px], "{view:?} r={radius} px {px}");
                     } else {
                         let (d, i) = unpack(key);
                         assert!(img.mask[px], "{view:?} r={radius} px {px}");

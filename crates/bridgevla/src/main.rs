@@ -1,1 +1,34 @@
-fn main() {}
+//! `bridgevla`: the one command-line program of the project.
+
+mod render;
+
+use clap::{Parser, Subcommand};
+
+/// BridgeVLA: a 3D vision-language-action policy (point cloud -> three orthographic
+/// views -> vision-language model -> heatmaps -> 6-DoF keyframe action).
+#[derive(Debug, Parser)]
+#[command(name = "bridgevla", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a point cloud into the model's three orthographic views (top, front, right) as PNG files.
+    Render(render::RenderArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Render(args) => render::run(&args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,129 @@
+//! The `bridgevla` program as a user runs it.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bridgevla() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_bridgevla"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("bridgevla-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn help_lists_only_built_commands() {
+    let out = bridgevla().arg("--help").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("render"), "{text}");
+}
+
+#[test]
+fn render_example_writes_views() {
+    let dir = temp_dir("example");
+    let out = bridgevla()
+        .args(["render", "--example", "--size", "64", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for name in ["top", "front", "right"] {
+        let img = image::open(dir.join(format!("{name}.png")))
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(img.dimensions(), (64, 64));
+        // The table covers most of the top view.
+        if name == "top" {
+            let lit = img.pixels().filter(|p| p.0 != [0, 0, 0]).count();
+            assert!(lit > 64 * 64 / 2, "{lit}");
+        }
+        assert!(dir.join(format!("{name}_depth.png")).exists());
+    }
+    assert!(dir.join("views.png").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn render_ply_and_bad_inputs() {
+    let dir = temp_dir("ply");
+    let good = dir.join("good.ply");
+    std::fs::write(
+        &good,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n\
+         0.2 0 1.1 255 0 0\n5 5 5 0 255 0\n",
+    )
+    .unwrap();
+    let out = bridgevla()
+        .args(["render", "--size", "32", "--ply"])
+        .arg(&good)
+        .arg("--out")
+        .arg(dir.join("views"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("2 points, 1 inside"));
+
+    let nan = dir.join("nan.ply");
+    std::fs::write(
+        &nan,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 1\nnan 0 1\n",
+    )
+    .unwrap();
+    let truncated = dir.join("truncated.ply");
+    std::fs::write(
+        &truncated,
+        "ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0",
+    )
+    .unwrap();
+    let cases = [
+        (
+            vec![
+                "--ply".to_string(),
+                dir.join("missing.ply").display().to_string(),
+            ],
+            "missing.ply",
+        ),
+        (
+            vec!["--ply".to_string(), nan.display().to_string()],
+            "point 1",
+        ),
+        (
+            vec!["--ply".to_string(), truncated.display().to_string()],
+            "truncated",
+        ),
+        (
+            vec![
+                "--example".to_string(),
+                "--bounds".to_string(),
+                "0,0,0,1".to_string(),
+            ],
+            "six numbers",
+        ),
+    ];
+    for (args, expect) in cases {
+        let out = bridgevla()
+            .arg("render")
+            .args(&args)
+            .arg("--out")
+            .arg(dir.join("bad"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} should fail");
+        assert!(err.contains(expect), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
