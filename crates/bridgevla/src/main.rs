@@ -1,5 +1,6 @@
 //! `bridgevla`: the one command-line program of the project.
 
+mod model_cmds;
 mod render;
 
 use clap::{Parser, Subcommand};
@@ -17,12 +18,18 @@ struct Cli {
 enum Command {
     /// Render a point cloud into the model's three orthographic views (top, front, right) as PNG files.
     Render(render::RenderArgs),
+    /// Write a model preset's config.json (Hugging Face PaliGemma schema) and tokenizer.json.
+    Preset(model_cmds::PresetArgs),
+    /// Write the backbone's last hidden state for three images and a prompt (to compare implementations).
+    VlmHidden(model_cmds::VlmHiddenArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
+        Command::Preset(args) => model_cmds::run_preset(&args),
+        Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,26 @@
+//! BridgeVLA's network on candle: a PaliGemma backbone (SigLIP vision tower, linear
+//! projector, Gemma decoder) read from Hugging Face transformers checkpoints, and
+//! BridgeVLA's heads (convex-upsampled heatmaps, rotation, gripper, collision).
+//!
+//! Every layer is written here from differentiable candle ops, so that every
+//! trainable parameter receives a gradient (candle-transformers' fused softmax and
+//! norms pass none back).
+
+pub mod config;
+mod error;
+pub mod gemma;
+pub mod nn;
+pub mod paligemma;
+pub mod preset;
+pub mod siglip;
+pub mod tokenizer;
+pub mod weights;
+
+pub use config::{BridgeVlaConfig, PaliGemmaConfig, TextConfig, VisionConfig};
+pub use error::ModelError;
+pub use paligemma::PaliGemma;
+pub use tokenizer::PromptTokenizer;
+pub use weights::Weights;
+
+/// Result type of this crate.
+pub type Result<T, E = ModelError> = std::result::Result<T, E>;

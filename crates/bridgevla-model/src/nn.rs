@@ -1,0 +1,156 @@
+//! Differentiable building blocks, composed from candle ops that have backward passes.
+
+use crate::Result;
+use candle_core::{D, DType, Tensor};
+
+/// `y = x W^T + b` with `W` of shape `[out, in]` (PyTorch's layout).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (&last, lead) = x
+            .dims()
+            .split_last()
+            .ok_or_else(|| crate::ModelError::Input("a linear layer got a scalar".into()))?;
+        let rows = lead.iter().product::<usize>();
+        let y = x.reshape((rows, last))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = lead.to_vec();
+        out.push(self.weight.dim(0)?);
+        Ok(y.reshape(out)?)
+    }
+}
+
+/// LayerNorm over the last dimension (SigLIP's).
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)?)
+    }
+}
+
+/// Gemma's RMSNorm: `x / rms(x) * (1 + w)`, computed in f32.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    pub weight: Tensor,
+    pub eps: f64,
+}
+
+impl RmsNorm {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dtype = x.dtype();
+        let x = x.to_dtype(DType::F32)?;
+        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = x.broadcast_div(&(ms + self.eps)?.sqrt()?)?;
+        let scale = (self.weight.to_dtype(DType::F32)? + 1.0)?;
+        Ok(normed.broadcast_mul(&scale)?.to_dtype(dtype)?)
+    }
+}
+
+/// Softmax over the last dimension (candle's `softmax_last_dim` has no backward pass).
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    Ok(candle_nn::ops::softmax(x, D::Minus1)?)
+}
+
+/// Scaled dot-product attention, bidirectional: `q [.., n, d]`, `k`, `v [.., m, d]`;
+/// `key_bias` (broadcast to the scores `[.., n, m]`) is added before the softmax, e.g.
+/// a large negative value on padding keys.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    key_bias: Option<&Tensor>,
+) -> Result<Tensor> {
+    let scores = (q.matmul(&k.t()?)? * scale)?;
+    let scores = match key_bias {
+        Some(bias) => scores.broadcast_add(bias)?,
+        None => scores,
+    };
+    Ok(softmax(&scores)?.matmul(v)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn layer_norm_and_rms_norm_values() {
+        let dev = Device::Cpu;
+        let x = Tensor::new(&[[1f32, 2.0, 3.0, 4.0]], &dev).unwrap();
+        let ln = LayerNorm {
+            weight: Tensor::ones(4, DType::F32, &dev).unwrap(),
+            bias: Tensor::zeros(4, DType::F32, &dev).unwrap(),
+            eps: 0.0,
+        };
+        let y: Vec<f32> = ln
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let s = 1.25f32.sqrt();
+        for (a, b) in y.iter().zip([-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s]) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        let rms = RmsNorm {
+            weight: Tensor::zeros(4, DType::F32, &dev).unwrap(),
+            eps: 0.0,
+        };
+        let y: Vec<f32> = rms
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let r = 7.5f32.sqrt();
+        assert!((y[3] - 4.0 / r).abs() < 1e-6);
+    }
+
+    #[test]
+    fn gradients_flow_through_all_blocks() {
+        let dev = Device::Cpu;
+        let w = Var::randn(0f32, 1.0, (3, 4), &dev).unwrap();
+        let g = Var::randn(0f32, 1.0, 3, &dev).unwrap();
+        let lin = Linear {
+            weight: w.as_tensor().clone(),
+            bias: None,
+        };
+        let rms = RmsNorm {
+            weight: g.as_tensor().clone(),
+            eps: 1e-6,
+        };
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 4), &dev).unwrap();
+        let h = rms.forward(&lin.forward(&x).unwrap()).unwrap();
+        let a = attention(&h, &h, &h, 0.5, None).unwrap();
+        let loss = a.sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for v in [&w, &g] {
+            let gr = grads.get(v.as_tensor()).expect("gradient");
+            let norm: f32 = gr.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(norm > 0.0);
+        }
+    }
+}

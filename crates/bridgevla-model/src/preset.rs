@@ -1,0 +1,128 @@
+//! Named model sizes. `paligemma-3b-pt-224` is the paper's backbone (for GPUs); `small`
+//! trains on two CPU cores; `tiny` exists for tests. Same code path, different config.
+
+use crate::tokenizer::{BYTE_BOS, BYTE_EOS, BYTE_IMAGE, BYTE_PAD, BYTE_VOCAB};
+use crate::{BridgeVlaConfig, ModelError, PaliGemmaConfig, Result, TextConfig, VisionConfig};
+
+/// The names `preset` accepts.
+pub const PRESETS: &[&str] = &["paligemma-3b-pt-224", "small", "tiny"];
+
+/// A small model with the byte-level tokenizer, trained from scratch (nothing frozen).
+fn byte_level(vision: VisionConfig, text: TextConfig, head_hidden: [usize; 2]) -> PaliGemmaConfig {
+    PaliGemmaConfig {
+        projection_dim: text.hidden_size,
+        vision,
+        text,
+        image_token_index: BYTE_IMAGE,
+        bos_token_id: BYTE_BOS,
+        eos_token_id: BYTE_EOS,
+        pad_token_id: BYTE_PAD,
+        bridgevla: BridgeVlaConfig {
+            head_hidden,
+            rotation_bins: 72,
+            freeze_vision: false,
+            freeze_embeddings: false,
+        },
+    }
+}
+
+/// The configuration of a named preset.
+pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
+    Ok(match name {
+        "paligemma-3b-pt-224" => PaliGemmaConfig::paligemma_3b_pt_224(),
+        // 112 px views, 8x8 tokens each.
+        "small" => byte_level(
+            VisionConfig {
+                hidden_size: 128,
+                intermediate_size: 256,
+                num_hidden_layers: 2,
+                num_attention_heads: 4,
+                num_channels: 3,
+                image_size: 112,
+                patch_size: 14,
+                layer_norm_eps: 1e-6,
+            },
+            TextConfig {
+                hidden_size: 128,
+                intermediate_size: 512,
+                num_hidden_layers: 4,
+                num_attention_heads: 4,
+                num_key_value_heads: 1,
+                head_dim: 32,
+                vocab_size: BYTE_VOCAB,
+                rms_norm_eps: 1e-6,
+                rope_theta: 10000.0,
+            },
+            [256, 128],
+        ),
+        // 28 px views, 2x2 tokens each.
+        "tiny" => byte_level(
+            VisionConfig {
+                hidden_size: 32,
+                intermediate_size: 64,
+                num_hidden_layers: 1,
+                num_attention_heads: 2,
+                num_channels: 3,
+                image_size: 28,
+                patch_size: 14,
+                layer_norm_eps: 1e-6,
+            },
+            TextConfig {
+                hidden_size: 32,
+                intermediate_size: 64,
+                num_hidden_layers: 2,
+                num_attention_heads: 2,
+                num_key_value_heads: 1,
+                head_dim: 16,
+                vocab_size: BYTE_VOCAB,
+                rms_norm_eps: 1e-6,
+                rope_theta: 10000.0,
+            },
+            [64, 32],
+        ),
+        other => {
+            return Err(ModelError::Config(format!(
+                "unknown preset '{other}' (known: {})",
+                PRESETS.join(", ")
+            )));
+        }
+    })
+}
+
+/// Writes a preset's `config.json` and, for the byte-level presets, its
+/// `tokenizer.json` into `dir`. Returns the files written.
+pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
+    let config = preset(name)?;
+    let io = |path: &std::path::Path, e: &dyn std::fmt::Display| ModelError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, &e))?;
+    let config_path = dir.join("config.json");
+    std::fs::write(&config_path, config.to_json()).map_err(|e| io(&config_path, &e))?;
+    let mut written = vec![config_path];
+    if config.image_token_index == BYTE_IMAGE {
+        let tok_path = dir.join("tokenizer.json");
+        crate::tokenizer::byte_level_tokenizer()?
+            .save(&tok_path, true)
+            .map_err(|e| io(&tok_path, &e))?;
+        written.push(tok_path);
+    }
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_unknown_names_are_errors() {
+        for name in PRESETS {
+            let c = preset(name).unwrap();
+            c.validate().unwrap();
+            assert_eq!(PaliGemmaConfig::from_json(&c.to_json()).unwrap(), c);
+        }
+        let e = preset("huge").unwrap_err().to_string();
+        assert!(e.contains("'huge'") && e.contains("tiny"), "{e}");
+    }
+}

@@ -1,0 +1,155 @@
+//! The backbone against Hugging Face transformers: the fixture in `fixtures/tiny-paligemma`
+//! was made by `scripts/make_parity_fixture.py` (a random tiny PaliGemma, three images,
+//! a prompt, and transformers' last hidden state for them).
+
+use bridgevla_model::{PaliGemma, PromptTokenizer};
+use candle_core::{Device, Tensor};
+use std::path::PathBuf;
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-paligemma")
+}
+
+fn load_views(size: usize, device: &Device) -> Tensor {
+    let views: Vec<Tensor> = (0..3)
+        .map(|i| {
+            let img = image::open(fixture().join(format!("view{i}.png")))
+                .unwrap()
+                .to_rgb8();
+            let rgb: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+            PaliGemma::pixels_from_rgb(&rgb, size, device).unwrap()
+        })
+        .collect();
+    Tensor::stack(&views, 0).unwrap().unsqueeze(0).unwrap()
+}
+
+#[test]
+fn hidden_states_match_transformers() {
+    let device = Device::Cpu;
+    let (model, params) = PaliGemma::from_dir(&fixture(), &device).unwrap();
+    assert!(params.trainable.is_empty());
+    let expected =
+        candle_core::safetensors::load(fixture().join("expected.safetensors"), &device).unwrap();
+    let want = &expected["hidden"];
+    let want_ids: Vec<i64> = expected["input_ids"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+
+    let tokenizer =
+        PromptTokenizer::from_file(&fixture().join("tokenizer.json"), model.config()).unwrap();
+    let prompt_text = std::fs::read_to_string(fixture().join("prompt.txt")).unwrap();
+    let prompt = tokenizer.encode(&prompt_text).unwrap();
+    let n_img = 3 * model.config().vision.num_patches();
+    let ids: Vec<i64> = std::iter::repeat_n(model.config().image_token_index as i64, n_img)
+        .chain(prompt.iter().map(|&t| t as i64))
+        .collect();
+    assert_eq!(ids, want_ids, "prompt assembly differs from the reference");
+
+    let pixels = load_views(model.config().vision.image_size, &device);
+    let got = model.forward(&pixels, &[prompt]).unwrap();
+    assert_eq!(got.dims(), want.dims());
+    let (_, seq, _) = got.dims3().unwrap();
+    let mut worst = 0f32;
+    for pos in 0..seq {
+        let a = got.get(0).unwrap().get(pos).unwrap();
+        let b = want.get(0).unwrap().get(pos).unwrap();
+        let diff: f32 = (&a - &b)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        let norm: f32 = b.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        worst = worst.max((diff / norm).sqrt());
+    }
+    assert!(
+        worst <= 1e-4,
+        "largest relative error over positions: {worst:e}"
+    );
+}
+
+#[test]
+fn padded_prompts_do_not_change_the_unpadded_sample() {
+    let device = Device::Cpu;
+    let (model, _) = PaliGemma::from_dir(&fixture(), &device).unwrap();
+    let tokenizer =
+        PromptTokenizer::from_file(&fixture().join("tokenizer.json"), model.config()).unwrap();
+    let long = tokenizer
+        .encode("put the red block in the green plate")
+        .unwrap();
+    let short = tokenizer.encode("open the drawer").unwrap();
+    let pixels = load_views(model.config().vision.image_size, &device);
+    let both = Tensor::cat(&[&pixels, &pixels], 0).unwrap();
+    let batch = model
+        .forward(&both, &[long.clone(), short.clone()])
+        .unwrap();
+    let alone = model.forward(&pixels, &[short]).unwrap();
+    let n = alone.dim(1).unwrap();
+    let a = batch.get(1).unwrap().narrow(0, 0, n).unwrap();
+    let diff: f32 = (a - alone.get(0).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(diff < 1e-4, "padding leaked into attention: {diff}");
+}
+
+#[test]
+fn bad_checkpoints_are_errors_naming_the_problem() {
+    let device = Device::Cpu;
+    let dir = std::env::temp_dir().join(format!("bridgevla-badckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for f in ["config.json", "tokenizer.json"] {
+        std::fs::copy(fixture().join(f), dir.join(f)).unwrap();
+    }
+    // Truncated weights.
+    let bytes = std::fs::read(fixture().join("model.safetensors")).unwrap();
+    std::fs::write(dir.join("model.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+    let e = PaliGemma::from_dir(&dir, &device).unwrap_err().to_string();
+    assert!(
+        e.contains("model.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
+    // A mis-shaped tensor.
+    let mut tensors =
+        candle_core::safetensors::load(fixture().join("model.safetensors"), &device).unwrap();
+    tensors.insert(
+        "multi_modal_projector.linear.bias".into(),
+        Tensor::zeros(7, candle_core::DType::F32, &device).unwrap(),
+    );
+    tensors.insert(
+        "extra.weight".into(),
+        Tensor::zeros(1, candle_core::DType::F32, &device).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors")).unwrap();
+    let e = PaliGemma::from_dir(&dir, &device).unwrap_err().to_string();
+    assert!(
+        e.contains("multi_modal_projector.linear.bias") && e.contains("[7]") && e.contains("[32]"),
+        "{e}"
+    );
+    // An unknown tensor.
+    tensors.insert(
+        "multi_modal_projector.linear.bias".into(),
+        Tensor::zeros(32, candle_core::DType::F32, &device).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors")).unwrap();
+    let e = PaliGemma::from_dir(&dir, &device).unwrap_err().to_string();
+    assert!(e.contains("extra.weight"), "{e}");
+    // A missing tensor.
+    tensors.remove("extra.weight");
+    tensors.remove("language_model.model.norm.weight");
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors")).unwrap();
+    let e = PaliGemma::from_dir(&dir, &device).unwrap_err().to_string();
+    assert!(
+        e.contains("language_model.model.norm.weight") && e.contains("missing"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,80 @@
+//! `bridgevla preset` and `bridgevla vlm-hidden`: model configurations and a check of
+//! any checkpoint's backbone against another implementation.
+
+use anyhow::{Context, Result, bail};
+use bridgevla_model::{PaliGemma, PromptTokenizer, preset};
+use candle_core::{Device, Tensor};
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct PresetArgs {
+    /// Preset name: paligemma-3b-pt-224, small or tiny.
+    name: String,
+    /// Output folder for config.json (and tokenizer.json for small presets).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+}
+
+pub fn run_preset(args: &PresetArgs) -> Result<()> {
+    let written = preset::write_preset(&args.name, &args.out)?;
+    for path in &written {
+        println!("wrote {}", path.display());
+    }
+    if written.len() == 1 {
+        println!("(this preset uses the tokenizer.json that comes with its checkpoint)");
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct VlmHiddenArgs {
+    /// Checkpoint folder: config.json, model.safetensors (or shards + index), tokenizer.json.
+    #[arg(long, value_name = "DIR")]
+    model: PathBuf,
+    /// Comma-separated images, one per view, each of the model's image size.
+    #[arg(
+        long,
+        value_name = "A.png,B.png,C.png",
+        value_delimiter = ',',
+        required = true
+    )]
+    images: Vec<PathBuf>,
+    /// The instruction.
+    #[arg(long)]
+    prompt: String,
+    /// Output safetensors file; key `hidden`, shape [1, seq, width].
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+}
+
+pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let (model, _) = PaliGemma::from_dir(&args.model, &device)?;
+    let size = model.config().vision.image_size;
+    let mut views = Vec::new();
+    for path in &args.images {
+        let img = image::open(path)
+            .with_context(|| format!("cannot read image {}", path.display()))?
+            .to_rgb8();
+        if img.dimensions() != (size as u32, size as u32) {
+            bail!(
+                "{} is {}x{}, the model takes {size}x{size} images",
+                path.display(),
+                img.width(),
+                img.height()
+            );
+        }
+        let rgb: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+        views.push(PaliGemma::pixels_from_rgb(&rgb, size, &device)?);
+    }
+    let pixels = Tensor::stack(&views, 0)?.unsqueeze(0)?;
+    let tokenizer = PromptTokenizer::from_file(&args.model.join("tokenizer.json"), model.config())?;
+    let prompt = tokenizer.encode(&args.prompt)?;
+    let hidden = model.forward(&pixels, &[prompt])?;
+    let map: HashMap<String, Tensor> = [("hidden".to_string(), hidden.clone())].into();
+    candle_core::safetensors::save(&map, &args.out)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    println!("wrote {} (hidden {:?})", args.out.display(), hidden.dims());
+    Ok(())
+}
