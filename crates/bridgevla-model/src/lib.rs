@@ -6,9 +6,12 @@
 //! trainable parameter receives a gradient (candle-transformers' fused softmax and
 //! norms pass none back).
 
+pub mod bridgevla;
 pub mod config;
 mod error;
 pub mod gemma;
+pub mod heads;
+pub mod loss;
 pub mod nn;
 pub mod paligemma;
 pub mod preset;
@@ -16,6 +19,7 @@ pub mod siglip;
 pub mod tokenizer;
 pub mod weights;
 
+pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs};
 pub use config::{BridgeVlaConfig, PaliGemmaConfig, TextConfig, VisionConfig};
 pub use error::ModelError;
 pub use paligemma::PaliGemma;

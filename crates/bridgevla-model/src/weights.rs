@@ -171,6 +171,59 @@ impl Weights {
         self.tensors.contains_key(name)
     }
 
+    /// A tensor of a layer that may be new (BridgeVLA's heads on a plain PaliGemma
+    /// checkpoint): taken from the checkpoint if it has it, else initialised with
+    /// `init`, deterministically from the name and `seed`.
+    pub fn take_new(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+        seed: u64,
+    ) -> Result<Tensor> {
+        if self.tensors.contains_key(name) {
+            return self.take(name, shape);
+        }
+        let n: usize = shape.iter().product();
+        let values = match init {
+            Init::Zeros => vec![0.0; n],
+            Init::Ones => vec![1.0; n],
+            Init::Normal(std) => {
+                // One stream per tensor: the same name gets the same values whatever the load order.
+                let h = name.bytes().fold(0xcbf29ce484222325u64, |h, b| {
+                    (h ^ b as u64).wrapping_mul(0x100000001b3)
+                });
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ h);
+                (0..n).map(|_| std * standard_normal(&mut rng)).collect()
+            }
+        };
+        let t = Tensor::from_vec(values, shape, &self.device)?;
+        self.register(name, t)
+    }
+
+    /// Like [`Weights::take_new`] for state that the model updates itself (running
+    /// statistics): always a `Var`, never trainable, saved with the checkpoint.
+    pub fn take_state(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Var> {
+        let t = match self.tensors.remove(name) {
+            Some(t) if t.dims() == shape => t,
+            Some(t) => {
+                return Err(ModelError::Shape {
+                    name: name.to_string(),
+                    expected: shape.to_vec(),
+                    actual: t.dims().to_vec(),
+                });
+            }
+            None => {
+                let n: usize = shape.iter().product();
+                let value = if init == Init::Ones { 1f32 } else { 0f32 };
+                Tensor::from_vec(vec![value; n], shape, &self.device)?
+            }
+        };
+        let var = Var::from_tensor(&t)?;
+        self.taken.push((name.to_string(), var.as_tensor().clone()));
+        Ok(var)
+    }
+
     /// The tensor `name`, which must have `shape`.
     pub fn take(&mut self, name: &str, shape: &[usize]) -> Result<Tensor> {
         let t = match self.tensors.remove(name) {
@@ -231,6 +284,15 @@ impl Weights {
             trainable: self.trainable,
         })
     }
+}
+
+/// How [`Weights::take_new`] initialises a tensor the checkpoint lacks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    Zeros,
+    Ones,
+    /// Normal with this standard deviation.
+    Normal(f32),
 }
 
 /// What a model holds after loading.

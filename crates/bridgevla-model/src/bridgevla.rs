@@ -1,0 +1,171 @@
+//! The BridgeVLA network: the PaliGemma backbone, the heatmap head on its image
+//! tokens, and the action heads on per-view features. One network serves both
+//! coarse-to-fine passes (the caller renders and zooms; see `bridgevla-geom`).
+
+use crate::heads::{HeatmapHead, Mlp, RotationHead, view_features};
+use crate::weights::LoadedParams;
+use crate::{ModelError, PaliGemma, PaliGemmaConfig, Result, Weights};
+use bridgevla_geom::PixelCoord;
+use candle_core::{Device, Tensor};
+use std::path::Path;
+
+/// Backbone + heads.
+#[derive(Debug, Clone)]
+pub struct BridgeVla {
+    config: PaliGemmaConfig,
+    backbone: PaliGemma,
+    heatmap: HeatmapHead,
+    gripper: Mlp,
+    collision: Mlp,
+    rotation: RotationHead,
+}
+
+/// What one pass of the backbone and heatmap head gives.
+#[derive(Debug, Clone)]
+pub struct PassOutputs {
+    /// Heatmap logits `[B, V, H, W]` (f32), H = W = the model's image size.
+    pub heatmaps: Tensor,
+    /// Image tokens `[B, V, D, g, g]`, for the action heads.
+    pub tokens: Tensor,
+}
+
+/// Action head logits.
+#[derive(Debug, Clone)]
+pub struct ActionOutputs {
+    /// `[B, bins]` for the Euler x, y and z bins.
+    pub rotation: [Tensor; 3],
+    /// `[B, 2]`: index 1 = open.
+    pub gripper: Tensor,
+    /// `[B, 2]`: index 1 = ignore collisions.
+    pub collision: Tensor,
+}
+
+impl BridgeVla {
+    /// Number of views.
+    pub const VIEWS: usize = 3;
+
+    /// Which tensors train under `config`: everything but the frozen parts and the
+    /// BatchNorm running statistics.
+    pub fn trainable(config: &PaliGemmaConfig) -> impl Fn(&str) -> bool + 'static {
+        let b = config.bridgevla.clone();
+        move |name: &str| {
+            !(name.contains("running_")
+                || b.freeze_vision && name.starts_with("vision_tower.")
+                || b.freeze_embeddings && name == crate::gemma::Gemma::EMBED_TOKENS)
+        }
+    }
+
+    /// Builds the network; head tensors missing from `w` (a plain PaliGemma checkpoint)
+    /// are initialised from `seed`.
+    pub fn load(w: &mut Weights, config: &PaliGemmaConfig, seed: u64) -> Result<Self> {
+        let backbone = PaliGemma::load(w, config)?;
+        let d = config.text.hidden_size;
+        let features = Self::VIEWS * 2 * d;
+        let hidden = config.bridgevla.head_hidden;
+        Ok(Self {
+            heatmap: HeatmapHead::load(w, d, config.vision.patch_size, seed)?,
+            gripper: Mlp::load(w, "bridgevla.gripper", features, hidden, 2, seed)?,
+            collision: Mlp::load(w, "bridgevla.collision", features, hidden, 2, seed)?,
+            rotation: RotationHead::load(
+                w,
+                features,
+                hidden,
+                config.bridgevla.rotation_bins,
+                seed,
+            )?,
+            backbone,
+            config: config.clone(),
+        })
+    }
+
+    /// A new network with random weights (deterministic from `seed`); trainable
+    /// parameters are `Var`s when `train`.
+    pub fn random(
+        config: &PaliGemmaConfig,
+        seed: u64,
+        device: &Device,
+        train: bool,
+    ) -> Result<(Self, LoadedParams)> {
+        let mut w = Weights::random(seed, device);
+        if train {
+            w = w.with_trainable(Self::trainable(config));
+        }
+        let model = Self::load(&mut w, config, seed)?;
+        Ok((model, w.finish()?))
+    }
+
+    /// Loads a checkpoint folder (a BridgeVLA checkpoint, or a PaliGemma one whose heads
+    /// are then initialised from `seed`).
+    pub fn from_dir(
+        dir: &Path,
+        device: &Device,
+        train: bool,
+        seed: u64,
+    ) -> Result<(Self, LoadedParams)> {
+        let config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
+        let mut w = Weights::from_dir(dir, device)?;
+        if train {
+            w = w.with_trainable(Self::trainable(&config));
+        }
+        let model = Self::load(&mut w, &config, seed)?;
+        Ok((model, w.finish()?))
+    }
+
+    /// Writes `config.json` and `model.safetensors` into `dir`.
+    pub fn save(&self, params: &LoadedParams, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::Io {
+            path: dir.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let cfg = dir.join("config.json");
+        std::fs::write(&cfg, self.config.to_json()).map_err(|e| ModelError::Io {
+            path: cfg.clone(),
+            message: e.to_string(),
+        })?;
+        params.save(&dir.join("model.safetensors"))
+    }
+
+    pub fn config(&self) -> &PaliGemmaConfig {
+        &self.config
+    }
+
+    pub fn backbone(&self) -> &PaliGemma {
+        &self.backbone
+    }
+
+    /// One pass: images `[B, V, C, H, W]` and prompts -> heatmap logits and image tokens.
+    pub fn pass(&self, pixels: &Tensor, prompts: &[Vec<u32>]) -> Result<PassOutputs> {
+        let (b, v, _, _, _) = pixels.dims5()?;
+        let hidden = self.backbone.forward(pixels, prompts)?;
+        let g = self.config.vision.grid();
+        let d = self.config.text.hidden_size;
+        let tokens = hidden
+            .narrow(1, 0, v * g * g)?
+            .reshape((b, v, g, g, d))?
+            .permute((0, 1, 4, 2, 3))?
+            .contiguous()?;
+        let size = g * self.config.vision.patch_size;
+        let heatmaps = self
+            .heatmap
+            .forward(&tokens.reshape((b * v, d, g, g))?)?
+            .reshape((b, v, size, size))?;
+        Ok(PassOutputs { heatmaps, tokens })
+    }
+
+    /// The action heads on the features at `points[b][view]` (heatmap pixels: the
+    /// ground-truth target in training, the predicted peak at test time).
+    pub fn actions(
+        &self,
+        tokens: &Tensor,
+        points: &[Vec<PixelCoord>],
+        teacher: Option<&[[usize; 3]]>,
+        train: bool,
+    ) -> Result<ActionOutputs> {
+        let features = view_features(tokens, points, self.config.vision.patch_size)?;
+        Ok(ActionOutputs {
+            rotation: self.rotation.forward(&features, teacher, train)?,
+            gripper: self.gripper.forward(&features)?,
+            collision: self.collision.forward(&features)?,
+        })
+    }
+}

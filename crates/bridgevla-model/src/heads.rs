@@ -1,0 +1,424 @@
+//! BridgeVLA's heads on the backbone's image tokens: the convex-upsampling heatmap
+//! head, the global and local features per view, and the gripper, collision and
+//! autoregressive rotation heads.
+
+use crate::nn::Linear;
+use crate::weights::Init;
+use crate::{ModelError, Result, Weights};
+use bridgevla_geom::PixelCoord;
+use candle_core::{D, DType, Tensor, Var};
+
+/// A 2D convolution with bias, `padding` on each side, stride 1.
+#[derive(Debug, Clone)]
+struct Conv {
+    weight: Tensor,
+    bias: Tensor,
+    padding: usize,
+}
+
+impl Conv {
+    fn load(
+        w: &mut Weights,
+        name: &str,
+        out: usize,
+        inp: usize,
+        k: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        let std = (1.0 / (inp * k * k) as f32).sqrt();
+        Ok(Self {
+            weight: w.take_new(
+                &format!("{name}.weight"),
+                &[out, inp, k, k],
+                Init::Normal(std),
+                seed,
+            )?,
+            bias: w.take_new(&format!("{name}.bias"), &[out], Init::Zeros, seed)?,
+            padding: k / 2,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.conv2d(&self.weight, self.padding, 1, 1, 1)?;
+        let c = self.bias.dim(0)?;
+        Ok(y.broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?)
+    }
+}
+
+fn new_linear(w: &mut Weights, name: &str, out: usize, inp: usize, seed: u64) -> Result<Linear> {
+    let std = (1.0 / inp as f32).sqrt();
+    Ok(Linear {
+        weight: w.take_new(
+            &format!("{name}.weight"),
+            &[out, inp],
+            Init::Normal(std),
+            seed,
+        )?,
+        bias: Some(w.take_new(&format!("{name}.bias"), &[out], Init::Zeros, seed)?),
+    })
+}
+
+/// RAFT-style convex upsampling: a low-resolution map plus, for every output pixel, a
+/// softmax over the 3x3 low-resolution neighbours that it blends.
+#[derive(Debug, Clone)]
+pub struct HeatmapHead {
+    low: [Conv; 3],
+    mask: [Conv; 2],
+    factor: usize,
+}
+
+impl HeatmapHead {
+    pub fn load(w: &mut Weights, width: usize, factor: usize, seed: u64) -> Result<Self> {
+        let p = "bridgevla.heatmap";
+        let d2 = 2 * width;
+        Ok(Self {
+            low: [
+                Conv::load(w, &format!("{p}.low.0"), d2, width, 3, seed)?,
+                Conv::load(w, &format!("{p}.low.1"), d2, d2, 3, seed)?,
+                Conv::load(w, &format!("{p}.low.2"), 1, d2, 3, seed)?,
+            ],
+            mask: [
+                Conv::load(w, &format!("{p}.mask.0"), d2, width, 3, seed)?,
+                Conv::load(w, &format!("{p}.mask.1"), factor * factor * 9, d2, 1, seed)?,
+            ],
+            factor,
+        })
+    }
+
+    /// Token maps `[N, D, g, g]` -> heatmap logits `[N, g * factor, g * factor]` (f32).
+    pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (n, _, g, _) = tokens.dims4()?;
+        let f = self.factor;
+        let x = tokens.to_dtype(DType::F32)?;
+        let low = self.low[0].forward(&x)?.relu()?;
+        let low = self.low[1].forward(&low)?.relu()?;
+        let low = self.low[2].forward(&low)?; // [N, 1, g, g]
+        let mask = self.mask[1].forward(&self.mask[0].forward(&x)?.relu()?)?;
+        let mask = (mask * 0.1)?.reshape((n, 9, f, f, g, g))?;
+        let mask = candle_nn::ops::softmax(&mask, 1)?;
+        // The 3x3 neighbourhood of every low-resolution cell: [N, 9, 1, 1, g, g].
+        let padded = low.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+        let mut shifted = Vec::with_capacity(9);
+        for dy in 0..3 {
+            for dx in 0..3 {
+                shifted.push(padded.narrow(2, dy, g)?.narrow(3, dx, g)?.squeeze(1)?);
+            }
+        }
+        let neighbours = Tensor::stack(&shifted, 1)?.reshape((n, 9, 1, 1, g, g))?;
+        let up = mask.broadcast_mul(&neighbours)?.sum(1)?; // [N, f, f, g, g]
+        // Output pixel (gy * f + fy, gx * f + fx).
+        Ok(up.permute((0, 3, 1, 4, 2))?.reshape((n, g * f, g * f))?)
+    }
+}
+
+/// `Linear relu Linear relu Linear`, the shape of every action head.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: [Linear; 3],
+}
+
+impl Mlp {
+    pub fn load(
+        w: &mut Weights,
+        name: &str,
+        inp: usize,
+        hidden: [usize; 2],
+        out: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        Ok(Self {
+            layers: [
+                new_linear(w, &format!("{name}.0"), hidden[0], inp, seed)?,
+                new_linear(w, &format!("{name}.1"), hidden[1], hidden[0], seed)?,
+                new_linear(w, &format!("{name}.2"), out, hidden[1], seed)?,
+            ],
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.layers[0].forward(x)?.relu()?;
+        let x = self.layers[1].forward(&x)?.relu()?;
+        self.layers[2].forward(&x)
+    }
+}
+
+/// BatchNorm over feature vectors `[B, F]`: batch statistics in training (updating
+/// running averages with momentum 0.1), running statistics at test time.
+#[derive(Debug, Clone)]
+pub struct BatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+}
+
+impl BatchNorm {
+    const EPS: f64 = 1e-5;
+    const MOMENTUM: f64 = 0.1;
+
+    pub fn load(w: &mut Weights, name: &str, dim: usize, seed: u64) -> Result<Self> {
+        let weight = w.take_new(&format!("{name}.weight"), &[dim], Init::Ones, seed)?;
+        let bias = w.take_new(&format!("{name}.bias"), &[dim], Init::Zeros, seed)?;
+        // Running statistics are state, not parameters: updated in place, never by the optimiser.
+        Ok(Self {
+            weight,
+            bias,
+            running_mean: w.take_state(&format!("{name}.running_mean"), &[dim], Init::Zeros)?,
+            running_var: w.take_state(&format!("{name}.running_var"), &[dim], Init::Ones)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (mean, var) = if train && x.dim(0)? > 1 {
+            let mean = x.mean_keepdim(0)?;
+            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
+            let m = Self::MOMENTUM;
+            let new_mean =
+                ((self.running_mean.as_tensor() * (1.0 - m))? + (mean.detach().squeeze(0)? * m)?)?;
+            let new_var =
+                ((self.running_var.as_tensor() * (1.0 - m))? + (var.detach().squeeze(0)? * m)?)?;
+            self.running_mean.set(&new_mean)?;
+            self.running_var.set(&new_var)?;
+            (mean, var)
+        } else {
+            (
+                self.running_mean.as_tensor().unsqueeze(0)?,
+                self.running_var.as_tensor().unsqueeze(0)?,
+            )
+        };
+        let normed = x
+            .broadcast_sub(&mean)?
+            .broadcast_div(&(var + Self::EPS)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)?)
+    }
+}
+
+/// The fixed sin/cos encoding of a rotation bin, `[B, dim]`.
+fn bin_encoding(bins: &[usize], dim: usize, device: &candle_core::Device) -> Result<Tensor> {
+    let mut v = vec![0f32; bins.len() * dim];
+    for (r, &b) in bins.iter().enumerate() {
+        for i in 0..dim / 2 {
+            let freq = 1.0 / 10000f32.powf(2.0 * i as f32 / dim as f32);
+            v[r * dim + 2 * i] = (b as f32 * freq).sin();
+            v[r * dim + 2 * i + 1] = (b as f32 * freq).cos();
+        }
+    }
+    Ok(Tensor::from_vec(v, (bins.len(), dim), device)?)
+}
+
+/// Autoregressive Euler-bin head: x from the features, y from features + PE(x),
+/// z from features + PE(x) + PE(y).
+#[derive(Debug, Clone)]
+pub struct RotationHead {
+    norm: BatchNorm,
+    axes: [Mlp; 3],
+    dim: usize,
+}
+
+impl RotationHead {
+    pub const NORM: &'static str = "bridgevla.rotation.norm";
+
+    pub fn load(
+        w: &mut Weights,
+        dim: usize,
+        hidden: [usize; 2],
+        bins: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        Ok(Self {
+            norm: BatchNorm::load(w, Self::NORM, dim, seed)?,
+            axes: [
+                Mlp::load(w, "bridgevla.rotation.x", dim, hidden, bins, seed)?,
+                Mlp::load(w, "bridgevla.rotation.y", dim, hidden, bins, seed)?,
+                Mlp::load(w, "bridgevla.rotation.z", dim, hidden, bins, seed)?,
+            ],
+            dim,
+        })
+    }
+
+    /// Logits `[B, bins]` per axis. `teacher` gives the bins fed to later axes
+    /// (training: ground truth plus noise); without it each axis feeds its argmax.
+    pub fn forward(
+        &self,
+        features: &Tensor,
+        teacher: Option<&[[usize; 3]]>,
+        train: bool,
+    ) -> Result<[Tensor; 3]> {
+        let f = self.norm.forward(features, train)?;
+        let device = features.device();
+        let b = f.dim(0)?;
+        let mut logits: Vec<Tensor> = Vec::with_capacity(3);
+        let mut input = f.clone();
+        for axis in 0..3 {
+            let l = self.axes[axis].forward(&input)?;
+            if axis < 2 {
+                let bins: Vec<usize> = match teacher {
+                    Some(t) => t.iter().map(|b| b[axis]).collect(),
+                    None => l
+                        .argmax(D::Minus1)?
+                        .to_vec1::<u32>()?
+                        .into_iter()
+                        .map(|v| v as usize)
+                        .collect(),
+                };
+                if bins.len() != b {
+                    return Err(ModelError::Input(format!(
+                        "{} teacher bins for a batch of {b}",
+                        bins.len()
+                    )));
+                }
+                input = (input + bin_encoding(&bins, self.dim, device)?)?;
+            }
+            logits.push(l);
+        }
+        let z = logits.pop();
+        let y = logits.pop();
+        let x = logits.pop();
+        match (x, y, z) {
+            (Some(x), Some(y), Some(z)) => Ok([x, y, z]),
+            _ => Err(ModelError::Input(
+                "rotation head produced fewer than three axes".into(),
+            )),
+        }
+    }
+}
+
+/// Per-view features for the action heads, concatenated over views: the max over the
+/// token grid (global) and the token map sampled at a heatmap location (local), with
+/// the reference's 4-neighbour inverse-distance weights. `tokens [B, V, D, g, g]`,
+/// `points[b][v]` in heatmap pixels of a `g * factor` map. Returns `[B, V * 2 * D]`.
+pub fn view_features(tokens: &Tensor, points: &[Vec<PixelCoord>], factor: usize) -> Result<Tensor> {
+    let (b, v, d, g, _) = tokens.dims5()?;
+    if points.len() != b || points.iter().any(|p| p.len() != v) {
+        return Err(ModelError::Input(format!(
+            "need {v} feature locations for each of {b} samples"
+        )));
+    }
+    let flat = tokens.reshape((b * v, d, g * g))?;
+    let global = flat.max(D::Minus1)?; // [B*V, D]
+    let mut weights = vec![0f32; b * v * g * g];
+    for (s, pts) in points.iter().enumerate() {
+        for (view, p) in pts.iter().enumerate() {
+            if !(p.u.is_finite() && p.v.is_finite()) {
+                return Err(ModelError::Input(format!(
+                    "feature location {p:?} is not finite"
+                )));
+            }
+            // Token cell c covers pixels [c f, (c + 1) f); its centre is at c + 0.5 in cell units.
+            let x = (p.u / factor as f32 - 0.5).clamp(0.0, (g - 1) as f32);
+            let y = (p.v / factor as f32 - 0.5).clamp(0.0, (g - 1) as f32);
+            let row = &mut weights[(s * v + view) * g * g..(s * v + view + 1) * g * g];
+            let corners = [
+                (x.floor(), y.floor()),
+                (x.floor(), y.ceil()),
+                (x.ceil(), y.floor()),
+                (x.ceil(), y.ceil()),
+            ];
+            let inv: Vec<f32> = corners
+                .iter()
+                .map(|(cx, cy)| 1.0 / (((x - cx).powi(2) + (y - cy).powi(2)).sqrt() + 1e-10))
+                .collect();
+            let total: f32 = inv.iter().sum();
+            for ((cx, cy), w) in corners.iter().zip(inv) {
+                row[*cy as usize * g + *cx as usize] += w / total;
+            }
+        }
+    }
+    let w =
+        Tensor::from_vec(weights, (b * v, g * g, 1), tokens.device())?.to_dtype(tokens.dtype())?;
+    let local = flat.matmul(&w)?.squeeze(D::Minus1)?; // [B*V, D]
+    let per_view = Tensor::cat(&[&global, &local], D::Minus1)?; // [B*V, 2D]
+    Ok(per_view.reshape((b, v * 2 * d))?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn convex_upsampling_of_a_constant_map_is_constant() {
+        // Softmax weights sum to 1: a constant low-resolution map upsamples to the same constant
+        // away from the zero-padded border.
+        let dev = Device::Cpu;
+        let mut w = Weights::random(1, &dev);
+        let head = HeatmapHead::load(&mut w, 4, 3, 1).unwrap();
+        let tokens = Tensor::randn(0f32, 1.0, (2, 4, 5, 5), &dev).unwrap();
+        let out = head.forward(&tokens).unwrap();
+        assert_eq!(out.dims(), &[2, 15, 15]);
+        // Each output pixel is a convex combination of its cell's 3x3 low-res neighbours.
+        let low = head.low[2]
+            .forward(
+                &head.low[1]
+                    .forward(&head.low[0].forward(&tokens).unwrap().relu().unwrap())
+                    .unwrap()
+                    .relu()
+                    .unwrap(),
+            )
+            .unwrap();
+        let lo: Vec<f32> = low
+            .get(0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let up: Vec<f32> = out
+            .get(0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let (cy, cx) = (2usize, 2usize);
+        let neigh: Vec<f32> = (0..3)
+            .flat_map(|dy| (0..3).map(move |dx| (dy, dx)))
+            .map(|(dy, dx)| lo[(cy + dy - 1) * 5 + cx + dx - 1])
+            .collect();
+        let (mn, mx) = neigh
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        for fy in 0..3 {
+            for fx in 0..3 {
+                let v = up[(cy * 3 + fy) * 15 + cx * 3 + fx];
+                assert!(v >= mn - 1e-5 && v <= mx + 1e-5, "{v} not in [{mn}, {mx}]");
+            }
+        }
+    }
+
+    #[test]
+    fn local_features_at_a_cell_centre_are_that_token() {
+        let dev = Device::Cpu;
+        let tokens = Tensor::randn(0f32, 1.0, (1, 3, 4, 2, 2), &dev).unwrap();
+        // Cell (col 1, row 0) of a 2x2 grid with factor 14: centre at pixel (21, 7).
+        let p = PixelCoord { u: 21.0, v: 7.0 };
+        let f = view_features(&tokens, &[vec![p; 3]], 14).unwrap();
+        assert_eq!(f.dims(), &[1, 3 * 8]);
+        let local: Vec<f32> = f
+            .narrow(1, 4, 4)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let want: Vec<f32> = tokens
+            .get(0)
+            .unwrap()
+            .get(0)
+            .unwrap()
+            .flatten_from(1)
+            .unwrap()
+            .narrow(1, 1, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (a, b) in local.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5);
+        }
+        assert!(view_features(&tokens, &[vec![p; 2]], 14).is_err());
+    }
+}

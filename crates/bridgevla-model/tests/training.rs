@@ -1,0 +1,195 @@
+//! The network trains: every trainable parameter gets a gradient from the BridgeVLA
+//! loss, and a single batch can be over-fitted.
+
+use bridgevla_geom::{Heatmap, PixelCoord};
+use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss};
+use bridgevla_model::preset::preset;
+use bridgevla_model::tokenizer::byte_level_tokenizer;
+use bridgevla_model::{BridgeVla, PromptTokenizer};
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+struct Batch {
+    pixels: Tensor,
+    prompts: Vec<Vec<u32>>,
+    targets: Tensor,
+    points: Vec<Vec<PixelCoord>>,
+    actions: ActionTargets,
+}
+
+fn batch(model: &BridgeVla, b: usize, device: &Device) -> Batch {
+    let c = model.config();
+    let size = c.vision.image_size;
+    let pixels = Tensor::randn(0f32, 0.5, (b, 3, 3, size, size), device).unwrap();
+    let tok = PromptTokenizer::new(byte_level_tokenizer().unwrap(), c);
+    let words = ["open the drawer", "stack two blocks", "push the red button"];
+    let prompts = (0..b).map(|i| tok.encode(words[i % 3]).unwrap()).collect();
+    let mut maps = Vec::new();
+    let mut points = Vec::new();
+    for i in 0..b {
+        let mut per = Vec::new();
+        for v in 0..3 {
+            let p = PixelCoord {
+                u: ((i * 7 + v * 5) % size) as f32 + 0.5,
+                v: ((i * 3 + v * 11) % size) as f32 + 0.5,
+            };
+            maps.extend(Heatmap::gaussian(size, p, 1.5).unwrap().into_values());
+            per.push(p);
+        }
+        points.push(per);
+    }
+    let targets = Tensor::from_vec(maps, (b, 3, size, size), device).unwrap();
+    let actions = ActionTargets {
+        rotation: (0..b)
+            .map(|i| [i % 72, (i * 5) % 72, (i * 11) % 72])
+            .collect(),
+        gripper: (0..b).map(|i| (i % 2) as u32).collect(),
+        collision: (0..b).map(|i| ((i / 2) % 2) as u32).collect(),
+    };
+    Batch {
+        pixels,
+        prompts,
+        targets,
+        points,
+        actions,
+    }
+}
+
+fn loss(model: &BridgeVla, b: &Batch) -> bridgevla_model::loss::Losses {
+    let out = model.pass(&b.pixels, &b.prompts).unwrap();
+    let hm = heatmap_loss(&out.heatmaps, &b.targets).unwrap();
+    let actions = model
+        .actions(&out.tokens, &b.points, Some(&b.actions.rotation), true)
+        .unwrap();
+    bridgevla_loss(hm, &actions, &b.actions).unwrap()
+}
+
+#[test]
+fn every_trainable_parameter_gets_a_gradient() {
+    let device = Device::Cpu;
+    let config = preset("tiny").unwrap();
+    let (model, params) = BridgeVla::random(&config, 3, &device, true).unwrap();
+    // Nothing is frozen in the tiny preset: backbone and heads all train.
+    assert!(params.trainable.len() > 60, "{}", params.trainable.len());
+    assert!(
+        params
+            .trainable
+            .iter()
+            .any(|(n, _)| n.starts_with("vision_tower."))
+    );
+    let b = batch(&model, 4, &device);
+    let grads = loss(&model, &b).total.backward().unwrap();
+    let mut missing = Vec::new();
+    for (name, var) in &params.trainable {
+        let norm = grads
+            .get(var.as_tensor())
+            .map(|g| {
+                g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0);
+        if norm.is_nan() || norm <= 0.0 {
+            missing.push(name.clone());
+        }
+    }
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+}
+
+#[test]
+fn frozen_parts_follow_the_config() {
+    let device = Device::Cpu;
+    let mut config = preset("tiny").unwrap();
+    config.bridgevla.freeze_vision = true;
+    config.bridgevla.freeze_embeddings = true;
+    let (_, params) = BridgeVla::random(&config, 3, &device, true).unwrap();
+    assert!(
+        params
+            .trainable
+            .iter()
+            .all(|(n, _)| !n.starts_with("vision_tower."))
+    );
+    assert!(
+        params
+            .trainable
+            .iter()
+            .all(|(n, _)| !n.contains("embed_tokens"))
+    );
+    assert!(
+        params
+            .trainable
+            .iter()
+            .any(|(n, _)| n.starts_with("multi_modal_projector."))
+    );
+    assert!(
+        params
+            .trainable
+            .iter()
+            .all(|(n, _)| !n.contains("running_"))
+    );
+}
+
+#[test]
+fn a_single_batch_can_be_overfitted() {
+    let device = Device::Cpu;
+    let config = preset("tiny").unwrap();
+    let (model, params) = BridgeVla::random(&config, 5, &device, true).unwrap();
+    let b = batch(&model, 4, &device);
+    let vars = params.trainable.iter().map(|(_, v)| v.clone()).collect();
+    let mut opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let first = loss(&model, &b).total.to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for _ in 0..150 {
+        let l = loss(&model, &b);
+        last = l.total.to_scalar::<f32>().unwrap();
+        opt.backward_step(&l.total).unwrap();
+    }
+    // The heatmap term cannot reach zero (soft targets have entropy), so compare the
+    // reducible part: the loss minus the targets' entropy.
+    let t: Vec<f32> = b.targets.flatten_all().unwrap().to_vec1().unwrap();
+    let entropy: f32 = -t
+        .iter()
+        .filter(|&&p| p > 0.0)
+        .map(|&p| p * p.ln())
+        .sum::<f32>()
+        / 12.0;
+    let reduction = 1.0 - (last - entropy) / (first - entropy);
+    assert!(
+        reduction > 0.9,
+        "loss {first} -> {last} (entropy floor {entropy}): only {reduction:.2} of it gone"
+    );
+}
+
+#[test]
+fn checkpoints_round_trip() {
+    let device = Device::Cpu;
+    let config = preset("tiny").unwrap();
+    let (model, params) = BridgeVla::random(&config, 9, &device, false).unwrap();
+    let dir = std::env::temp_dir().join(format!("bridgevla-ckpt-{}", std::process::id()));
+    model.save(&params, &dir).unwrap();
+    let (back, _) = BridgeVla::from_dir(&dir, &device, false, 0).unwrap();
+    let b = batch(&model, 2, &device);
+    let a = model.pass(&b.pixels, &b.prompts).unwrap().heatmaps;
+    let c = back.pass(&b.pixels, &b.prompts).unwrap().heatmaps;
+    let diff: f32 = (a - c)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert_eq!(diff, 0.0);
+    std::fs::remove_dir_all(&dir).ok();
+}
