@@ -127,3 +127,64 @@ fn render_ply_and_bad_inputs() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bridgevla-model/tests/fixtures/tiny-paligemma")
+}
+
+#[test]
+fn vlm_hidden_reproduces_the_transformers_fixture() {
+    let dir = temp_dir("vlm");
+    let out_file = dir.join("hidden.safetensors");
+    let images: Vec<String> = (0..3)
+        .map(|i| fixture().join(format!("view{i}.png")).display().to_string())
+        .collect();
+    let prompt = std::fs::read_to_string(fixture().join("prompt.txt")).unwrap();
+    let out = bridgevla()
+        .args(["vlm-hidden", "--model"])
+        .arg(fixture())
+        .args(["--images", &images.join(","), "--prompt", &prompt, "--out"])
+        .arg(&out_file)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let dev = candle_core::Device::Cpu;
+    let got = candle_core::safetensors::load(&out_file, &dev).unwrap();
+    let want = candle_core::safetensors::load(fixture().join("expected.safetensors"), &dev).unwrap();
+    let diff: f32 = (&got["hidden"] - &want["hidden"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(diff < 1e-3, "{diff}");
+    // A wrong image size is refused with the file's name.
+    let out = bridgevla()
+        .args(["vlm-hidden", "--model"])
+        .arg(fixture())
+        .args(["--images", &format!("{},{},{}", images[0], images[1], dir.join("nope.png").display())])
+        .args(["--prompt", "x", "--out"])
+        .arg(&out_file)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope.png"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn preset_writes_config_and_tokenizer() {
+    let dir = temp_dir("preset");
+    let out = bridgevla().args(["preset", "small", "--out"]).arg(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["vision_config"]["image_size"], 112);
+    assert!(dir.join("tokenizer.json").exists());
+    let out = bridgevla().args(["preset", "huge", "--out"]).arg(&dir).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset 'huge'"));
+    std::fs::remove_dir_all(&dir).ok();
+}
