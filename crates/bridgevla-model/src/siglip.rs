@@ -88,10 +88,17 @@ impl SiglipVision {
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
         let c = &self.config;
         let (b, _, _, _) = pixels.dims4()?;
-        let x = pixels.conv2d(&self.patch_weight, 0, c.patch_size, 1, 1)?;
-        let x = x.broadcast_add(&self.patch_bias.reshape((1, c.hidden_size, 1, 1))?)?;
-        // [B, D, h, w] -> [B, h*w, D], row-major over the patch grid.
-        let x = x.flatten_from(2)?.transpose(1, 2)?;
+        // The stride-p, p x p patch convolution as a matmul over flattened patches
+        // (same values; candle's convolution backward is slow on the CPU).
+        let (g, p, ch) = (c.grid(), c.patch_size, c.num_channels);
+        let patches = pixels
+            .reshape((b, ch, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((b * g * g, ch * p * p))?;
+        let w = self.patch_weight.reshape((c.hidden_size, ch * p * p))?;
+        let x = patches.matmul(&w.t()?)?.broadcast_add(&self.patch_bias)?;
+        // Row-major over the patch grid, as the convolution's flattened output.
+        let x = x.reshape((b, g * g, c.hidden_size))?;
         let mut x = x.broadcast_add(&self.position_embedding)?;
         let heads = c.num_attention_heads;
         let hd = c.head_dim();

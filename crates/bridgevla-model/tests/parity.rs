@@ -164,8 +164,12 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
     for f in ["config.json", "tokenizer.json"] {
         std::fs::copy(fixture().join(f), dir.join(f)).unwrap();
     }
-    let tensors = candle_core::safetensors::load(fixture().join("model.safetensors"), &device).unwrap();
-    let mut shards = [std::collections::HashMap::new(), std::collections::HashMap::new()];
+    let tensors =
+        candle_core::safetensors::load(fixture().join("model.safetensors"), &device).unwrap();
+    let mut shards = [
+        std::collections::HashMap::new(),
+        std::collections::HashMap::new(),
+    ];
     let mut index = serde_json::Map::new();
     for (i, (name, t)) in tensors.into_iter().enumerate() {
         let name = name.replacen("vision_tower.", "vision_tower.vision_model.", 1);
@@ -174,21 +178,40 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
         shards[i % 2].insert(name, t.to_dtype(candle_core::DType::BF16).unwrap());
     }
     for (i, shard) in shards.iter().enumerate() {
-        candle_core::safetensors::save(shard, dir.join(format!("model-0000{}-of-00002.safetensors", i + 1))).unwrap();
+        candle_core::safetensors::save(
+            shard,
+            dir.join(format!("model-0000{}-of-00002.safetensors", i + 1)),
+        )
+        .unwrap();
     }
     let json = serde_json::json!({"metadata": {}, "weight_map": index});
     std::fs::write(dir.join("model.safetensors.index.json"), json.to_string()).unwrap();
 
     let (model, _) = PaliGemma::from_dir(&dir, &device).unwrap();
     let (reference, _) = PaliGemma::from_dir(&fixture(), &device).unwrap();
-    let tokenizer = PromptTokenizer::from_file(&fixture().join("tokenizer.json"), model.config()).unwrap();
+    let tokenizer =
+        PromptTokenizer::from_file(&fixture().join("tokenizer.json"), model.config()).unwrap();
     let prompt = tokenizer.encode("open the drawer").unwrap();
     let pixels = load_views(model.config().vision.image_size, &device);
-    let a = model.forward(&pixels, std::slice::from_ref(&prompt)).unwrap();
+    let a = model
+        .forward(&pixels, std::slice::from_ref(&prompt))
+        .unwrap();
     let b = reference.forward(&pixels, &[prompt]).unwrap();
     // bf16 keeps ~3 significant digits.
-    let rel: f32 = ((&a - &b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()
-        / b.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+    let rel: f32 = ((&a - &b)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        / b.sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap())
     .sqrt();
     assert!(rel < 0.05, "bf16 copy differs by {rel}");
     std::fs::remove_dir_all(&dir).ok();

@@ -5,6 +5,10 @@ mod render;
 
 use clap::{Parser, Subcommand};
 
+// candle allocates a fresh tensor per op: mimalloc is measurably faster than glibc's malloc.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// BridgeVLA: a 3D vision-language-action policy (point cloud -> three orthographic
 /// views -> vision-language model -> heatmaps -> 6-DoF keyframe action).
 #[derive(Debug, Parser)]

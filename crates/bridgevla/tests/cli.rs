@@ -129,7 +129,8 @@ fn render_ply_and_bad_inputs() {
 }
 
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bridgevla-model/tests/fixtures/tiny-paligemma")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../bridgevla-model/tests/fixtures/tiny-paligemma")
 }
 
 #[test]
@@ -147,10 +148,15 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
         .arg(&out_file)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let dev = candle_core::Device::Cpu;
     let got = candle_core::safetensors::load(&out_file, &dev).unwrap();
-    let want = candle_core::safetensors::load(fixture().join("expected.safetensors"), &dev).unwrap();
+    let want =
+        candle_core::safetensors::load(fixture().join("expected.safetensors"), &dev).unwrap();
     let diff: f32 = (&got["hidden"] - &want["hidden"])
         .unwrap()
         .abs()
@@ -164,7 +170,15 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
     let out = bridgevla()
         .args(["vlm-hidden", "--model"])
         .arg(fixture())
-        .args(["--images", &format!("{},{},{}", images[0], images[1], dir.join("nope.png").display())])
+        .args([
+            "--images",
+            &format!(
+                "{},{},{}",
+                images[0],
+                images[1],
+                dir.join("nope.png").display()
+            ),
+        ])
         .args(["--prompt", "x", "--out"])
         .arg(&out_file)
         .output()
@@ -177,13 +191,25 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
 #[test]
 fn preset_writes_config_and_tokenizer() {
     let dir = temp_dir("preset");
-    let out = bridgevla().args(["preset", "small", "--out"]).arg(&dir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = bridgevla()
+        .args(["preset", "small", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["vision_config"]["image_size"], 112);
     assert!(dir.join("tokenizer.json").exists());
-    let out = bridgevla().args(["preset", "huge", "--out"]).arg(&dir).output().unwrap();
+    let out = bridgevla()
+        .args(["preset", "huge", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset 'huge'"));
     std::fs::remove_dir_all(&dir).ok();

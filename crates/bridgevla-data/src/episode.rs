@@ -1,0 +1,466 @@
+//! Episodes on disk in the PerAct/RLBench layout:
+//!
+//! ```text
+//! <root>/<task>/all_variations/episodes/episode<N>/
+//!     <camera>_rgb/<i>.png      8-bit RGB
+//!     <camera>_depth/<i>.png    RLBench's 24-bit depth: d = (R * 65536 + G * 256 + B) / (2^24 - 1),
+//!                               metres = near + d * (far - near)
+//!     <camera>_mask/<i>.png     object handle = R + 256 G + 65536 B
+//!     episode.json              everything else (below)
+//! ```
+//!
+//! `episode.json` holds the task, variation, instructions, seed, the camera names, and per
+//! frame the gripper pose `[x, y, z, qx, qy, qz, qw]`, gripper state, joint velocities,
+//! the collision flag and each camera's intrinsics, extrinsics (camera to world,
+//! row-major 4x4) and near/far planes. Reading gives back exactly what was written
+//! (depth at the precision of the 24-bit encoding).
+
+use crate::keyframes::Motion;
+use crate::{DataError, Result};
+use bridgevla_geom::{Camera, DepthImage, Intrinsics, Pose, RgbImage};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// One camera's images at one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraFrame {
+    pub camera: Camera,
+    pub rgb: RgbImage,
+    /// Metres along the optical axis.
+    pub depth: DepthImage,
+    /// Object handle per pixel (0 = background).
+    pub mask: Vec<u32>,
+}
+
+/// One recorded time step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub gripper_pose: Pose,
+    pub gripper_open: bool,
+    pub joint_velocities: Vec<f32>,
+    pub ignore_collisions: bool,
+    /// In the order of [`Episode::camera_names`].
+    pub cameras: Vec<CameraFrame>,
+}
+
+/// A demonstration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub task: String,
+    pub variation: usize,
+    /// The instruction phrasings of the variation.
+    pub instructions: Vec<String>,
+    pub seed: u64,
+    pub camera_names: Vec<String>,
+    pub frames: Vec<Frame>,
+}
+
+impl Episode {
+    /// The folder of episode `index` of `task` under `root`.
+    pub fn dir(root: &Path, task: &str, index: usize) -> PathBuf {
+        root.join(task)
+            .join("all_variations")
+            .join("episodes")
+            .join(format!("episode{index}"))
+    }
+
+    /// The motion stream the keyframe heuristic reads.
+    pub fn motion(&self) -> Vec<Motion> {
+        self.frames
+            .iter()
+            .map(|f| Motion {
+                gripper_open: f.gripper_open,
+                joint_velocities: f.joint_velocities.clone(),
+            })
+            .collect()
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct CameraMeta {
+    width: usize,
+    height: usize,
+    intrinsics: [[f32; 3]; 3],
+    extrinsics: [[f32; 4]; 4],
+    near: f32,
+    far: f32,
+}
+
+#[derive(Serialize, Deserialize)]
+struct FrameMeta {
+    gripper_pose: [f32; 7],
+    gripper_open: bool,
+    joint_velocities: Vec<f32>,
+    ignore_collisions: bool,
+    cameras: Vec<CameraMeta>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct EpisodeMeta {
+    format: String,
+    task: String,
+    variation: usize,
+    instructions: Vec<String>,
+    seed: u64,
+    cameras: Vec<String>,
+    frames: Vec<FrameMeta>,
+}
+
+const FORMAT: &str = "bridgevla-episode-1";
+const DEPTH_SCALE: f64 = 16_777_215.0; // 2^24 - 1
+
+/// Depth in metres -> RLBench's 24-bit PNG code.
+pub fn encode_depth(metres: f32, near: f32, far: f32) -> [u8; 3] {
+    let d = ((metres - near) / (far - near)).clamp(0.0, 1.0) as f64;
+    let v = (d * DEPTH_SCALE).round() as u32;
+    [(v >> 16) as u8, (v >> 8) as u8, v as u8]
+}
+
+/// RLBench's 24-bit PNG code -> depth in metres.
+pub fn decode_depth(rgb: [u8; 3], near: f32, far: f32) -> f32 {
+    let v = rgb[0] as u32 * 65536 + rgb[1] as u32 * 256 + rgb[2] as u32;
+    (near as f64 + v as f64 / DEPTH_SCALE * (far - near) as f64) as f32
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> DataError {
+    DataError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
+    let img = image::RgbImage::from_raw(w as u32, h as u32, bytes)
+        .ok_or_else(|| io_err(path, "image buffer does not match its size"))?;
+    img.save(path).map_err(|e| io_err(path, e))
+}
+
+fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
+    let img = image::open(path).map_err(|e| io_err(path, e))?.to_rgb8();
+    if img.dimensions() != (w as u32, h as u32) {
+        return Err(DataError::Inconsistent {
+            path: path.to_path_buf(),
+            message: format!(
+                "image is {}x{}, episode.json says {w}x{h}",
+                img.width(),
+                img.height()
+            ),
+        });
+    }
+    Ok(img.pixels().map(|p| p.0).collect())
+}
+
+/// Writes an episode into `dir` (created if missing).
+pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
+    let mut frames = Vec::with_capacity(episode.frames.len());
+    for (i, f) in episode.frames.iter().enumerate() {
+        if f.cameras.len() != episode.camera_names.len() {
+            return Err(DataError::Invalid(format!(
+                "frame {i} has {} cameras, the episode names {}",
+                f.cameras.len(),
+                episode.camera_names.len()
+            )));
+        }
+        let mut cams = Vec::new();
+        for (name, c) in episode.camera_names.iter().zip(&f.cameras) {
+            let (w, h) = (c.camera.width, c.camera.height);
+            let n = w * h;
+            if c.rgb.data.len() != n || c.depth.data.len() != n || c.mask.len() != n {
+                return Err(DataError::Invalid(format!(
+                    "frame {i} camera {name}: images must have {w}x{h} pixels"
+                )));
+            }
+            for (kind, bytes) in [
+                (
+                    "rgb",
+                    c.rgb.data.iter().flatten().copied().collect::<Vec<u8>>(),
+                ),
+                (
+                    "depth",
+                    c.depth
+                        .data
+                        .iter()
+                        .flat_map(|&d| encode_depth(d, c.camera.near, c.camera.far))
+                        .collect(),
+                ),
+                (
+                    "mask",
+                    c.mask
+                        .iter()
+                        .flat_map(|&m| [m as u8, (m >> 8) as u8, (m >> 16) as u8])
+                        .collect(),
+                ),
+            ] {
+                let folder = dir.join(format!("{name}_{kind}"));
+                std::fs::create_dir_all(&folder).map_err(|e| io_err(&folder, e))?;
+                save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
+            }
+            let m = c
+                .camera
+                .extrinsics
+                .to_matrix()
+                .transpose()
+                .to_cols_array_2d();
+            cams.push(CameraMeta {
+                width: w,
+                height: h,
+                intrinsics: c.camera.intrinsics.to_matrix(),
+                extrinsics: m,
+                near: c.camera.near,
+                far: c.camera.far,
+            });
+        }
+        frames.push(FrameMeta {
+            gripper_pose: f.gripper_pose.to_xyz_quat(),
+            gripper_open: f.gripper_open,
+            joint_velocities: f.joint_velocities.clone(),
+            ignore_collisions: f.ignore_collisions,
+            cameras: cams,
+        });
+    }
+    let meta = EpisodeMeta {
+        format: FORMAT.into(),
+        task: episode.task.clone(),
+        variation: episode.variation,
+        instructions: episode.instructions.clone(),
+        seed: episode.seed,
+        cameras: episode.camera_names.clone(),
+        frames,
+    };
+    let path = dir.join("episode.json");
+    let text = serde_json::to_string(&meta).map_err(|e| io_err(&path, e))?;
+    // Written last and atomically: an episode folder with an episode.json is complete.
+    let tmp = dir.join("episode.json.tmp");
+    std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
+}
+
+/// Reads an episode folder written by [`write_episode`].
+pub fn read_episode(dir: &Path) -> Result<Episode> {
+    let path = dir.join("episode.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    let meta: EpisodeMeta = serde_json::from_str(&text).map_err(|e| DataError::Inconsistent {
+        path: path.clone(),
+        message: format!("episode.json is malformed or truncated: {e}"),
+    })?;
+    if meta.format != FORMAT {
+        return Err(DataError::Inconsistent {
+            path,
+            message: format!("unknown format '{}' (expected {FORMAT})", meta.format),
+        });
+    }
+    let mut frames = Vec::with_capacity(meta.frames.len());
+    for (i, f) in meta.frames.iter().enumerate() {
+        if f.cameras.len() != meta.cameras.len() {
+            return Err(DataError::Inconsistent {
+                path: path.clone(),
+                message: format!(
+                    "frame {i} lists {} cameras, the episode {}",
+                    f.cameras.len(),
+                    meta.cameras.len()
+                ),
+            });
+        }
+        let mut cams = Vec::new();
+        for (name, c) in meta.cameras.iter().zip(&f.cameras) {
+            let (w, h) = (c.width, c.height);
+            let rgb = load_png(&dir.join(format!("{name}_rgb/{i}.png")), w, h)?;
+            let depth = load_png(&dir.join(format!("{name}_depth/{i}.png")), w, h)?
+                .into_iter()
+                .map(|p| decode_depth(p, c.near, c.far))
+                .collect();
+            let mask = load_png(&dir.join(format!("{name}_mask/{i}.png")), w, h)?
+                .into_iter()
+                .map(|p| p[0] as u32 + 256 * p[1] as u32 + 65536 * p[2] as u32)
+                .collect();
+            let m = glam::Mat4::from_cols_array_2d(&c.extrinsics).transpose();
+            let camera = Camera {
+                width: w,
+                height: h,
+                intrinsics: Intrinsics::from_matrix(c.intrinsics).map_err(|e| {
+                    DataError::Inconsistent {
+                        path: path.clone(),
+                        message: format!("frame {i} camera {name}: {e}"),
+                    }
+                })?,
+                extrinsics: Pose::from_matrix(&m).map_err(|e| DataError::Inconsistent {
+                    path: path.clone(),
+                    message: format!("frame {i} camera {name} extrinsics: {e}"),
+                })?,
+                near: c.near,
+                far: c.far,
+            };
+            cams.push(CameraFrame {
+                camera,
+                rgb: RgbImage {
+                    width: w,
+                    height: h,
+                    data: rgb,
+                },
+                depth: DepthImage {
+                    width: w,
+                    height: h,
+                    data: depth,
+                },
+                mask,
+            });
+        }
+        frames.push(Frame {
+            gripper_pose: Pose::from_xyz_quat(f.gripper_pose).map_err(|e| {
+                DataError::Inconsistent {
+                    path: path.clone(),
+                    message: format!("frame {i} gripper pose: {e}"),
+                }
+            })?,
+            gripper_open: f.gripper_open,
+            joint_velocities: f.joint_velocities.clone(),
+            ignore_collisions: f.ignore_collisions,
+            cameras: cams,
+        });
+    }
+    Ok(Episode {
+        task: meta.task,
+        variation: meta.variation,
+        instructions: meta.instructions,
+        seed: meta.seed,
+        camera_names: meta.cameras,
+        frames,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bridgevla_geom::{Quat, Vec3};
+
+    fn episode() -> Episode {
+        let (w, h) = (8, 6);
+        let camera = Camera {
+            width: w,
+            height: h,
+            intrinsics: Intrinsics::from_fov(w, h, 60.0),
+            extrinsics: Camera::look_at(
+                Vec3::new(1.0, 0.0, 1.5),
+                Vec3::new(0.2, 0.0, 0.8),
+                Vec3::Z,
+            )
+            .unwrap(),
+            near: 0.01,
+            far: 4.5,
+        };
+        let frames = (0..3)
+            .map(|t| {
+                let depth: Vec<f32> = (0..w * h)
+                    .map(|i| 0.5 + i as f32 * 0.01 + t as f32 * 0.1)
+                    .collect();
+                // Store depth at the precision the format keeps.
+                let depth = depth
+                    .into_iter()
+                    .map(|d| decode_depth(encode_depth(d, 0.01, 4.5), 0.01, 4.5))
+                    .collect();
+                Frame {
+                    gripper_pose: Pose::new(
+                        Quat::from_rotation_z(0.3 * t as f32),
+                        Vec3::new(0.1, 0.2, 0.9),
+                    ),
+                    gripper_open: t != 1,
+                    joint_velocities: vec![0.5, -0.25, t as f32],
+                    ignore_collisions: t == 2,
+                    cameras: vec![CameraFrame {
+                        camera: camera.clone(),
+                        rgb: RgbImage {
+                            width: w,
+                            height: h,
+                            data: (0..w * h).map(|i| [i as u8, t as u8, 7]).collect(),
+                        },
+                        depth: DepthImage {
+                            width: w,
+                            height: h,
+                            data: depth,
+                        },
+                        mask: (0..w * h)
+                            .map(|i| (i as u32) * 40_000 % 16_000_000)
+                            .collect(),
+                    }],
+                }
+            })
+            .collect();
+        Episode {
+            task: "open_drawer".into(),
+            variation: 2,
+            instructions: vec![
+                "open the top drawer".into(),
+                "grip the top handle and pull".into(),
+            ],
+            seed: 99,
+            camera_names: vec!["front".into()],
+            frames,
+        }
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("bridgevla-ep-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn depth_code_matches_rlbench_formula() {
+        let c = encode_depth(1.0, 0.0, 2.0);
+        assert_eq!(
+            c[0] as u32 * 65536 + c[1] as u32 * 256 + c[2] as u32,
+            8_388_608
+        );
+        assert!((decode_depth(c, 0.0, 2.0) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let ep = episode();
+        let dir = Episode::dir(&temp("rt"), &ep.task, 0);
+        std::fs::create_dir_all(&dir).unwrap();
+        write_episode(&dir, &ep).unwrap();
+        assert!(dir.join("front_depth/2.png").exists());
+        let back = read_episode(&dir).unwrap();
+        assert_eq!(back.task, ep.task);
+        assert_eq!(back.instructions, ep.instructions);
+        for (a, b) in back.frames.iter().zip(&ep.frames) {
+            assert_eq!(a.cameras[0].rgb, b.cameras[0].rgb);
+            assert_eq!(a.cameras[0].mask, b.cameras[0].mask);
+            assert_eq!(a.cameras[0].depth, b.cameras[0].depth);
+            assert_eq!(a.gripper_open, b.gripper_open);
+            assert_eq!(a.joint_velocities, b.joint_velocities);
+            assert!(
+                a.gripper_pose
+                    .translation
+                    .abs_diff_eq(b.gripper_pose.translation, 1e-6)
+            );
+            let e = &a.cameras[0].camera.extrinsics;
+            assert!(
+                e.translation
+                    .abs_diff_eq(b.cameras[0].camera.extrinsics.translation, 1e-5)
+            );
+        }
+        std::fs::remove_dir_all(temp("rt")).ok();
+    }
+
+    #[test]
+    fn truncated_and_inconsistent_episodes_name_the_problem() {
+        let ep = episode();
+        let dir = temp("bad");
+        std::fs::create_dir_all(&dir).unwrap();
+        write_episode(&dir, &ep).unwrap();
+        let json = std::fs::read_to_string(dir.join("episode.json")).unwrap();
+        std::fs::write(dir.join("episode.json"), &json[..json.len() / 2]).unwrap();
+        let e = read_episode(&dir).unwrap_err().to_string();
+        assert!(e.contains("episode.json") && e.contains("truncated"), "{e}");
+        std::fs::write(dir.join("episode.json"), &json).unwrap();
+        std::fs::remove_file(dir.join("front_rgb/1.png")).unwrap();
+        let e = read_episode(&dir).unwrap_err().to_string();
+        assert!(e.contains("front_rgb/1.png"), "{e}");
+        image::RgbImage::new(3, 3)
+            .save(dir.join("front_rgb/1.png"))
+            .unwrap();
+        let e = read_episode(&dir).unwrap_err().to_string();
+        assert!(e.contains("3x3") && e.contains("8x6"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,13 @@
+//! BridgeVLA's data on disk and in memory: episodes in the RLBench/PerAct layout,
+//! the reference's keyframe heuristic, and the (start, keyframe) training pairs.
+
+pub mod episode;
+mod error;
+pub mod keyframes;
+
+pub use episode::{CameraFrame, Episode, Frame, read_episode, write_episode};
+pub use error::DataError;
+pub use keyframes::{keyframes, training_pairs};
+
+/// Result type of this crate.
+pub type Result<T, E = DataError> = std::result::Result<T, E>;
