@@ -17,7 +17,8 @@
 
 use crate::keyframes::Motion;
 use crate::{DataError, Result};
-use bridgevla_geom::{Camera, DepthImage, Intrinsics, Pose, RgbImage};
+use bridgevla_geom::camera::fuse;
+use bridgevla_geom::{Bounds, Camera, DepthImage, Intrinsics, PointCloud, Pose, RgbImage, World};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -62,6 +63,21 @@ impl Episode {
             .join("all_variations")
             .join("episodes")
             .join(format!("episode{index}"))
+    }
+
+    /// The fused world-frame point cloud of all cameras at `frame`, cropped to `bounds`
+    /// (non-finite and out-of-workspace points dropped), as the model's input.
+    pub fn cloud(&self, frame: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
+        let f = self.frames.get(frame).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "frame {frame} of an episode with {} frames",
+                self.frames.len()
+            ))
+        })?;
+        let mut cloud = fuse(f.cameras.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
+            .map_err(|e| DataError::Invalid(format!("frame {frame}: {e}")))?;
+        cloud.crop(bounds);
+        Ok(cloud)
     }
 
     /// The motion stream the keyframe heuristic reads.
@@ -440,6 +456,21 @@ mod tests {
             );
         }
         std::fs::remove_dir_all(temp("rt")).ok();
+    }
+
+    #[test]
+    fn fused_cloud_is_cropped_to_the_workspace() {
+        let ep = episode();
+        let cloud = ep.cloud(0, &Bounds::RLBENCH).unwrap();
+        assert!(!cloud.is_empty());
+        assert!(cloud.points().iter().all(|p| Bounds::RLBENCH.contains(*p)));
+        assert!(ep.cloud(0, &Bounds::RLBENCH).unwrap().len() <= 48);
+        assert!(
+            ep.cloud(7, &Bounds::RLBENCH)
+                .unwrap_err()
+                .to_string()
+                .contains("frame 7")
+        );
     }
 
     #[test]

@@ -132,17 +132,17 @@ fn frozen_parts_follow_the_config() {
     );
 }
 
-#[test]
-fn a_single_batch_can_be_overfitted() {
+/// Trains on one fixed batch; returns how much of the reducible loss is gone.
+fn overfit(preset_name: &str, batch_size: usize, steps: usize, lr: f64) -> (f32, f32, f32) {
     let device = Device::Cpu;
-    let config = preset("tiny").unwrap();
+    let config = preset(preset_name).unwrap();
     let (model, params) = BridgeVla::random(&config, 5, &device, true).unwrap();
-    let b = batch(&model, 4, &device);
+    let b = batch(&model, batch_size, &device);
     let vars = params.trainable.iter().map(|(_, v)| v.clone()).collect();
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
-            lr: 3e-3,
+            lr,
             weight_decay: 0.0,
             ..Default::default()
         },
@@ -150,24 +150,46 @@ fn a_single_batch_can_be_overfitted() {
     .unwrap();
     let first = loss(&model, &b).total.to_scalar::<f32>().unwrap();
     let mut last = first;
-    for _ in 0..150 {
+    for _ in 0..steps {
         let l = loss(&model, &b);
         last = l.total.to_scalar::<f32>().unwrap();
         opt.backward_step(&l.total).unwrap();
     }
     // The heatmap term cannot reach zero (soft targets have entropy), so compare the
-    // reducible part: the loss minus the targets' entropy.
+    // reducible part: the loss minus the targets' mean entropy per map.
     let t: Vec<f32> = b.targets.flatten_all().unwrap().to_vec1().unwrap();
+    let maps = (batch_size * 3) as f32;
     let entropy: f32 = -t
         .iter()
         .filter(|&&p| p > 0.0)
         .map(|&p| p * p.ln())
         .sum::<f32>()
-        / 12.0;
-    let reduction = 1.0 - (last - entropy) / (first - entropy);
+        / maps;
+    (first, last, 1.0 - (last - entropy) / (first - entropy))
+}
+
+#[test]
+fn a_single_batch_can_be_overfitted() {
+    let (first, last, reduction) = overfit("tiny", 4, 150, 3e-3);
     assert!(
         reduction > 0.9,
-        "loss {first} -> {last} (entropy floor {entropy}): only {reduction:.2} of it gone"
+        "loss {first} -> {last}: only {reduction:.2} of it gone"
+    );
+}
+
+/// The small preset (minutes in release: `cargo test --release -p bridgevla-model --test
+/// training -- --ignored`).
+#[test]
+#[ignore]
+fn the_small_preset_overfits_a_batch() {
+    let (first, last, reduction) = overfit("small", 2, 200, 1e-3);
+    println!(
+        "small preset: loss {first} -> {last}, {:.1}% of the reducible loss gone",
+        reduction * 100.0
+    );
+    assert!(
+        reduction > 0.9,
+        "loss {first} -> {last}: only {reduction:.2} of it gone"
     );
 }
 
