@@ -65,17 +65,22 @@ impl Episode {
             .join(format!("episode{index}"))
     }
 
-    /// The fused world-frame point cloud of all cameras at `frame`, cropped to `bounds`
-    /// (non-finite and out-of-workspace points dropped), as the model's input.
-    pub fn cloud(&self, frame: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
+    /// The fused world-frame point cloud of all cameras at `frame`, uncropped.
+    pub fn fused_cloud(&self, frame: usize) -> Result<PointCloud<World>> {
         let f = self.frames.get(frame).ok_or_else(|| {
             DataError::Invalid(format!(
                 "frame {frame} of an episode with {} frames",
                 self.frames.len()
             ))
         })?;
-        let mut cloud = fuse(f.cameras.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
-            .map_err(|e| DataError::Invalid(format!("frame {frame}: {e}")))?;
+        fuse(f.cameras.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
+            .map_err(|e| DataError::Invalid(format!("frame {frame}: {e}")))
+    }
+
+    /// The model's input cloud at `frame`: all cameras fused, non-finite and
+    /// out-of-workspace points dropped.
+    pub fn cloud(&self, frame: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
+        let mut cloud = self.fused_cloud(frame)?;
         cloud.crop(bounds);
         Ok(cloud)
     }

@@ -6,7 +6,7 @@ use bridgevla_geom::{Bounds, PointCloud, Renderer, Vec3, ViewImage, World, examp
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
-#[command(group(clap::ArgGroup::new("input").required(true).args(["ply", "example"])))]
+#[command(group(clap::ArgGroup::new("input").required(true).args(["ply", "example", "episode"])))]
 pub struct RenderArgs {
     /// Point cloud to render (PLY, ASCII or binary little-endian, with or without colours), world coordinates in metres.
     #[arg(long, value_name = "FILE")]
@@ -14,6 +14,12 @@ pub struct RenderArgs {
     /// Render the built-in tabletop example scene instead of a file.
     #[arg(long)]
     example: bool,
+    /// Render the fused cameras of a recorded episode folder (`.../episodes/episode<N>`).
+    #[arg(long, value_name = "DIR")]
+    episode: Option<PathBuf>,
+    /// Frame of the episode to render.
+    #[arg(long, default_value_t = 0, requires = "episode")]
+    frame: usize,
     /// Output folder (created if missing).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -66,10 +72,19 @@ pub fn run(args: &RenderArgs) -> Result<()> {
                 .with_context(|| format!("{} is not a valid point cloud", path.display()))?;
             (cloud, path.display().to_string())
         }
-        None => (
-            example::tabletop(0.004),
-            "the built-in tabletop example".into(),
-        ),
+        None => match &args.episode {
+            Some(dir) => {
+                let episode = bridgevla_data::read_episode(dir)?;
+                // Uncropped: the crop below reports what the workspace drops.
+                let cloud = episode.fused_cloud(args.frame)?;
+                let name = format!("{} frame {} ({})", dir.display(), args.frame, episode.task);
+                (cloud, name)
+            }
+            None => (
+                example::tabletop(0.004),
+                "the built-in tabletop example".into(),
+            ),
+        },
     };
     let total = cloud.len();
     cloud.crop(&bounds);

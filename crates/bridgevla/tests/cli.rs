@@ -214,3 +214,75 @@ fn preset_writes_config_and_tokenizer() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset 'huge'"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn render_an_episode_frame() {
+    use bridgevla_data::{CameraFrame, Episode, Frame, write_episode};
+    use bridgevla_geom::{Camera, DepthImage, Intrinsics, Pose, RgbImage, Vec3};
+    let (w, h) = (16, 12);
+    let camera = Camera {
+        width: w,
+        height: h,
+        intrinsics: Intrinsics::from_fov(w, h, 60.0),
+        extrinsics: Camera::look_at(Vec3::new(1.2, 0.0, 1.6), Vec3::new(0.2, 0.0, 0.8), Vec3::Z)
+            .unwrap(),
+        near: 0.01,
+        far: 4.5,
+    };
+    let frame = Frame {
+        gripper_pose: Pose::IDENTITY,
+        gripper_open: true,
+        joint_velocities: vec![0.0; 7],
+        ignore_collisions: false,
+        cameras: vec![CameraFrame {
+            camera,
+            rgb: RgbImage {
+                width: w,
+                height: h,
+                data: vec![[200, 50, 50]; w * h],
+            },
+            depth: DepthImage {
+                width: w,
+                height: h,
+                data: vec![1.2; w * h],
+            },
+            mask: vec![0; w * h],
+        }],
+    };
+    let ep = Episode {
+        task: "reach_target".into(),
+        variation: 0,
+        instructions: vec!["reach the red target".into()],
+        seed: 1,
+        camera_names: vec!["front".into()],
+        frames: vec![frame],
+    };
+    let root = temp_dir("episode");
+    let dir = Episode::dir(&root, "reach_target", 0);
+    std::fs::create_dir_all(&dir).unwrap();
+    write_episode(&dir, &ep).unwrap();
+    let out = bridgevla()
+        .args(["render", "--size", "32", "--episode"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(root.join("views"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("192 points"), "{stdout}");
+    let out = bridgevla()
+        .args(["render", "--frame", "3", "--episode"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(root.join("views"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("frame 3"));
+    std::fs::remove_dir_all(&root).ok();
+}
