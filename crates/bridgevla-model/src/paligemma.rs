@@ -10,7 +10,7 @@ use crate::gemma::Gemma;
 use crate::nn::Linear;
 use crate::siglip::{SiglipVision, linear};
 use crate::weights::LoadedParams;
-use crate::{ModelError, PaliGemmaConfig, PromptTokenizer, Result, Weights};
+use crate::{ModelError, PaliGemmaConfig, Result, Weights};
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
 
@@ -67,7 +67,7 @@ impl PaliGemma {
     }
 
     /// The last hidden state `[B, V * T + L, D]` for images `[B, V, C, H, W]` (pixel
-    /// values in [-1, 1]) and one token list per sample (from [`PromptTokenizer::encode`]).
+    /// values in [-1, 1]) and one token list per sample (from [`crate::PromptTokenizer::encode`]).
     /// Shorter prompts are padded at the end; padding is masked out of attention, and
     /// its hidden states are meaningless.
     pub fn forward(&self, pixels: &Tensor, prompts: &[Vec<u32>]) -> Result<Tensor> {
@@ -145,11 +145,6 @@ impl PaliGemma {
             }
         }
         Ok(Tensor::from_vec(planes, (3, size, size), device)?)
-    }
-
-    /// The text prompt's token ids for `instruction`.
-    pub fn prompt(tokenizer: &PromptTokenizer, instruction: &str) -> Result<Vec<u32>> {
-        tokenizer.encode(instruction)
     }
 
     pub fn dtype(&self) -> DType {
