@@ -1,68 +1,13 @@
 //! The network trains: every trainable parameter gets a gradient from the BridgeVLA
 //! loss, and a single batch can be over-fitted.
 
-use bridgevla_geom::{Heatmap, PixelCoord};
-use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss};
+mod common;
+
+use bridgevla_model::BridgeVla;
 use bridgevla_model::preset::preset;
-use bridgevla_model::tokenizer::byte_level_tokenizer;
-use bridgevla_model::{BridgeVla, PromptTokenizer};
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-
-struct Batch {
-    pixels: Tensor,
-    prompts: Vec<Vec<u32>>,
-    targets: Tensor,
-    points: Vec<Vec<PixelCoord>>,
-    actions: ActionTargets,
-}
-
-fn batch(model: &BridgeVla, b: usize, device: &Device) -> Batch {
-    let c = model.config();
-    let size = c.vision.image_size;
-    let pixels = Tensor::randn(0f32, 0.5, (b, 3, 3, size, size), device).unwrap();
-    let tok = PromptTokenizer::new(byte_level_tokenizer().unwrap(), c);
-    let words = ["open the drawer", "stack two blocks", "push the red button"];
-    let prompts = (0..b).map(|i| tok.encode(words[i % 3]).unwrap()).collect();
-    let mut maps = Vec::new();
-    let mut points = Vec::new();
-    for i in 0..b {
-        let mut per = Vec::new();
-        for v in 0..3 {
-            let p = PixelCoord {
-                u: ((i * 7 + v * 5) % size) as f32 + 0.5,
-                v: ((i * 3 + v * 11) % size) as f32 + 0.5,
-            };
-            maps.extend(Heatmap::gaussian(size, p, 1.5).unwrap().into_values());
-            per.push(p);
-        }
-        points.push(per);
-    }
-    let targets = Tensor::from_vec(maps, (b, 3, size, size), device).unwrap();
-    let actions = ActionTargets {
-        rotation: (0..b)
-            .map(|i| [i % 72, (i * 5) % 72, (i * 11) % 72])
-            .collect(),
-        gripper: (0..b).map(|i| (i % 2) as u32).collect(),
-        collision: (0..b).map(|i| ((i / 2) % 2) as u32).collect(),
-    };
-    Batch {
-        pixels,
-        prompts,
-        targets,
-        points,
-        actions,
-    }
-}
-
-fn loss(model: &BridgeVla, b: &Batch) -> bridgevla_model::loss::Losses {
-    let out = model.pass(&b.pixels, &b.prompts).unwrap();
-    let hm = heatmap_loss(&out.heatmaps, &b.targets).unwrap();
-    let actions = model
-        .actions(&out.tokens, &b.points, Some(&b.actions.rotation), true)
-        .unwrap();
-    bridgevla_loss(hm, &actions, &b.actions).unwrap()
-}
+use common::{batch, loss};
 
 #[test]
 fn every_trainable_parameter_gets_a_gradient() {
