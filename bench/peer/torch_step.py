@@ -1,0 +1,119 @@
+#!/usr/bin/env python3
+"""Peer benchmark: the `small` (or `tiny`) preset's network in PyTorch, timed on the same shapes
+as `cargo bench -p bridgevla-model` (batch 8, three views, a 38-token prompt; a training step is
+pass 1 + pass 2 forward, heatmap CE on both, action-head CE, backward, AdamW).
+
+The backbone is transformers' PaliGemma built from the preset's config.json (the same
+architecture bridgevla-model matches to 1e-4); the heads follow bridgevla-model's heads.rs.
+PyTorch comes from PyPI by hand (`pip install torch transformers`); tests never need it.
+
+    cargo run --release -p bridgevla -- preset small --out /tmp/small
+    python3 bench/peer/torch_step.py /tmp/small
+"""
+import json
+import statistics
+import sys
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from transformers import PaliGemmaConfig, PaliGemmaForConditionalGeneration
+
+torch.set_num_threads(2)
+BATCH, VIEWS, PROMPT = 8, 3, 38
+
+
+class Mlp(nn.Module):
+    def __init__(self, inp, hidden, out):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(inp, hidden[0]), nn.ReLU(), nn.Linear(hidden[0], hidden[1]), nn.ReLU(),
+                                 nn.Linear(hidden[1], out))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class Heads(nn.Module):
+    def __init__(self, d, factor, hidden, bins):
+        super().__init__()
+        self.f = factor
+        self.low = nn.Sequential(nn.Conv2d(d, 2 * d, 3, padding=1), nn.ReLU(), nn.Conv2d(2 * d, 2 * d, 3, padding=1),
+                                 nn.ReLU(), nn.Conv2d(2 * d, 1, 3, padding=1))
+        self.mask = nn.Sequential(nn.Conv2d(d, 2 * d, 3, padding=1), nn.ReLU(), nn.Conv2d(2 * d, factor * factor * 9, 1))
+        feat = VIEWS * 2 * d
+        self.gripper, self.collision = Mlp(feat, hidden, 2), Mlp(feat, hidden, 2)
+        self.norm = nn.BatchNorm1d(feat)
+        self.rot = nn.ModuleList([Mlp(feat, hidden, bins) for _ in range(3)])
+
+    def heatmap(self, tokens):
+        n, _, g, _ = tokens.shape
+        f = self.f
+        low = self.low(tokens)
+        mask = torch.softmax((0.1 * self.mask(tokens)).view(n, 9, f, f, g, g), dim=1)
+        up = F.unfold(low, 3, padding=1).view(n, 9, 1, 1, g, g)
+        return (mask * up).sum(1).permute(0, 3, 1, 4, 2).reshape(n, g * f, g * f)
+
+    def actions(self, tokens, bins):
+        b = tokens.shape[0]
+        flat = tokens.flatten(2)  # [B*V, D, g*g]
+        glob = flat.max(-1).values
+        local = flat[:, :, 0]  # sampling cost is negligible either way
+        feat = torch.cat([glob, local], -1).view(b // VIEWS, -1)
+        f = self.norm(feat)
+        rx = self.rot[0](f)
+        ry = self.rot[1](f)
+        rz = self.rot[2](f)
+        return rx, ry, rz, self.gripper(feat), self.collision(feat)
+
+
+def main(preset_dir):
+    raw = json.loads(open(f"{preset_dir}/config.json").read())
+    config = PaliGemmaConfig(**{k: v for k, v in raw.items() if k != "bridgevla"})
+    vc, tc = config.vision_config, config.text_config
+    g = vc.image_size // vc.patch_size
+    model = PaliGemmaForConditionalGeneration(config).model
+    heads = Heads(tc.hidden_size, vc.patch_size, raw["bridgevla"]["head_hidden"], raw["bridgevla"]["rotation_bins"])
+    params = list(model.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    pixels = torch.randn(BATCH * VIEWS, 3, vc.image_size, vc.image_size) * 0.5
+    n_img = VIEWS * g * g
+    ids = torch.cat([torch.full((BATCH, n_img), config.image_token_index), torch.full((BATCH, PROMPT), 40)], 1)
+    ids[:, n_img] = config.bos_token_id
+    zeros = torch.zeros_like(ids)
+    target = torch.softmax(torch.randn(BATCH * VIEWS, (g * vc.patch_size) ** 2), -1)
+    labels = torch.zeros(BATCH, dtype=torch.long)
+
+    def one_pass():
+        hidden = model(input_ids=ids, pixel_values=pixels, token_type_ids=zeros).last_hidden_state
+        tokens = hidden[:, :n_img].reshape(BATCH, VIEWS, g, g, -1).permute(0, 1, 4, 2, 3).reshape(BATCH * VIEWS, -1, g, g)
+        hm = heads.heatmap(tokens).flatten(1)
+        return tokens, -(target * F.log_softmax(hm, -1)).sum(-1).mean()
+
+    def step():
+        _, l1 = one_pass()
+        tokens, l2 = one_pass()
+        outs = heads.actions(tokens, None)
+        loss = l1 + l2 + sum(F.cross_entropy(o, labels) for o in outs)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    def timed(fn, reps):
+        fn()
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
+    with torch.no_grad():
+        fwd = timed(lambda: one_pass(), 10)
+    train = timed(step, 5)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, f32, batch {BATCH}")
+    print(f"forward (one pass) {fwd * 1000:.0f} ms, train step (two-pass) {train * 1000:.0f} ms")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
