@@ -94,19 +94,31 @@ impl HeatmapHead {
         let low = self.low[1].forward(&low)?.relu()?;
         let low = self.low[2].forward(&low)?; // [N, 1, g, g]
         let mask = self.mask[1].forward(&self.mask[0].forward(&x)?.relu()?)?;
-        let mask = (mask * 0.1)?.reshape((n, 9, f, f, g, g))?;
-        let mask = candle_nn::ops::softmax(&mask, 1)?;
-        // The 3x3 neighbourhood of every low-resolution cell: [N, 9, 1, 1, g, g].
+        // Channel k * f^2 + (fy * f + fx) weighs neighbour k for sub-pixel (fy, fx). The
+        // 9 neighbours go last so that the softmax and the blend reduce a contiguous axis.
+        let mask = (mask * 0.1)?
+            .reshape((n, 9, f * f * g * g))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let mask = candle_nn::ops::softmax(&mask, D::Minus1)?.reshape((n, f * f, g * g, 9))?;
+        // The 3x3 neighbourhood of every low-resolution cell: [N, 1, g*g, 9].
         let padded = low.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
         let mut shifted = Vec::with_capacity(9);
         for dy in 0..3 {
             for dx in 0..3 {
-                shifted.push(padded.narrow(2, dy, g)?.narrow(3, dx, g)?.squeeze(1)?);
+                shifted.push(
+                    padded
+                        .narrow(2, dy, g)?
+                        .narrow(3, dx, g)?
+                        .reshape((n, g * g))?,
+                );
             }
         }
-        let neighbours = Tensor::stack(&shifted, 1)?.reshape((n, 9, 1, 1, g, g))?;
-        let up = mask.broadcast_mul(&neighbours)?.sum(1)?; // [N, f, f, g, g]
-        // Output pixel (gy * f + fy, gx * f + fx).
+        let neighbours = Tensor::stack(&shifted, D::Minus1)?.reshape((n, 1, g * g, 9))?;
+        let up = mask
+            .broadcast_mul(&neighbours)?
+            .sum(D::Minus1)?
+            .reshape((n, f, f, g, g))?;
         Ok(up.permute((0, 3, 1, 4, 2))?.reshape((n, g * f, g * f))?)
     }
 }
@@ -384,6 +396,71 @@ mod tests {
             for fx in 0..3 {
                 let v = up[(cy * 3 + fy) * 15 + cx * 3 + fx];
                 assert!(v >= mn - 1e-5 && v <= mx + 1e-5, "{v} not in [{mn}, {mx}]");
+            }
+        }
+    }
+
+    /// Convex upsampling by explicit loops over output pixels, from the head's own branches.
+    #[test]
+    fn convex_upsampling_matches_explicit_loops() {
+        let dev = Device::Cpu;
+        let mut w = Weights::random(4, &dev);
+        let (d, f, g) = (4, 3, 4);
+        let head = HeatmapHead::load(&mut w, d, f, 4).unwrap();
+        let tokens = Tensor::randn(0f32, 1.0, (1, d, g, g), &dev).unwrap();
+        let got: Vec<f32> = head
+            .forward(&tokens)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let relu = |t: Tensor| t.relu().unwrap();
+        let low = head.low[2]
+            .forward(&relu(
+                head.low[1]
+                    .forward(&relu(head.low[0].forward(&tokens).unwrap()))
+                    .unwrap(),
+            ))
+            .unwrap();
+        let low: Vec<f32> = low.flatten_all().unwrap().to_vec1().unwrap();
+        let mask = head.mask[1]
+            .forward(&relu(head.mask[0].forward(&tokens).unwrap()))
+            .unwrap();
+        let mask: Vec<f32> = mask.flatten_all().unwrap().to_vec1().unwrap();
+        let low_at = |y: isize, x: isize| {
+            if y < 0 || x < 0 || y >= g as isize || x >= g as isize {
+                0.0
+            } else {
+                low[y as usize * g + x as usize]
+            }
+        };
+        for gy in 0..g {
+            for gx in 0..g {
+                for fy in 0..f {
+                    for fx in 0..f {
+                        let logits: Vec<f32> = (0..9)
+                            .map(|k| 0.1 * mask[((k * f * f + fy * f + fx) * g + gy) * g + gx])
+                            .collect();
+                        let m = logits.iter().cloned().fold(f32::MIN, f32::max);
+                        let e: Vec<f32> = logits.iter().map(|l| (l - m).exp()).collect();
+                        let z: f32 = e.iter().sum();
+                        let want: f32 = (0..9)
+                            .map(|k| {
+                                e[k] / z
+                                    * low_at(
+                                        gy as isize + k as isize / 3 - 1,
+                                        gx as isize + k as isize % 3 - 1,
+                                    )
+                            })
+                            .sum();
+                        let have = got[(gy * f + fy) * g * f + gx * f + fx];
+                        assert!(
+                            (have - want).abs() < 1e-5,
+                            "({gy},{gx},{fy},{fx}): {have} vs {want}"
+                        );
+                    }
+                }
             }
         }
     }
