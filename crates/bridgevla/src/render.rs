@@ -101,21 +101,30 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     let views = renderer.render(&cloud.to_cube(&bounds));
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    // Each view's colour and depth pictures, made once for their own files and the sheet.
+    let mut pictures = Vec::with_capacity(views.len());
     for view in &views {
         let name = view.view.name();
-        let rgb = args.out.join(format!("{name}.png"));
-        let depth = args.out.join(format!("{name}_depth.png"));
-        save_rgb(&rgb, view)?;
-        save_depth(&depth, view)?;
+        let (rgb, depth) = (
+            to_image(view, rgb_bytes(view))?,
+            to_image(view, depth_bytes(view))?,
+        );
+        let (rgb_path, depth_path) = (
+            args.out.join(format!("{name}.png")),
+            args.out.join(format!("{name}_depth.png")),
+        );
+        save(&rgb_path, &rgb)?;
+        save(&depth_path, &depth)?;
         println!(
             "  {name:>5}: {:5.1}% of pixels covered -> {}, {}",
             100.0 * view.coverage() as f64 / (view.size * view.size) as f64,
-            rgb.display(),
-            depth.display()
+            rgb_path.display(),
+            depth_path.display()
         );
+        pictures.push((rgb, depth));
     }
     let sheet = args.out.join("views.png");
-    save_sheet(&sheet, &views)?;
+    save(&sheet, &contact_sheet(&pictures))?;
     println!("  all views and depths side by side -> {}", sheet.display());
     Ok(())
 }
@@ -145,40 +154,32 @@ fn depth_bytes(view: &ViewImage) -> Vec<u8> {
         .collect()
 }
 
-fn save(path: &Path, size: usize, bytes: Vec<u8>) -> Result<()> {
-    let img = image::RgbImage::from_raw(size as u32, size as u32, bytes)
-        .context("internal error: image buffer size mismatch")?;
+fn to_image(view: &ViewImage, bytes: Vec<u8>) -> Result<image::RgbImage> {
+    image::RgbImage::from_raw(view.size as u32, view.size as u32, bytes)
+        .context("internal error: image buffer size mismatch")
+}
+
+fn save(path: &Path, img: &image::RgbImage) -> Result<()> {
     img.save(path)
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-fn save_rgb(path: &Path, view: &ViewImage) -> Result<()> {
-    save(path, view.size, rgb_bytes(view))
-}
-
-fn save_depth(path: &Path, view: &ViewImage) -> Result<()> {
-    save(path, view.size, depth_bytes(view))
-}
-
-/// A 3 x 2 contact sheet: colour on top, depth below, views left to right.
-fn save_sheet(path: &Path, views: &[ViewImage; 3]) -> Result<()> {
-    let s = views[0].size as u32;
+/// Views left to right, colour on top, depth below, on a dark grey background.
+fn contact_sheet(pictures: &[(image::RgbImage, image::RgbImage)]) -> image::RgbImage {
+    let s = pictures.first().map_or(0, |(rgb, _)| rgb.width());
     let gap = 4;
-    let mut sheet =
-        image::RgbImage::from_pixel(3 * s + 2 * gap, 2 * s + gap, image::Rgb([40, 40, 40]));
-    for (i, view) in views.iter().enumerate() {
-        let x0 = i as u32 * (s + gap);
-        for (row, bytes) in [rgb_bytes(view), depth_bytes(view)].into_iter().enumerate() {
-            let y0 = row as u32 * (s + gap);
-            for (p, px) in bytes.chunks_exact(3).enumerate() {
-                let (x, y) = (p as u32 % s, p as u32 / s);
-                sheet.put_pixel(x0 + x, y0 + y, image::Rgb([px[0], px[1], px[2]]));
-            }
-        }
+    let n = pictures.len() as u32;
+    let mut sheet = image::RgbImage::from_pixel(
+        n * s + n.saturating_sub(1) * gap,
+        2 * s + gap,
+        image::Rgb([40, 40, 40]),
+    );
+    for (i, (rgb, depth)) in pictures.iter().enumerate() {
+        let x = (i as u32 * (s + gap)) as i64;
+        image::imageops::replace(&mut sheet, rgb, x, 0);
+        image::imageops::replace(&mut sheet, depth, x, (s + gap) as i64);
     }
     sheet
-        .save(path)
-        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 #[cfg(test)]
