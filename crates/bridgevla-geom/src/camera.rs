@@ -29,16 +29,12 @@ impl Intrinsics {
                 });
             }
         }
-        for (what, value) in [("fx", k[0][0]), ("fy", k[1][1])] {
+        for (what, value) in [
+            ("|fx| of the intrinsics", k[0][0]),
+            ("|fy| of the intrinsics", k[1][1]),
+        ] {
             if value == 0.0 {
-                return Err(GeomError::NotPositive {
-                    what: if what == "fx" {
-                        "|fx| of the intrinsics"
-                    } else {
-                        "|fy| of the intrinsics"
-                    },
-                    value: 0.0,
-                });
+                return Err(GeomError::NotPositive { what, value: 0.0 });
             }
         }
         Ok(Self {

@@ -285,15 +285,9 @@ impl RotationHead {
             }
             logits.push(l);
         }
-        let z = logits.pop();
-        let y = logits.pop();
-        let x = logits.pop();
-        match (x, y, z) {
-            (Some(x), Some(y), Some(z)) => Ok([x, y, z]),
-            _ => Err(ModelError::Input(
-                "rotation head produced fewer than three axes".into(),
-            )),
-        }
+        logits.try_into().map_err(|_: Vec<Tensor>| {
+            ModelError::Input("rotation head produced fewer than three axes".into())
+        })
     }
 }
 

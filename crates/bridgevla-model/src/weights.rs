@@ -167,10 +167,6 @@ impl Weights {
         &self.device
     }
 
-    pub fn contains(&self, name: &str) -> bool {
-        self.tensors.contains_key(name)
-    }
-
     /// A tensor of a layer that may be new (BridgeVLA's heads on a plain PaliGemma
     /// checkpoint): taken from the checkpoint if it has it, else initialised with
     /// `init`, deterministically from the name and `seed`.
