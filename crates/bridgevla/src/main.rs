@@ -2,6 +2,7 @@
 
 mod model_cmds;
 mod render;
+mod sim_cmds;
 
 use clap::{Parser, Subcommand};
 
@@ -24,6 +25,12 @@ enum Command {
     Render(render::RenderArgs),
     /// Write a model preset's config.json (Hugging Face PaliGemma schema) and tokenizer.json.
     Preset(model_cmds::PresetArgs),
+    /// List the benchmark's tasks, their variations and instructions.
+    Tasks(sim_cmds::TasksArgs),
+    /// Record scripted-expert demonstrations in the RLBench episode layout.
+    Gen(sim_cmds::GenArgs),
+    /// Draw a contact sheet of an episode's cameras at every keyframe.
+    Show(sim_cmds::ShowArgs),
     /// Write the backbone's last hidden state for three images and a prompt (to compare implementations).
     VlmHidden(model_cmds::VlmHiddenArgs),
 }
@@ -34,6 +41,9 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => render::run(&args),
         Command::Preset(args) => model_cmds::run_preset(&args),
         Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
+        Command::Tasks(args) => sim_cmds::run_tasks(&args),
+        Command::Gen(args) => sim_cmds::run_gen(&args),
+        Command::Show(args) => sim_cmds::run_show(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

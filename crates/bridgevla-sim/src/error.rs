@@ -1,0 +1,14 @@
+/// Errors of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("unknown task {name:?} (known: {known})")]
+    UnknownTask { name: String, known: String },
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("invalid action: {0}")]
+    InvalidAction(String),
+    #[error("task setup: {0}")]
+    Task(String),
+    #[error(transparent)]
+    Data(#[from] bridgevla_data::DataError),
+}

@@ -1,0 +1,382 @@
+//! The physical tabletop: a rapier3d world with a table, objects made of convex parts,
+//! and joints for articulated parts (drawers, taps, buttons).
+//!
+//! The world is z-up with gravity along -z and the table top at [`TABLE_TOP`], the
+//! RLBench frame. Every collider carries its object's id (the mask value the cameras
+//! write) and its colour in `user_data`, so the renderer needs no side table.
+
+use crate::{Result, SimError};
+use bridgevla_geom::Pose;
+use glam::{Quat, Vec3};
+use rapier3d::prelude::{
+    ColliderBuilder, ColliderHandle, FixedJointBuilder, ImpulseJointHandle, MotorModel,
+    PhysicsWorld,
+    PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder, RigidBodyHandle, SharedShape,
+};
+
+/// Height of the table's top surface (m), as in RLBench.
+pub const TABLE_TOP: f32 = 0.752;
+/// Physics time step (s).
+pub const PHYSICS_DT: f32 = 0.01;
+
+/// An RGB colour in `[0, 1]`.
+pub type Rgb = [f32; 3];
+
+/// The named colours of RLBench's variations (a subset that stays distinct on camera).
+pub const COLOURS: [(&str, Rgb); 12] = [
+    ("red", [0.85, 0.1, 0.1]),
+    ("green", [0.1, 0.7, 0.15]),
+    ("blue", [0.1, 0.25, 0.9]),
+    ("yellow", [0.95, 0.85, 0.1]),
+    ("cyan", [0.1, 0.85, 0.85]),
+    ("magenta", [0.85, 0.1, 0.85]),
+    ("orange", [1.0, 0.5, 0.0]),
+    ("purple", [0.45, 0.1, 0.6]),
+    ("white", [0.95, 0.95, 0.95]),
+    ("black", [0.08, 0.08, 0.08]),
+    ("navy", [0.0, 0.0, 0.45]),
+    ("olive", [0.5, 0.5, 0.0]),
+];
+
+/// The colour called `name` in [`COLOURS`].
+pub fn colour(name: &str) -> Rgb {
+    COLOURS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map_or([0.5, 0.5, 0.5], |(_, c)| *c)
+}
+
+const TABLE_COLOUR: Rgb = [0.62, 0.48, 0.33];
+const FLOOR_COLOUR: Rgb = [0.35, 0.35, 0.38];
+
+/// How a body moves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodyKind {
+    /// Never moves (furniture).
+    Fixed,
+    /// Moved by physics (gravity, contacts, joints).
+    Dynamic,
+    /// Moved by the program (the gripper).
+    Kinematic,
+}
+
+/// One convex part of an object, in the object's frame.
+#[derive(Debug, Clone)]
+pub struct Part {
+    pub shape: Shape,
+    pub pose: Pose,
+    pub colour: Rgb,
+    /// Seen by cameras but without contacts (flat markers on the table).
+    pub marker: bool,
+}
+
+/// Convex primitives. Cylinders stand along their local z axis.
+#[derive(Debug, Clone)]
+pub enum Shape {
+    Cuboid { half: Vec3 },
+    Cylinder { half_height: f32, radius: f32 },
+    Ball { radius: f32 },
+    ConvexHull { points: Vec<Vec3> },
+}
+
+impl Part {
+    pub fn cuboid(half: Vec3, at: Vec3, colour: Rgb) -> Self {
+        Self {
+            shape: Shape::Cuboid { half },
+            pose: Pose::from_translation(at),
+            colour,
+            marker: false,
+        }
+    }
+
+    pub fn cylinder(half_height: f32, radius: f32, at: Vec3, colour: Rgb) -> Self {
+        Self {
+            shape: Shape::Cylinder {
+                half_height,
+                radius,
+            },
+            pose: Pose::from_translation(at),
+            colour,
+            marker: false,
+        }
+    }
+
+    /// A flat square marker of half side `half` lying on the surface at `at`.
+    pub fn marker(half: f32, at: Vec3, colour: Rgb) -> Self {
+        Self {
+            marker: true,
+            ..Self::cuboid(Vec3::new(half, half, 0.0005), at, colour)
+        }
+    }
+
+    /// The same part rotated by `rotation` about its own origin.
+    pub fn rotated(mut self, rotation: Quat) -> Self {
+        self.pose.rotation = (self.pose.rotation * rotation).normalize();
+        self
+    }
+}
+
+/// An object in the scene: a rigid body and its parts.
+#[derive(Debug, Clone)]
+pub struct Object {
+    pub name: String,
+    pub body: RigidBodyHandle,
+    pub colliders: Vec<ColliderHandle>,
+    /// The mask value cameras write for this object (1-based).
+    pub id: u32,
+}
+
+/// The object id stored in a collider's `user_data`.
+pub fn collider_object_id(user_data: u128) -> u32 {
+    (user_data & 0xffff_ffff) as u32
+}
+
+/// The colour stored in a collider's `user_data`.
+pub fn collider_colour(user_data: u128) -> [u8; 3] {
+    let c = (user_data >> 32) as u32;
+    [(c >> 16) as u8, (c >> 8) as u8, c as u8]
+}
+
+fn pack_user_data(id: u32, colour: Rgb) -> u128 {
+    let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u32;
+    let c = (byte(colour[0]) << 16) | (byte(colour[1]) << 8) | byte(colour[2]);
+    u128::from(id) | (u128::from(c) << 32)
+}
+
+pub(crate) fn to_rapier(p: &Pose) -> rapier3d::math::Pose {
+    rapier3d::math::Pose::from_parts(p.translation, p.rotation)
+}
+
+pub(crate) fn from_rapier(p: &rapier3d::math::Pose) -> Pose {
+    Pose::new(p.rotation, p.translation)
+}
+
+/// The physics world and the objects in it.
+pub struct Scene {
+    pub world: PhysicsWorld,
+    pub objects: Vec<Object>,
+}
+
+impl Default for Scene {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Scene {
+    /// An empty world (floor and table only), z up, gravity -9.81 m/s^2.
+    pub fn new() -> Self {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vec3::new(0.0, 0.0, -9.81);
+        world.integration_parameters.dt = PHYSICS_DT;
+        let mut scene = Self {
+            world,
+            objects: Vec::new(),
+        };
+        scene.add_object(
+            "floor",
+            BodyKind::Fixed,
+            Pose::from_translation(Vec3::new(0.0, 0.0, -0.05)),
+            &[Part::cuboid(Vec3::new(4.0, 4.0, 0.05), Vec3::ZERO, FLOOR_COLOUR)],
+        );
+        scene.add_object(
+            "table",
+            BodyKind::Fixed,
+            Pose::from_translation(Vec3::new(0.25, 0.0, TABLE_TOP - 0.03)),
+            &[Part::cuboid(
+                Vec3::new(0.55, 0.65, 0.03),
+                Vec3::ZERO,
+                TABLE_COLOUR,
+            )],
+        );
+        scene
+    }
+
+    /// Adds an object of convex `parts` at `pose` and returns its index in [`Scene::objects`].
+    pub fn add_object(&mut self, name: &str, kind: BodyKind, pose: Pose, parts: &[Part]) -> usize {
+        let builder = match kind {
+            BodyKind::Fixed => RigidBodyBuilder::fixed(),
+            BodyKind::Dynamic => RigidBodyBuilder::dynamic()
+                .can_sleep(false)
+                .linear_damping(0.5)
+                .angular_damping(1.0),
+            BodyKind::Kinematic => RigidBodyBuilder::kinematic_position_based(),
+        };
+        let body = self.world.insert_body(builder.pose(to_rapier(&pose)));
+        let id = self.objects.len() as u32 + 1;
+        let mut colliders = Vec::with_capacity(parts.len());
+        for part in parts {
+            let shape = match &part.shape {
+                Shape::Cuboid { half } => SharedShape::cuboid(half.x, half.y, half.z),
+                Shape::Cylinder {
+                    half_height,
+                    radius,
+                } => SharedShape::cylinder(*half_height, *radius),
+                Shape::Ball { radius } => SharedShape::ball(*radius),
+                Shape::ConvexHull { points } => {
+                    SharedShape::convex_hull(points).unwrap_or_else(|| SharedShape::ball(0.01))
+                }
+            };
+            // parry's cylinders stand along y; ours along z.
+            let local = match part.shape {
+                Shape::Cylinder { .. } => Pose::new(
+                    part.pose.rotation * Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+                    part.pose.translation,
+                ),
+                _ => part.pose,
+            };
+            let collider = ColliderBuilder::new(shape)
+                .position(to_rapier(&local))
+                .density(400.0)
+                .friction(0.9)
+                .restitution(0.0)
+                .user_data(pack_user_data(id, part.colour))
+                .sensor(part.marker)
+                .build();
+            colliders.push(self.world.insert_collider(collider, Some(body)));
+        }
+        self.objects.push(Object {
+            name: name.to_string(),
+            body,
+            colliders,
+            id,
+        });
+        self.objects.len() - 1
+    }
+
+    /// The index of the object called `name`.
+    pub fn find(&self, name: &str) -> Result<usize> {
+        self.objects
+            .iter()
+            .position(|o| o.name == name)
+            .ok_or_else(|| SimError::Task(format!("no object called {name:?} in the scene")))
+    }
+
+    /// World pose of object `index`.
+    pub fn pose(&self, index: usize) -> Pose {
+        from_rapier(self.world.bodies[self.objects[index].body].position())
+    }
+
+    /// Linear speed of object `index` (m/s).
+    pub fn speed(&self, index: usize) -> f32 {
+        self.world.bodies[self.objects[index].body].linvel().length()
+    }
+
+    /// A prismatic joint: object `moving` slides along `axis` (in `base`'s frame) within
+    /// `limits` (m), anchored at `anchor` in both bodies' frames. `spring` pulls it back
+    /// to 0 with that stiffness (N/m); without one the joint has friction-like damping.
+    pub fn slide(
+        &mut self,
+        base: usize,
+        moving: usize,
+        axis: Vec3,
+        anchor_base: Vec3,
+        limits: [f32; 2],
+        spring: Option<f32>,
+    ) -> ImpulseJointHandle {
+        let mut joint = PrismaticJointBuilder::new(axis)
+            .local_anchor1(anchor_base)
+            .local_anchor2(Vec3::ZERO)
+            .limits(limits)
+            .contacts_enabled(false);
+        joint = match spring {
+            // Force-based, so that `k` is a physical stiffness in N/m.
+            Some(k) => joint
+                .motor_model(MotorModel::ForceBased)
+                .motor_position(0.0, k, 0.15 * k.sqrt()),
+            None => joint.motor_velocity(0.0, 5.0),
+        };
+        let (a, b) = (self.objects[base].body, self.objects[moving].body);
+        self.world.insert_impulse_joint(a, b, joint)
+    }
+
+    /// A revolute joint: object `moving` turns about `axis` through `anchor_base` (in
+    /// `base`'s frame), damped so that it stays where it is left.
+    pub fn hinge(
+        &mut self,
+        base: usize,
+        moving: usize,
+        axis: Vec3,
+        anchor_base: Vec3,
+        limits: [f32; 2],
+    ) -> ImpulseJointHandle {
+        let joint = RevoluteJointBuilder::new(axis)
+            .local_anchor1(anchor_base)
+            .local_anchor2(Vec3::ZERO)
+            .limits(limits)
+            .motor_velocity(0.0, 2.0)
+            .contacts_enabled(false);
+        let (a, b) = (self.objects[base].body, self.objects[moving].body);
+        self.world.insert_impulse_joint(a, b, joint)
+    }
+
+    /// Rigidly attaches body `held` to body `holder` where they are now, with contacts
+    /// between the two disabled (a grasp).
+    pub fn attach(&mut self, holder: RigidBodyHandle, held: RigidBodyHandle) -> ImpulseJointHandle {
+        let p1 = *self.world.bodies[holder].position();
+        let p2 = *self.world.bodies[held].position();
+        let joint = FixedJointBuilder::new()
+            .local_frame1(p1.inv_mul(&p2))
+            .local_frame2(rapier3d::math::Pose::IDENTITY)
+            .contacts_enabled(false);
+        self.world.insert_impulse_joint(holder, held, joint)
+    }
+
+    /// Removes a joint made by [`Scene::attach`].
+    pub fn detach(&mut self, joint: ImpulseJointHandle) {
+        self.world.remove_impulse_joint(joint);
+    }
+
+    /// Runs `steps` physics steps.
+    pub fn step(&mut self, steps: usize) {
+        for _ in 0..steps {
+            self.world.step();
+        }
+    }
+
+    /// Steps until every dynamic body is (nearly) at rest, at most `max_steps`.
+    pub fn settle(&mut self, max_steps: usize) {
+        for _ in 0..max_steps {
+            self.world.step();
+            let moving = self
+                .world
+                .bodies
+                .iter()
+                .any(|(_, b)| b.is_dynamic() && b.linvel().length() > 0.005);
+            if !moving {
+                break;
+            }
+        }
+    }
+
+    /// The highest point of any non-fixed object, or of fixed furniture other than the
+    /// floor and table (for the planner's safe height).
+    pub fn top(&self) -> f32 {
+        let mut top = TABLE_TOP;
+        for object in self.objects.iter().skip(2) {
+            for &c in &object.colliders {
+                top = top.max(self.world.colliders[c].compute_aabb().maxs.z);
+            }
+        }
+        top
+    }
+}
+
+/// A random pose on the table: position `(x, y)` in the given ranges at height `z`
+/// and a yaw in `[-yaw, yaw]`.
+pub fn table_pose(
+    rng: &mut impl rand::Rng,
+    x: [f32; 2],
+    y: [f32; 2],
+    z: f32,
+    yaw: f32,
+) -> Pose {
+    let px = rng.random_range(x[0]..=x[1]);
+    let py = rng.random_range(y[0]..=y[1]);
+    let a = if yaw > 0.0 {
+        rng.random_range(-yaw..=yaw)
+    } else {
+        0.0
+    };
+    Pose::new(Quat::from_rotation_z(a), Vec3::new(px, py, z))
+}

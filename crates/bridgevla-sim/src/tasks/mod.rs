@@ -1,0 +1,282 @@
+//! The benchmark's tasks. Each builds a randomised scene for a variation, names the
+//! instructions of that variation, scripts an expert (keyframe actions) and checks
+//! success on the physical state.
+
+mod cabinet;
+// mod close_jar;
+// mod insert_onto_square_peg;
+// mod meat_off_grill;
+mod open_drawer;
+mod place_block_in_plate;
+mod push_buttons;
+// mod put_groceries_in_cupboard;
+// mod put_item_in_drawer;
+// mod reach_and_drag;
+mod slide_block_to_color_target;
+mod stack_blocks;
+// mod turn_tap;
+
+use crate::gripper::{Gripper, top_down};
+use crate::motion::Action;
+use crate::scene::{COLOURS, Scene};
+use crate::{Result, SimError};
+use bridgevla_geom::Pose;
+use glam::Vec3;
+use rand::seq::{IndexedRandom, SliceRandom};
+use rand_chacha::ChaCha8Rng;
+
+/// Success on the physical state (scene and gripper).
+pub type SuccessCheck = Box<dyn Fn(&Scene, &Gripper) -> bool + Send + Sync>;
+
+/// One built episode: the expert's keyframes and the success condition.
+pub struct TaskInstance {
+    pub expert: Vec<Action>,
+    pub success: SuccessCheck,
+}
+
+/// A benchmark task.
+pub trait Task: Send + Sync {
+    /// The task's name (RLBench's where it mirrors one).
+    fn name(&self) -> &'static str;
+    /// Number of language/goal variations.
+    fn variations(&self) -> usize;
+    /// The instruction phrasings of `variation`.
+    fn instructions(&self, variation: usize) -> Vec<String>;
+    /// Adds the task's objects to `scene` (which holds the floor and table; the gripper
+    /// is added afterwards at [`crate::env::home_pose`]) and scripts the expert.
+    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng)
+    -> Result<TaskInstance>;
+}
+
+/// Every task, in a fixed order.
+pub fn all() -> Vec<&'static dyn Task> {
+    vec![
+        &open_drawer::OpenDrawer,
+        // &put_item_in_drawer::PutItemInDrawer,
+        &push_buttons::PushButtons,
+        &stack_blocks::StackBlocks,
+        &slide_block_to_color_target::SlideBlockToColorTarget,
+        // &close_jar::CloseJar,
+        // &meat_off_grill::MeatOffGrill,
+        // &turn_tap::TurnTap,
+        // &insert_onto_square_peg::InsertOntoSquarePeg,
+        // &put_groceries_in_cupboard::PutGroceriesInCupboard,
+        // &reach_and_drag::ReachAndDrag,
+        &place_block_in_plate::PlaceBlockInPlate,
+    ]
+}
+
+/// The task called `name`.
+pub fn by_name(name: &str) -> Result<&'static dyn Task> {
+    all().into_iter().find(|t| t.name() == name).ok_or_else(|| {
+        let names: Vec<_> = all().iter().map(|t| t.name()).collect();
+        SimError::UnknownTask {
+            name: name.to_string(),
+            known: names.join(", "),
+        }
+    })
+}
+
+/// `n` distinct colour indices into [`COLOURS`], the first being `first`.
+pub(crate) fn colours_with(first: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let mut rest: Vec<usize> = (0..COLOURS.len()).filter(|&c| c != first).collect();
+    rest.shuffle(rng);
+    std::iter::once(first).chain(rest.into_iter().take(n - 1)).collect()
+}
+
+/// A random entry of `options` other than `not`.
+pub(crate) fn other_than(rng: &mut ChaCha8Rng, options: &[usize], not: usize) -> usize {
+    let rest: Vec<usize> = options.iter().copied().filter(|&o| o != not).collect();
+    rest.choose(rng).copied().unwrap_or(not)
+}
+
+/// Positions on the table at least `gap` apart (rejection sampling, deterministic).
+pub(crate) fn spread_positions(
+    rng: &mut ChaCha8Rng,
+    n: usize,
+    x: [f32; 2],
+    y: [f32; 2],
+    gap: f32,
+) -> Result<Vec<Vec3>> {
+    use rand::Rng;
+    let mut out: Vec<Vec3> = Vec::with_capacity(n);
+    for _ in 0..10_000 {
+        if out.len() == n {
+            break;
+        }
+        let p = Vec3::new(
+            rng.random_range(x[0]..=x[1]),
+            rng.random_range(y[0]..=y[1]),
+            0.0,
+        );
+        if out.iter().all(|q| q.distance(p) >= gap) {
+            out.push(p);
+        }
+    }
+    if out.len() < n {
+        return Err(SimError::Task(format!(
+            "could not place {n} objects {gap} m apart in x {x:?}, y {y:?}"
+        )));
+    }
+    Ok(out)
+}
+
+/// A random yaw in `[-limit, limit]`.
+pub(crate) fn yaw(rng: &mut ChaCha8Rng, limit: f32) -> f32 {
+    use rand::Rng;
+    rng.random_range(-limit..=limit)
+}
+
+/// Top-down pick of an object whose grasp point is `at`: above, grasp (close), lift.
+pub(crate) fn pick(at: Vec3, yaw: f32, lift: f32) -> Vec<Action> {
+    vec![
+        Action::new(top_down(at + Vec3::Z * 0.1, yaw), true, false),
+        Action::new(top_down(at, yaw), false, false),
+        Action::new(top_down(at + Vec3::Z * lift, yaw), false, false),
+    ]
+}
+
+/// Top-down place with the tool centre point at `at`: above, down (open), retreat.
+pub(crate) fn place(at: Vec3, yaw: f32) -> Vec<Action> {
+    vec![
+        Action::new(top_down(at + Vec3::Z * 0.1, yaw), false, false),
+        Action::new(top_down(at, yaw), true, false),
+        Action::new(top_down(at + Vec3::Z * 0.1, yaw), true, false),
+    ]
+}
+
+/// The yaw of a block's pose folded into `[-pi/4, pi/4]` (a cube looks the same every
+/// quarter turn), so that grasps never turn the wrist far.
+pub(crate) fn block_yaw(pose: &Pose) -> f32 {
+    let a = pose.rotation.to_euler(glam::EulerRot::ZYX).0;
+    let q = std::f32::consts::FRAC_PI_2;
+    a - (a / q).round() * q
+}
+
+/// Whether the gripper holds object `index`.
+pub(crate) fn held(gripper: &Gripper, index: usize) -> bool {
+    gripper.grasp.is_some_and(|g| g.object == index)
+}
+
+/// Object `index` rests (not held, nearly still) with its origin within `radius` of
+/// `centre` in the plane and its height in `z`.
+pub(crate) fn rests_at(
+    scene: &Scene,
+    gripper: &Gripper,
+    index: usize,
+    centre: Vec3,
+    radius: f32,
+    z: [f32; 2],
+) -> bool {
+    let p = scene.pose(index).translation;
+    !held(gripper, index)
+        && scene.speed(index) < 0.05
+        && (p.truncate() - centre.truncate()).length() <= radius
+        && (z[0]..=z[1]).contains(&p.z)
+}
+
+/// The angle between object `index`'s local `axis` and the world's z axis (radians).
+pub(crate) fn tilt(scene: &Scene, index: usize, axis: Vec3) -> f32 {
+    (scene.pose(index).rotation * axis).angle_between(Vec3::Z)
+}
+
+/// Every phrasing from `templates`, `{}` replaced by `what`.
+pub(crate) fn phrasings(templates: &[&str], what: &[&str]) -> Vec<String> {
+    templates
+        .iter()
+        .map(|t| {
+            let mut s = (*t).to_string();
+            for w in what {
+                s = s.replacen("{}", w, 1);
+            }
+            s
+        })
+        .collect()
+}
+
+/// The pose of object `index` (shorthand for experts and checks).
+pub(crate) fn pose_of(scene: &Scene, index: usize) -> Pose {
+    scene.pose(index)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::{Env, record_expert};
+    use bridgevla_data::keyframes;
+
+    const CAMERA: usize = 32;
+
+    #[test]
+    fn names_are_unique_and_found() {
+        let names: Vec<_> = all().iter().map(|t| t.name()).collect();
+        let mut sorted = names.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(sorted.len(), names.len());
+        assert!(names.len() >= 12);
+        for name in names {
+            assert_eq!(by_name(name).unwrap().name(), name);
+        }
+        let err = by_name("fold_laundry").err().unwrap().to_string();
+        assert!(err.contains("fold_laundry") && err.contains("open_drawer"), "{err}");
+    }
+
+    #[test]
+    fn every_variation_has_instructions() {
+        for task in all() {
+            assert!(task.variations() > 0, "{}", task.name());
+            for v in 0..task.variations() {
+                let ins = task.instructions(v);
+                assert!(ins.len() >= 2, "{} v{v}: {ins:?}", task.name());
+                assert!(ins.iter().all(|s| !s.contains("{}")), "{ins:?}");
+            }
+        }
+    }
+
+    /// The expert succeeds, the recorded stream's heuristic keyframes are the expert's,
+    /// and doing nothing does not succeed.
+    fn check_task(name: &str) {
+        let task = by_name(name).unwrap();
+        for seed in 0..3u64 {
+            let variation = (seed as usize * 7) % task.variations();
+            let demo = record_expert(name, variation, seed, CAMERA).unwrap();
+            assert!(
+                demo.success,
+                "{name} v{variation} seed {seed}: expert failed ({:?})",
+                demo.failure
+            );
+            let found = keyframes(&demo.episode.motion());
+            assert_eq!(
+                found, demo.expert_keyframes,
+                "{name} v{variation} seed {seed}: heuristic keyframes differ from the expert's"
+            );
+            let env = Env::new(name, variation, seed, CAMERA).unwrap();
+            assert!(!env.success(), "{name} seed {seed}: succeeds before acting");
+        }
+    }
+
+    macro_rules! task_tests {
+        ($($name:ident),* $(,)?) => {$(
+            #[test]
+            fn $name() {
+                check_task(stringify!($name));
+            }
+        )*};
+    }
+
+    task_tests!(
+        open_drawer,
+        put_item_in_drawer,
+        push_buttons,
+        stack_blocks,
+        slide_block_to_color_target,
+        close_jar,
+        meat_off_grill,
+        turn_tap,
+        insert_onto_square_peg,
+        put_groceries_in_cupboard,
+        reach_and_drag,
+        place_block_in_plate,
+    );
+}

@@ -1,0 +1,36 @@
+//! open_drawer (RLBench): pull the named drawer of a chest at least 15 cm open.
+
+use super::cabinet::{Cabinet, DRAWER_NAMES, TRAVEL};
+use super::{Task, TaskInstance, phrasings};
+use crate::Result;
+use crate::scene::Scene;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+pub struct OpenDrawer;
+
+impl Task for OpenDrawer {
+    fn name(&self) -> &'static str {
+        "open_drawer"
+    }
+
+    fn variations(&self) -> usize {
+        DRAWER_NAMES.len()
+    }
+
+    fn instructions(&self, variation: usize) -> Vec<String> {
+        phrasings(
+            &["open the {} drawer", "grip the {} handle and pull the {} drawer open", "slide the {} drawer open"],
+            &[DRAWER_NAMES[variation], DRAWER_NAMES[variation]],
+        )
+    }
+
+    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+        let cabinet = Cabinet::spawn(scene, rng.random_range(0.3..0.42), rng.random_range(-0.2..0.2));
+        let expert = cabinet.open_actions(variation, TRAVEL - 0.02, false);
+        Ok(TaskInstance {
+            expert,
+            success: Box::new(move |scene, _| cabinet.opening(scene, variation) > 0.15),
+        })
+    }
+}

@@ -1,0 +1,189 @@
+//! The benchmark's commands: `tasks` (list), `gen` (expert demos to disk), `show`
+//! (a contact sheet of an episode's cameras at its keyframes).
+
+use anyhow::{Context, Result, bail};
+use bridgevla_sim::demos::{self, EpisodeOutcome};
+use bridgevla_sim::{Task, all_tasks, task_by_name};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Debug, clap::Args)]
+pub struct TasksArgs {
+    /// Print JSON (`[{"name", "variations": [[instructions...], ...]}]`) instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run_tasks(args: &TasksArgs) -> Result<()> {
+    let tasks = all_tasks();
+    if args.json {
+        let list: Vec<_> = tasks
+            .iter()
+            .map(|t| {
+                let variations: Vec<_> = (0..t.variations()).map(|v| t.instructions(v)).collect();
+                serde_json::json!({"name": t.name(), "variations": variations})
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&list)?);
+        return Ok(());
+    }
+    println!("{:<30} {:>10}  example instruction", "task", "variations");
+    for t in &tasks {
+        let example = t.instructions(0).into_iter().next().unwrap_or_default();
+        println!("{:<30} {:>10}  {example}", t.name(), t.variations());
+    }
+    println!("{} tasks; `bridgevla tasks --json` lists every phrasing", tasks.len());
+    Ok(())
+}
+
+/// Task names from `--tasks`: a comma-separated list, or `all`.
+pub fn parse_tasks(spec: &str) -> Result<Vec<&'static dyn Task>> {
+    if spec.trim() == "all" {
+        return Ok(all_tasks());
+    }
+    let tasks: Vec<_> = spec
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(task_by_name)
+        .collect::<Result<_, _>>()?;
+    if tasks.is_empty() {
+        bail!("--tasks is empty: name tasks (comma-separated) or `all`");
+    }
+    Ok(tasks)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct GenArgs {
+    /// Tasks to record: comma-separated names or `all` (see `bridgevla tasks`).
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Episodes per task (episode i uses variation i mod the task's variations).
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seed of the run; each episode's seed is derived from it, the task and the index.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera image size in pixels (RLBench: 128).
+    #[arg(long, default_value_t = 128)]
+    image_size: usize,
+    /// Output root (`<out>/<task>/all_variations/episodes/episode<N>/`). Episodes already there are kept.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the report as JSON: `{"tasks": {"<task>": {"episodes": N, "expert_success": K}}}`.
+    #[arg(long, value_name = "FILE.json")]
+    report: Option<PathBuf>,
+}
+
+pub fn run_gen(args: &GenArgs) -> Result<()> {
+    let tasks = parse_tasks(&args.tasks)?;
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    let total = (tasks.len() * args.episodes) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{spinner} recording demos [{bar:30}] {pos}/{len} episodes, {per_sec}, ETA {eta} {msg}",
+        )?
+        .progress_chars("=> "),
+    );
+    let start = Instant::now();
+    let report = demos::generate(
+        &tasks,
+        args.episodes,
+        args.seed,
+        args.image_size,
+        &args.out,
+        &|task, outcome| {
+            if let EpisodeOutcome::Failed(reason) = outcome {
+                bar.println(format!("expert failed on {task}: {reason}"));
+            }
+            bar.inc(1);
+        },
+    )?;
+    bar.finish_and_clear();
+    let minutes = start.elapsed().as_secs_f64() / 60.0;
+    println!("{:<30} {:>8} {:>15}", "task", "episodes", "expert success");
+    for (name, t) in &report.tasks {
+        println!(
+            "{name:<30} {:>8} {:>10} ({:>3.0}%)",
+            t.episodes,
+            t.expert_success,
+            100.0 * t.expert_success as f64 / t.episodes.max(1) as f64
+        );
+    }
+    println!(
+        "{total} episodes in {:.1} min ({:.1} episodes/min) -> {}",
+        minutes,
+        total as f64 / minutes.max(1e-9),
+        args.out.display()
+    );
+    if let Some(path) = &args.report {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("cannot write report {}", path.display()))?;
+        println!("report -> {}", path.display());
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ShowArgs {
+    /// An episode folder (`.../episodes/episode<N>`).
+    #[arg(long)]
+    episode: PathBuf,
+    /// Output PNG: one row per keyframe (the first frame on top), one column per camera.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run_show(args: &ShowArgs) -> Result<()> {
+    let episode = bridgevla_data::read_episode(&args.episode)?;
+    let keys = bridgevla_data::keyframes(&episode.motion());
+    let rows: Vec<usize> = std::iter::once(0).chain(keys.iter().copied()).collect();
+    let first = &episode.frames[0];
+    let (w, h) = first
+        .cameras
+        .first()
+        .map(|c| (c.rgb.width as u32, c.rgb.height as u32))
+        .context("the episode has no cameras")?;
+    let gap = 3;
+    let cols = episode.camera_names.len() as u32;
+    let mut sheet = image::RgbImage::from_pixel(
+        cols * (w + gap) - gap,
+        rows.len() as u32 * (h + gap) - gap,
+        image::Rgb([40, 40, 40]),
+    );
+    for (r, &frame) in rows.iter().enumerate() {
+        for (c, cam) in episode.frames[frame].cameras.iter().enumerate() {
+            let bytes: Vec<u8> = cam.rgb.data.iter().flatten().copied().collect();
+            let tile = image::RgbImage::from_raw(cam.rgb.width as u32, cam.rgb.height as u32, bytes)
+                .context("internal error: image buffer size mismatch")?;
+            let (x, y) = (c as u32 * (w + gap), r as u32 * (h + gap));
+            image::imageops::replace(&mut sheet, &tile, x.into(), y.into());
+        }
+    }
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    sheet
+        .save(&args.out)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    println!(
+        "{} ({}, variation {}: {:?}): {} frames, keyframes {keys:?}",
+        args.episode.display(),
+        episode.task,
+        episode.variation,
+        episode.instructions.first().map_or("", String::as_str),
+        episode.frames.len()
+    );
+    println!(
+        "rows: frame 0 and each keyframe; columns: {} -> {}",
+        episode.camera_names.join(", "),
+        args.out.display()
+    );
+    Ok(())
+}
