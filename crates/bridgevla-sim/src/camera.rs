@@ -60,7 +60,11 @@ impl CameraRig {
         Ok(Self {
             size,
             mounts: vec![
-                ("front", Mount::World(look(Vec3::new(1.35, 0.0, 1.58))?), 50.0),
+                (
+                    "front",
+                    Mount::World(look(Vec3::new(1.35, 0.0, 1.58))?),
+                    50.0,
+                ),
                 (
                     "left_shoulder",
                     Mount::World(look(Vec3::new(-0.15, 0.62, 1.55))?),
@@ -100,7 +104,9 @@ impl CameraRig {
 
     /// Renders every camera: RGB, metric depth along the optical axis and object masks.
     pub fn render(&self, scene: &Scene, gripper_pose: &Pose) -> Vec<CameraFrame> {
-        let query = scene.world.query_pipeline_with_filter(QueryFilter::default());
+        let query = scene
+            .world
+            .query_pipeline_with_filter(QueryFilter::default());
         self.cameras(gripper_pose)
             .into_iter()
             .map(|camera| {
@@ -114,7 +120,8 @@ impl CameraRig {
                         let (origin, dir) = camera.pixel_ray(u as f32, v as f32);
                         let ray = Ray::new(origin, dir);
                         let max_toi = FAR / dir.dot(axis).max(1e-3);
-                        let Some((handle, hit)) = query.cast_ray_and_get_normal(&ray, max_toi, true)
+                        let Some((handle, hit)) =
+                            query.cast_ray_and_get_normal(&ray, max_toi, true)
                         else {
                             continue;
                         };

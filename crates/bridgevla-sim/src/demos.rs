@@ -43,7 +43,8 @@ pub fn episode_seed(seed: u64, task: &str, index: usize) -> u64 {
     for b in task.bytes() {
         h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
     }
-    h ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9)
+    h ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9)
 }
 
 /// Records episode `index` of `task` under `out` (RLBench layout): variation
@@ -61,14 +62,21 @@ pub fn generate_episode(
         return Ok(EpisodeOutcome::Kept);
     }
     let episode_seed = episode_seed(seed, task.name(), index);
-    let demo = record_expert(task.name(), index % task.variations(), episode_seed, camera_size)?;
+    let demo = record_expert(
+        task.name(),
+        index % task.variations(),
+        episode_seed,
+        camera_size,
+    )?;
     if demo.success {
         write_episode(&dir, &demo.episode)?;
         Ok(EpisodeOutcome::Written {
             frames: demo.episode.frames.len(),
         })
     } else {
-        let reason = demo.failure.unwrap_or_else(|| "success condition not met".into());
+        let reason = demo
+            .failure
+            .unwrap_or_else(|| "success condition not met".into());
         Ok(EpisodeOutcome::Failed(format!(
             "episode {index} (seed {episode_seed}): {reason}"
         )))

@@ -140,10 +140,15 @@ impl Env {
             self.actions_taken += 1;
             let instance = &self.instance;
             let mut success = false;
-            let result = execute(&mut self.scene, &mut self.gripper, action, &mut |s, g, info| {
-                success |= (instance.success)(s, g);
-                on_frame(s, g, info);
-            });
+            let result = execute(
+                &mut self.scene,
+                &mut self.gripper,
+                action,
+                &mut |s, g, info| {
+                    success |= (instance.success)(s, g);
+                    on_frame(s, g, info);
+                },
+            );
             self.success |= success;
             if let Err(failure) = result {
                 self.failure = Some(failure.to_string());

@@ -138,7 +138,7 @@ impl Gripper {
         let mut best: [Option<(u32, f32)>; 2] = [None, None];
         for (slot, side) in [(0, 1.0f32), (1, -1.0)] {
             for ix in [-0.7f32, 0.0, 0.7] {
-                for iz in [-0.8f32, -0.4, 0.0, 0.4] {
+                for iz in [-0.8f32, -0.4, 0.0, 0.4, 0.8] {
                     let local = Vec3::new(
                         ix * FINGER_HALF.x,
                         side * half,
@@ -148,7 +148,8 @@ impl Gripper {
                     let dir = pose.transform_vector(Vec3::new(0.0, -side, 0.0));
                     let ray = Ray::new(origin, dir);
                     if let Some((c, toi)) = query.cast_ray(&ray, self.opening, true) {
-                        let id = crate::scene::collider_object_id(scene.world.colliders[c].user_data);
+                        let id =
+                            crate::scene::collider_object_id(scene.world.colliders[c].user_data);
                         if best[slot].is_none_or(|(_, t)| toi < t) {
                             best[slot] = Some((id, toi));
                         }
@@ -168,7 +169,11 @@ impl Gripper {
 
     /// The gripper's convex parts (and those of the object it holds) with their world
     /// poses if the tool centre point were at `pose`: what the planner sweeps.
-    pub fn swept_parts(&self, scene: &Scene, pose: &Pose) -> Vec<(rapier3d::math::Pose, ColliderHandle)> {
+    pub fn swept_parts(
+        &self,
+        scene: &Scene,
+        pose: &Pose,
+    ) -> Vec<(rapier3d::math::Pose, ColliderHandle)> {
         let mut parts = Vec::new();
         let current = self.pose(scene);
         let to_new = pose.compose(&current.inverse());

@@ -7,9 +7,9 @@
 //! ([`tasks`]), and the RLBench-like environment and demo recorder ([`env`], [`demos`]).
 
 pub mod camera;
+pub mod demos;
 pub mod env;
 mod error;
-pub mod demos;
 pub mod gripper;
 pub mod motion;
 pub mod scene;

@@ -154,7 +154,8 @@ impl<'a> Planner<'a> {
         for (part_pose, handle) in self.gripper.swept_parts(scene, pose) {
             let shape = scene.world.colliders[handle].shape();
             for (_, other) in scene.world.intersect_shape(part_pose, shape, filter) {
-                let hit = parry::query::contact(&part_pose, shape, other.position(), other.shape(), 0.0);
+                let hit =
+                    parry::query::contact(&part_pose, shape, other.position(), other.shape(), 0.0);
                 if let Ok(Some(contact)) = hit
                     && contact.dist < -PENETRATION_TOLERANCE
                 {
@@ -194,7 +195,11 @@ impl<'a> Planner<'a> {
 
     /// A path from the gripper's pose to `target`: straight when collisions are ignored,
     /// else straight if free, else lift-move-descend at the lowest free height.
-    pub fn plan(&self, target: &Pose, ignore_collisions: bool) -> std::result::Result<Vec<Pose>, MotionFailure> {
+    pub fn plan(
+        &self,
+        target: &Pose,
+        ignore_collisions: bool,
+    ) -> std::result::Result<Vec<Pose>, MotionFailure> {
         let bounds = Bounds::RLBENCH;
         if !bounds.contains(target.translation) {
             return Err(MotionFailure::OutsideWorkspace(target.translation));
@@ -248,7 +253,10 @@ pub fn execute(
     on_frame: &mut dyn FnMut(&Scene, &Gripper, FrameInfo),
 ) -> std::result::Result<(), MotionFailure> {
     let path = Planner::new(scene, gripper).plan(&action.pose, action.ignore_collisions)?;
-    let times: Vec<f32> = path.windows(2).map(|w| segment_time(&w[0], &w[1])).collect();
+    let times: Vec<f32> = path
+        .windows(2)
+        .map(|w| segment_time(&w[0], &w[1]))
+        .collect();
     let total: f32 = times.iter().sum();
     let frame_dt = STEPS_PER_FRAME as f32 * PHYSICS_DT;
     let info = |twist| FrameInfo {
@@ -288,7 +296,11 @@ pub fn execute(
     }
     if change || moves {
         let hold = gripper.pose(scene);
-        let steps = if change { GRIPPER_STEPS } else { STEPS_PER_FRAME };
+        let steps = if change {
+            GRIPPER_STEPS
+        } else {
+            STEPS_PER_FRAME
+        };
         for _ in 0..steps {
             gripper.drive_to(scene, &hold);
             scene.step(1);

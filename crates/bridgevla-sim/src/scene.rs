@@ -10,8 +10,8 @@ use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rapier3d::prelude::{
     ColliderBuilder, ColliderHandle, FixedJointBuilder, ImpulseJointHandle, MotorModel,
-    PhysicsWorld,
-    PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder, RigidBodyHandle, SharedShape,
+    PhysicsWorld, PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder, RigidBodyHandle,
+    SharedShape,
 };
 
 /// Height of the table's top surface (m), as in RLBench.
@@ -177,7 +177,11 @@ impl Scene {
             "floor",
             BodyKind::Fixed,
             Pose::from_translation(Vec3::new(0.0, 0.0, -0.05)),
-            &[Part::cuboid(Vec3::new(4.0, 4.0, 0.05), Vec3::ZERO, FLOOR_COLOUR)],
+            &[Part::cuboid(
+                Vec3::new(4.0, 4.0, 0.05),
+                Vec3::ZERO,
+                FLOOR_COLOUR,
+            )],
         );
         scene.add_object(
             "table",
@@ -259,7 +263,9 @@ impl Scene {
 
     /// Linear speed of object `index` (m/s).
     pub fn speed(&self, index: usize) -> f32 {
-        self.world.bodies[self.objects[index].body].linvel().length()
+        self.world.bodies[self.objects[index].body]
+            .linvel()
+            .length()
     }
 
     /// A prismatic joint: object `moving` slides along `axis` (in `base`'s frame) within
@@ -281,9 +287,11 @@ impl Scene {
             .contacts_enabled(false);
         joint = match spring {
             // Force-based, so that `k` is a physical stiffness in N/m.
-            Some(k) => joint
-                .motor_model(MotorModel::ForceBased)
-                .motor_position(0.0, k, 0.15 * k.sqrt()),
+            Some(k) => {
+                joint
+                    .motor_model(MotorModel::ForceBased)
+                    .motor_position(0.0, k, 0.15 * k.sqrt())
+            }
             None => joint.motor_velocity(0.0, 5.0),
         };
         let (a, b) = (self.objects[base].body, self.objects[moving].body);
@@ -364,13 +372,7 @@ impl Scene {
 
 /// A random pose on the table: position `(x, y)` in the given ranges at height `z`
 /// and a yaw in `[-yaw, yaw]`.
-pub fn table_pose(
-    rng: &mut impl rand::Rng,
-    x: [f32; 2],
-    y: [f32; 2],
-    z: f32,
-    yaw: f32,
-) -> Pose {
+pub fn table_pose(rng: &mut impl rand::Rng, x: [f32; 2], y: [f32; 2], z: f32, yaw: f32) -> Pose {
     let px = rng.random_range(x[0]..=x[1]);
     let py = rng.random_range(y[0]..=y[1]);
     let a = if yaw > 0.0 {

@@ -33,7 +33,10 @@ pub fn run_tasks(args: &TasksArgs) -> Result<()> {
         let example = t.instructions(0).into_iter().next().unwrap_or_default();
         println!("{:<30} {:>10}  {example}", t.name(), t.variations());
     }
-    println!("{} tasks; `bridgevla tasks --json` lists every phrasing", tasks.len());
+    println!(
+        "{} tasks; `bridgevla tasks --json` lists every phrasing",
+        tasks.len()
+    );
     Ok(())
 }
 
@@ -159,8 +162,9 @@ pub fn run_show(args: &ShowArgs) -> Result<()> {
     for (r, &frame) in rows.iter().enumerate() {
         for (c, cam) in episode.frames[frame].cameras.iter().enumerate() {
             let bytes: Vec<u8> = cam.rgb.data.iter().flatten().copied().collect();
-            let tile = image::RgbImage::from_raw(cam.rgb.width as u32, cam.rgb.height as u32, bytes)
-                .context("internal error: image buffer size mismatch")?;
+            let tile =
+                image::RgbImage::from_raw(cam.rgb.width as u32, cam.rgb.height as u32, bytes)
+                    .context("internal error: image buffer size mismatch")?;
             let (x, y) = (c as u32 * (w + gap), r as u32 * (h + gap));
             image::imageops::replace(&mut sheet, &tile, x.into(), y.into());
         }

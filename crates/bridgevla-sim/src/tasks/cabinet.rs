@@ -35,10 +35,26 @@ impl Cabinet {
         let centre = Vec3::new(front_x + HALF.x, y, TABLE_TOP + HALF.z);
         let mut shell = vec![
             // back, sides, top, plinth
-            Part::cuboid(Vec3::new(WALL, HALF.y, HALF.z), Vec3::new(HALF.x - WALL, 0.0, 0.0), WOOD),
-            Part::cuboid(Vec3::new(HALF.x, WALL, HALF.z), Vec3::new(0.0, HALF.y - WALL, 0.0), WOOD),
-            Part::cuboid(Vec3::new(HALF.x, WALL, HALF.z), Vec3::new(0.0, -HALF.y + WALL, 0.0), WOOD),
-            Part::cuboid(Vec3::new(HALF.x, HALF.y, WALL), Vec3::new(0.0, 0.0, HALF.z - WALL), WOOD),
+            Part::cuboid(
+                Vec3::new(WALL, HALF.y, HALF.z),
+                Vec3::new(HALF.x - WALL, 0.0, 0.0),
+                WOOD,
+            ),
+            Part::cuboid(
+                Vec3::new(HALF.x, WALL, HALF.z),
+                Vec3::new(0.0, HALF.y - WALL, 0.0),
+                WOOD,
+            ),
+            Part::cuboid(
+                Vec3::new(HALF.x, WALL, HALF.z),
+                Vec3::new(0.0, -HALF.y + WALL, 0.0),
+                WOOD,
+            ),
+            Part::cuboid(
+                Vec3::new(HALF.x, HALF.y, WALL),
+                Vec3::new(0.0, 0.0, HALF.z - WALL),
+                WOOD,
+            ),
             Part::cuboid(
                 Vec3::new(HALF.x, HALF.y, PLINTH / 2.0),
                 Vec3::new(0.0, 0.0, -HALF.z + PLINTH / 2.0),
@@ -48,20 +64,45 @@ impl Cabinet {
         // Runners between the slots.
         for k in 1..3 {
             let z = -HALF.z + PLINTH + k as f32 * SLOT;
-            shell.push(Part::cuboid(Vec3::new(HALF.x, HALF.y, WALL), Vec3::new(0.0, 0.0, z), WOOD));
+            shell.push(Part::cuboid(
+                Vec3::new(HALF.x, HALF.y, WALL),
+                Vec3::new(0.0, 0.0, z),
+                WOOD,
+            ));
         }
-        let chest = scene.add_object("chest", BodyKind::Fixed, Pose::from_translation(centre), &shell);
+        let chest = scene.add_object(
+            "chest",
+            BodyKind::Fixed,
+            Pose::from_translation(centre),
+            &shell,
+        );
         let mut drawers = [0; 3];
         let mut closed = [Pose::IDENTITY; 3];
         for (k, name) in DRAWER_NAMES.iter().enumerate() {
             // Tray origin: centre of its floor's top face.
-            let local = Vec3::new(0.0, 0.0, -HALF.z + PLINTH + k as f32 * SLOT + 2.0 * WALL + 0.002);
+            let local = Vec3::new(
+                0.0,
+                0.0,
+                -HALF.z + PLINTH + k as f32 * SLOT + 2.0 * WALL + 0.002,
+            );
             let t = TRAY_HALF;
             let parts = [
                 Part::cuboid(Vec3::new(t.x, t.y, WALL), Vec3::new(0.0, 0.0, -WALL), WOOD),
-                Part::cuboid(Vec3::new(t.x, WALL, t.z), Vec3::new(0.0, t.y + WALL, t.z), WOOD),
-                Part::cuboid(Vec3::new(t.x, WALL, t.z), Vec3::new(0.0, -t.y - WALL, t.z), WOOD),
-                Part::cuboid(Vec3::new(WALL, t.y, t.z), Vec3::new(t.x + WALL, 0.0, t.z), WOOD),
+                Part::cuboid(
+                    Vec3::new(t.x, WALL, t.z),
+                    Vec3::new(0.0, t.y + WALL, t.z),
+                    WOOD,
+                ),
+                Part::cuboid(
+                    Vec3::new(t.x, WALL, t.z),
+                    Vec3::new(0.0, -t.y - WALL, t.z),
+                    WOOD,
+                ),
+                Part::cuboid(
+                    Vec3::new(WALL, t.y, t.z),
+                    Vec3::new(t.x + WALL, 0.0, t.z),
+                    WOOD,
+                ),
                 // Front panel, flush with the chest's front.
                 Part::cuboid(
                     Vec3::new(WALL, HALF.y - 2.0 * WALL, SLOT / 2.0 - 2.0 * WALL),
@@ -69,7 +110,11 @@ impl Cabinet {
                     FRONT,
                 ),
                 // Handle: a vertical bar on two stand-offs.
-                Part::cuboid(Vec3::new(0.01, 0.01, 0.035), handle_local() + Vec3::ZERO, HANDLE),
+                Part::cuboid(
+                    Vec3::new(0.01, 0.01, 0.035),
+                    handle_local() + Vec3::ZERO,
+                    HANDLE,
+                ),
                 Part::cuboid(
                     Vec3::new(0.01, 0.008, 0.006),
                     handle_local() + Vec3::new(0.02, 0.0, 0.029),
@@ -82,7 +127,8 @@ impl Cabinet {
                 ),
             ];
             let pose = Pose::from_translation(centre + local);
-            drawers[k] = scene.add_object(&format!("{name}_drawer"), BodyKind::Dynamic, pose, &parts);
+            drawers[k] =
+                scene.add_object(&format!("{name}_drawer"), BodyKind::Dynamic, pose, &parts);
             closed[k] = pose;
             scene.slide(chest, drawers[k], Vec3::NEG_X, local, [0.0, TRAVEL], None);
         }

@@ -3,18 +3,18 @@
 //! success on the physical state.
 
 mod cabinet;
-// mod close_jar;
-// mod insert_onto_square_peg;
-// mod meat_off_grill;
+mod close_jar;
+mod insert_onto_square_peg;
+mod meat_off_grill;
 mod open_drawer;
 mod place_block_in_plate;
 mod push_buttons;
-// mod put_groceries_in_cupboard;
-// mod put_item_in_drawer;
-// mod reach_and_drag;
+mod put_groceries_in_cupboard;
+mod put_item_in_drawer;
+mod reach_and_drag;
 mod slide_block_to_color_target;
 mod stack_blocks;
-// mod turn_tap;
+mod turn_tap;
 
 use crate::gripper::{Gripper, top_down};
 use crate::motion::Action;
@@ -44,24 +44,28 @@ pub trait Task: Send + Sync {
     fn instructions(&self, variation: usize) -> Vec<String>;
     /// Adds the task's objects to `scene` (which holds the floor and table; the gripper
     /// is added afterwards at [`crate::env::home_pose`]) and scripts the expert.
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng)
-    -> Result<TaskInstance>;
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance>;
 }
 
 /// Every task, in a fixed order.
 pub fn all() -> Vec<&'static dyn Task> {
     vec![
         &open_drawer::OpenDrawer,
-        // &put_item_in_drawer::PutItemInDrawer,
+        &put_item_in_drawer::PutItemInDrawer,
         &push_buttons::PushButtons,
         &stack_blocks::StackBlocks,
         &slide_block_to_color_target::SlideBlockToColorTarget,
-        // &close_jar::CloseJar,
-        // &meat_off_grill::MeatOffGrill,
-        // &turn_tap::TurnTap,
-        // &insert_onto_square_peg::InsertOntoSquarePeg,
-        // &put_groceries_in_cupboard::PutGroceriesInCupboard,
-        // &reach_and_drag::ReachAndDrag,
+        &close_jar::CloseJar,
+        &meat_off_grill::MeatOffGrill,
+        &turn_tap::TurnTap,
+        &insert_onto_square_peg::InsertOntoSquarePeg,
+        &put_groceries_in_cupboard::PutGroceriesInCupboard,
+        &reach_and_drag::ReachAndDrag,
         &place_block_in_plate::PlaceBlockInPlate,
     ]
 }
@@ -81,7 +85,9 @@ pub fn by_name(name: &str) -> Result<&'static dyn Task> {
 pub(crate) fn colours_with(first: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
     let mut rest: Vec<usize> = (0..COLOURS.len()).filter(|&c| c != first).collect();
     rest.shuffle(rng);
-    std::iter::once(first).chain(rest.into_iter().take(n - 1)).collect()
+    std::iter::once(first)
+        .chain(rest.into_iter().take(n - 1))
+        .collect()
 }
 
 /// A random entry of `options` other than `not`.
@@ -175,11 +181,6 @@ pub(crate) fn rests_at(
         && (z[0]..=z[1]).contains(&p.z)
 }
 
-/// The angle between object `index`'s local `axis` and the world's z axis (radians).
-pub(crate) fn tilt(scene: &Scene, index: usize, axis: Vec3) -> f32 {
-    (scene.pose(index).rotation * axis).angle_between(Vec3::Z)
-}
-
 /// Every phrasing from `templates`, `{}` replaced by `what`.
 pub(crate) fn phrasings(templates: &[&str], what: &[&str]) -> Vec<String> {
     templates
@@ -192,11 +193,6 @@ pub(crate) fn phrasings(templates: &[&str], what: &[&str]) -> Vec<String> {
             s
         })
         .collect()
-}
-
-/// The pose of object `index` (shorthand for experts and checks).
-pub(crate) fn pose_of(scene: &Scene, index: usize) -> Pose {
-    scene.pose(index)
 }
 
 #[cfg(test)]
@@ -219,7 +215,10 @@ mod tests {
             assert_eq!(by_name(name).unwrap().name(), name);
         }
         let err = by_name("fold_laundry").err().unwrap().to_string();
-        assert!(err.contains("fold_laundry") && err.contains("open_drawer"), "{err}");
+        assert!(
+            err.contains("fold_laundry") && err.contains("open_drawer"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -20,13 +20,26 @@ impl Task for OpenDrawer {
 
     fn instructions(&self, variation: usize) -> Vec<String> {
         phrasings(
-            &["open the {} drawer", "grip the {} handle and pull the {} drawer open", "slide the {} drawer open"],
+            &[
+                "open the {} drawer",
+                "grip the {} handle and pull the {} drawer open",
+                "slide the {} drawer open",
+            ],
             &[DRAWER_NAMES[variation], DRAWER_NAMES[variation]],
         )
     }
 
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
-        let cabinet = Cabinet::spawn(scene, rng.random_range(0.3..0.42), rng.random_range(-0.2..0.2));
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
+        let cabinet = Cabinet::spawn(
+            scene,
+            rng.random_range(0.3..0.42),
+            rng.random_range(-0.2..0.2),
+        );
         let expert = cabinet.open_actions(variation, TRAVEL - 0.02, false);
         Ok(TaskInstance {
             expert,

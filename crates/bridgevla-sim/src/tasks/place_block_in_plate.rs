@@ -2,7 +2,10 @@
 //! and two plates of different colours; the named block must end up resting on the
 //! named plate.
 
-use super::{Task, TaskInstance, block_yaw, other_than, phrasings, pick, place, rests_at, spread_positions, yaw};
+use super::{
+    Task, TaskInstance, block_yaw, other_than, phrasings, pick, place, rests_at, spread_positions,
+    yaw,
+};
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
@@ -19,7 +22,10 @@ const BLOCKS: [usize; 4] = [0, 1, 2, 3];
 const PLATES: [usize; 4] = [4, 5, 8, 6];
 
 fn split(variation: usize) -> (usize, usize) {
-    (BLOCKS[variation / PLATES.len()], PLATES[variation % PLATES.len()])
+    (
+        BLOCKS[variation / PLATES.len()],
+        PLATES[variation % PLATES.len()],
+    )
 }
 
 impl Task for PlaceBlockInPlate {
@@ -43,16 +49,26 @@ impl Task for PlaceBlockInPlate {
         )
     }
 
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
         let (b, p) = split(variation);
         let other_block = other_than(rng, &BLOCKS, b);
         let other_plate = other_than(rng, &PLATES, p);
         let spots = spread_positions(rng, 4, [0.0, 0.5], [-0.35, 0.35], 0.2)?;
         let mut block = 0;
         let mut plate_at = Vec3::ZERO;
-        for (i, (colour, is_plate)) in [(b, false), (other_block, false), (p, true), (other_plate, true)]
-            .into_iter()
-            .enumerate()
+        for (i, (colour, is_plate)) in [
+            (b, false),
+            (other_block, false),
+            (p, true),
+            (other_plate, true),
+        ]
+        .into_iter()
+        .enumerate()
         {
             let at = spots[i];
             if is_plate {
@@ -61,7 +77,12 @@ impl Task for PlaceBlockInPlate {
                     &format!("{}_plate", COLOURS[colour].0),
                     BodyKind::Fixed,
                     pose,
-                    &[Part::cylinder(PLATE_HALF, PLATE_RADIUS, Vec3::ZERO, COLOURS[colour].1)],
+                    &[Part::cylinder(
+                        PLATE_HALF,
+                        PLATE_RADIUS,
+                        Vec3::ZERO,
+                        COLOURS[colour].1,
+                    )],
                 );
                 if i == 2 {
                     plate_at = pose.translation;
@@ -73,7 +94,11 @@ impl Task for PlaceBlockInPlate {
                     &format!("{}_block", COLOURS[colour].0),
                     BodyKind::Dynamic,
                     pose,
-                    &[Part::cuboid(Vec3::splat(BLOCK), Vec3::ZERO, COLOURS[colour].1)],
+                    &[Part::cuboid(
+                        Vec3::splat(BLOCK),
+                        Vec3::ZERO,
+                        COLOURS[colour].1,
+                    )],
                 );
                 if i == 0 {
                     block = index;
@@ -88,7 +113,14 @@ impl Task for PlaceBlockInPlate {
         Ok(TaskInstance {
             expert,
             success: Box::new(move |scene, gripper| {
-                rests_at(scene, gripper, block, plate_at, PLATE_RADIUS - 0.01, [top, top + BLOCK + 0.01])
+                rests_at(
+                    scene,
+                    gripper,
+                    block,
+                    plate_at,
+                    PLATE_RADIUS - 0.01,
+                    [top, top + BLOCK + 0.01],
+                )
             }),
         })
     }

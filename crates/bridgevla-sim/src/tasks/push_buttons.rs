@@ -29,12 +29,21 @@ impl Task for PushButtons {
 
     fn instructions(&self, variation: usize) -> Vec<String> {
         phrasings(
-            &["push the {} button", "press the {} button", "press down the {} button"],
+            &[
+                "push the {} button",
+                "press the {} button",
+                "press down the {} button",
+            ],
             &[COLOURS[BUTTONS[variation]].0],
         )
     }
 
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
         let colours = colours_with(BUTTONS[variation], 3, rng);
         let spots = spread_positions(rng, 3, [0.05, 0.45], [-0.3, 0.3], 0.15)?;
         let mut target = (0, 0.0, Vec3::ZERO);
@@ -43,14 +52,23 @@ impl Task for PushButtons {
                 &format!("{}_button_housing", COLOURS[colour].0),
                 BodyKind::Fixed,
                 Pose::from_translation(at.with_z(TABLE_TOP + HOUSING_HALF)),
-                &[Part::cuboid(Vec3::new(0.04, 0.04, HOUSING_HALF), Vec3::ZERO, [0.3, 0.3, 0.3])],
+                &[Part::cuboid(
+                    Vec3::new(0.04, 0.04, HOUSING_HALF),
+                    Vec3::ZERO,
+                    [0.3, 0.3, 0.3],
+                )],
             );
             let rest = TABLE_TOP + 2.0 * HOUSING_HALF + CAP_HALF + 0.001;
             let cap = scene.add_object(
                 &format!("{}_button", COLOURS[colour].0),
                 BodyKind::Dynamic,
                 Pose::from_translation(at.with_z(rest)),
-                &[Part::cylinder(CAP_HALF, CAP_RADIUS, Vec3::ZERO, COLOURS[colour].1)],
+                &[Part::cylinder(
+                    CAP_HALF,
+                    CAP_RADIUS,
+                    Vec3::ZERO,
+                    COLOURS[colour].1,
+                )],
             );
             scene.slide(
                 housing,

@@ -38,9 +38,18 @@ impl Task for SlideBlockToColorTarget {
         )
     }
 
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
         // The block sits in the middle of the table; the targets lie around it.
-        let block_at = Vec3::new(rng.random_range(0.15..0.35), rng.random_range(-0.1..0.1), 0.0);
+        let block_at = Vec3::new(
+            rng.random_range(0.15..0.35),
+            rng.random_range(-0.1..0.1),
+            0.0,
+        );
         let offset = rng.random_range(0.0..std::f32::consts::TAU);
         let mut goal = Vec3::ZERO;
         for (k, &colour) in TARGETS.iter().enumerate() {
@@ -63,8 +72,15 @@ impl Task for SlideBlockToColorTarget {
         let block = scene.add_object(
             "block",
             BodyKind::Dynamic,
-            Pose::new(Quat::from_rotation_z(push_yaw), block_at.with_z(TABLE_TOP + BLOCK)),
-            &[Part::cuboid(Vec3::splat(BLOCK), Vec3::ZERO, [0.9, 0.9, 0.9])],
+            Pose::new(
+                Quat::from_rotation_z(push_yaw),
+                block_at.with_z(TABLE_TOP + BLOCK),
+            ),
+            &[Part::cuboid(
+                Vec3::splat(BLOCK),
+                Vec3::ZERO,
+                [0.9, 0.9, 0.9],
+            )],
         );
         // Closed fingers (x half 0.01) touch the block's back face; push until the
         // block's centre is on the target.
@@ -81,7 +97,9 @@ impl Task for SlideBlockToColorTarget {
             expert,
             success: Box::new(move |scene, _| {
                 let p = scene.pose(block).translation;
-                (p.x - goal.x).abs() < TARGET && (p.y - goal.y).abs() < TARGET && p.z < TABLE_TOP + 2.0 * BLOCK
+                (p.x - goal.x).abs() < TARGET
+                    && (p.y - goal.y).abs() < TARGET
+                    && p.z < TABLE_TOP + 2.0 * BLOCK
             }),
         })
     }

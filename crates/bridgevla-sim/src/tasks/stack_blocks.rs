@@ -1,7 +1,10 @@
 //! stack_blocks (RLBench, two high): put the named block on top of the other block of
 //! its pair; a third block is a distractor.
 
-use super::{Task, TaskInstance, block_yaw, colours_with, phrasings, pick, place, rests_at, spread_positions, yaw};
+use super::{
+    Task, TaskInstance, block_yaw, colours_with, phrasings, pick, place, rests_at,
+    spread_positions, yaw,
+};
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
@@ -35,10 +38,21 @@ impl Task for StackBlocks {
         )
     }
 
-    fn build(&self, scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
         let moved_colour = MOVED[variation];
         let mut colours = vec![moved_colour, BASE];
-        colours.extend(colours_with(moved_colour, 4, rng).into_iter().filter(|c| *c != BASE).skip(1).take(1));
+        colours.extend(
+            colours_with(moved_colour, 4, rng)
+                .into_iter()
+                .filter(|c| *c != BASE)
+                .skip(1)
+                .take(1),
+        );
         let spots = spread_positions(rng, 3, [0.0, 0.5], [-0.35, 0.35], 0.15)?;
         let mut indices = Vec::new();
         for (colour, at) in colours.iter().zip(&spots) {
@@ -50,7 +64,11 @@ impl Task for StackBlocks {
                 &format!("{}_block", COLOURS[*colour].0),
                 BodyKind::Dynamic,
                 pose,
-                &[Part::cuboid(Vec3::splat(BLOCK), Vec3::ZERO, COLOURS[*colour].1)],
+                &[Part::cuboid(
+                    Vec3::splat(BLOCK),
+                    Vec3::ZERO,
+                    COLOURS[*colour].1,
+                )],
             ));
         }
         let (moved, base) = (indices[0], indices[1]);
@@ -64,7 +82,14 @@ impl Task for StackBlocks {
             expert,
             success: Box::new(move |scene, gripper| {
                 let top = base_at.z + 2.0 * BLOCK;
-                rests_at(scene, gripper, moved, scene.pose(base).translation, 0.02, [top - 0.01, top + 0.01])
+                rests_at(
+                    scene,
+                    gripper,
+                    moved,
+                    scene.pose(base).translation,
+                    0.02,
+                    [top - 0.01, top + 0.01],
+                )
             }),
         })
     }

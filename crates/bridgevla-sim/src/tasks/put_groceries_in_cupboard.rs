@@ -1,0 +1,156 @@
+//! put_groceries_in_cupboard (RLBench): grasp the named grocery item from the side,
+//! lift it and put it on the cupboard's shelf (open front facing the robot).
+
+use super::{Task, TaskInstance, held, phrasings};
+use crate::Result;
+use crate::gripper::side_on;
+use crate::motion::Action;
+use crate::scene::{BodyKind, Part, Scene, TABLE_TOP};
+use bridgevla_geom::Pose;
+use glam::Vec3;
+use rand::Rng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+pub struct PutGroceriesInCupboard;
+
+/// Name, colour, half extents (the fingers close across y, which is at most 3.2 cm).
+const GROCERIES: [(&str, [f32; 3], Vec3); 5] = [
+    ("soup", [0.8, 0.1, 0.1], Vec3::new(0.025, 0.025, 0.045)),
+    ("spam", [0.2, 0.3, 0.8], Vec3::new(0.035, 0.022, 0.04)),
+    ("sugar", [0.95, 0.95, 0.9], Vec3::new(0.02, 0.03, 0.05)),
+    ("coffee", [0.35, 0.2, 0.1], Vec3::new(0.025, 0.025, 0.055)),
+    ("mustard", [0.95, 0.8, 0.1], Vec3::new(0.02, 0.028, 0.06)),
+];
+const SHELF_HEIGHT: f32 = 0.22;
+const INNER: Vec3 = Vec3::new(0.1, 0.2, 0.1);
+const WALL: f32 = 0.01;
+
+impl Task for PutGroceriesInCupboard {
+    fn name(&self) -> &'static str {
+        "put_groceries_in_cupboard"
+    }
+
+    fn variations(&self) -> usize {
+        GROCERIES.len()
+    }
+
+    fn instructions(&self, variation: usize) -> Vec<String> {
+        phrasings(
+            &[
+                "put the {} in the cupboard",
+                "pick up the {} and place it in the cupboard",
+                "move the {} to the bottom shelf",
+            ],
+            &[GROCERIES[variation].0],
+        )
+    }
+
+    fn build(
+        &self,
+        scene: &mut Scene,
+        variation: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskInstance> {
+        // Cupboard: floor (the shelf), roof, back and sides, raised on legs.
+        let front_x = rng.random_range(0.4..0.48);
+        let y = rng.random_range(-0.15..0.15);
+        let shelf = Vec3::new(front_x + INNER.x, y, TABLE_TOP + SHELF_HEIGHT);
+        let white = [0.85, 0.85, 0.8];
+        let parts = [
+            Part::cuboid(
+                Vec3::new(INNER.x, INNER.y + WALL, WALL),
+                Vec3::new(0.0, 0.0, -WALL),
+                white,
+            ),
+            Part::cuboid(
+                Vec3::new(INNER.x, INNER.y + WALL, WALL),
+                Vec3::new(0.0, 0.0, 2.0 * INNER.z + WALL),
+                white,
+            ),
+            Part::cuboid(
+                Vec3::new(WALL, INNER.y + WALL, INNER.z + WALL),
+                Vec3::new(INNER.x + WALL, 0.0, INNER.z),
+                white,
+            ),
+            Part::cuboid(
+                Vec3::new(INNER.x, WALL, INNER.z),
+                Vec3::new(0.0, INNER.y + WALL, INNER.z),
+                white,
+            ),
+            Part::cuboid(
+                Vec3::new(INNER.x, WALL, INNER.z),
+                Vec3::new(0.0, -INNER.y - WALL, INNER.z),
+                white,
+            ),
+            // A solid stand under the shelf.
+            Part::cuboid(
+                Vec3::new(INNER.x, INNER.y, SHELF_HEIGHT / 2.0 - WALL),
+                Vec3::new(0.0, 0.0, -SHELF_HEIGHT / 2.0 - WALL),
+                [0.5, 0.5, 0.48],
+            ),
+        ];
+        scene.add_object(
+            "cupboard",
+            BodyKind::Fixed,
+            Pose::from_translation(shelf),
+            &parts,
+        );
+        // The named item and two others stand in a row on the table in front of it,
+        // 20 cm apart so that the palm passes between them.
+        let mut names: Vec<usize> = (0..GROCERIES.len()).filter(|&g| g != variation).collect();
+        names.shuffle(rng);
+        names.truncate(2);
+        names.insert(rng.random_range(0..=2), variation);
+        let y0 = rng.random_range(-0.1..0.1);
+        let mut item = 0;
+        for (slot, &g) in names.iter().enumerate() {
+            let (name, colour, half) = GROCERIES[g];
+            let at = Vec3::new(
+                rng.random_range(0.0..0.2),
+                y0 + (slot as f32 - 1.0) * 0.2,
+                TABLE_TOP + half.z,
+            );
+            let part = if name == "soup" || name == "coffee" {
+                Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
+            } else {
+                Part::cuboid(half, Vec3::ZERO, colour)
+            };
+            let index =
+                scene.add_object(name, BodyKind::Dynamic, Pose::from_translation(at), &[part]);
+            if g == variation {
+                item = index;
+            }
+        }
+        let half = GROCERIES[variation].2;
+        let at = scene.pose(item).translation;
+        // Side grasp 1 cm below the top, so the palm clears the table.
+        let grasp = at.with_z((at.z + half.z - 0.02).max(TABLE_TOP + 0.045));
+        let lift_z = shelf.z + (grasp.z - (at.z - half.z)) + 0.015;
+        let inside = Vec3::new(shelf.x - 0.01, shelf.y, lift_z);
+        let front = Vec3::new(front_x - 0.12, shelf.y, lift_z);
+        let expert = vec![
+            Action::new(side_on(grasp - Vec3::X * 0.1, 0.0, false), true, false),
+            Action::new(side_on(grasp, 0.0, false), false, false),
+            Action::new(
+                side_on(grasp.with_z(lift_z + 0.05), 0.0, false),
+                false,
+                false,
+            ),
+            Action::new(side_on(front, 0.0, false), false, false),
+            Action::new(side_on(inside, 0.0, false), true, false),
+            Action::new(side_on(front, 0.0, false), true, false),
+        ];
+        Ok(TaskInstance {
+            expert,
+            success: Box::new(move |scene, gripper| {
+                let p = scene.pose(item).translation - shelf;
+                !held(gripper, item)
+                    && p.x.abs() < INNER.x
+                    && p.y.abs() < INNER.y
+                    && (0.0..2.0 * INNER.z).contains(&p.z)
+                    && scene.speed(item) < 0.05
+            }),
+        })
+    }
+}
