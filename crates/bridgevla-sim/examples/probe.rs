@@ -12,6 +12,7 @@ fn main() {
             println!("  {} {:?}", o.name, env.scene.pose(i).translation);
         }
     }
+    let v: usize = args.get(3).map_or(v, |s| s.parse().unwrap());
     let demo = bridgevla_sim::record_expert(task, v, seed, 128).unwrap();
     println!(
         "{:?} frames {} success {} failure {:?} in {:?}",

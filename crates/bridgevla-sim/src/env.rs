@@ -230,3 +230,96 @@ pub fn record_expert(task: &str, variation: usize, seed: u64, camera_size: usize
         failure: env.failure().map(str::to_string),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gripper::top_down;
+    use rand::Rng;
+
+    #[test]
+    fn bad_requests_are_reported() {
+        let err = Env::new("no_such_task", 0, 0, 32)
+            .err()
+            .map(|e| e.to_string());
+        assert!(err.is_some_and(|e| e.contains("no_such_task")));
+        let err = Env::new("open_drawer", 99, 0, 32)
+            .err()
+            .map(|e| e.to_string());
+        assert!(
+            err.is_some_and(|e| e.contains("99") && e.contains("0..3")),
+            ""
+        );
+        let err = Env::new("open_drawer", 0, 0, 4)
+            .err()
+            .map(|e| e.to_string());
+        assert!(err.is_some_and(|e| e.contains("4 px")));
+        let err = Action::from_vector([0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0]);
+        assert!(err.is_err_and(|e| e.to_string().contains("NaN")));
+    }
+
+    #[test]
+    fn out_of_workspace_target_ends_the_episode() {
+        let mut env = Env::new("stack_blocks", 0, 1, 16).unwrap();
+        let action = Action::new(top_down(Vec3::new(2.0, 0.0, 1.0), 0.0), true, false);
+        let outcome = env.step(&action);
+        assert!(outcome.done && !outcome.success);
+        assert!(
+            outcome
+                .failure
+                .is_some_and(|f| f.contains("outside the workspace"))
+        );
+    }
+
+    #[test]
+    fn recording_is_deterministic() {
+        let a = record_expert("slide_block_to_color_target", 1, 5, 16).unwrap();
+        let b = record_expert("slide_block_to_color_target", 1, 5, 16).unwrap();
+        assert_eq!(a.episode, b.episode);
+    }
+
+    /// Doing nothing, or moving at random, does not pass any task's success check.
+    #[test]
+    fn idle_and_random_policies_fail() {
+        let bounds = bridgevla_geom::Bounds::RLBENCH;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for task in tasks::all() {
+            for seed in 0..2u64 {
+                let mut idle = Env::new(task.name(), 0, seed, 16).unwrap();
+                let stay = Action::new(idle.gripper.pose(&idle.scene), true, false);
+                for _ in 0..3 {
+                    idle.step(&stay);
+                }
+                assert!(
+                    !idle.success(),
+                    "{} seed {seed}: idle policy succeeded",
+                    task.name()
+                );
+                let mut random = Env::new(task.name(), 0, seed, 16).unwrap();
+                for _ in 0..6 {
+                    let p = Vec3::new(
+                        rng.random_range(bounds.min().x..bounds.max().x),
+                        rng.random_range(bounds.min().y..bounds.max().y),
+                        rng.random_range(crate::scene::TABLE_TOP..bounds.max().z),
+                    );
+                    let q = glam::Quat::from_euler(
+                        glam::EulerRot::XYZ,
+                        rng.random_range(-3.1..3.1),
+                        rng.random_range(-1.5..1.5),
+                        rng.random_range(-3.1..3.1),
+                    );
+                    let action =
+                        Action::new(Pose::new(q, p), rng.random_bool(0.5), rng.random_bool(0.5));
+                    if random.step(&action).done {
+                        break;
+                    }
+                }
+                assert!(
+                    !random.success(),
+                    "{} seed {seed}: random policy succeeded",
+                    task.name()
+                );
+            }
+        }
+    }
+}

@@ -169,6 +169,11 @@ impl Scene {
         let mut world = PhysicsWorld::new();
         world.gravity = Vec3::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = PHYSICS_DT;
+        // Recycled contacts stay stale for up to 5 cm of relative motion (the default
+        // `normalized_contact_recycle_distance`): a ring dropped over a peg then hangs
+        // in the air on the contacts of a moment before. Centimetre-scale objects need
+        // fresh contacts every step.
+        world.integration_parameters.contact_recycling = false;
         let mut scene = Self {
             world,
             objects: Vec::new(),
@@ -246,6 +251,15 @@ impl Scene {
             id,
         });
         self.objects.len() - 1
+    }
+
+    /// Sets the friction coefficient of every part of object `index` (default 0.9).
+    pub fn set_friction(&mut self, index: usize, friction: f32) {
+        for &c in &self.objects[index].colliders {
+            if let Some(collider) = self.world.colliders.get_mut(c) {
+                collider.set_friction(friction);
+            }
+        }
     }
 
     /// The index of the object called `name`.

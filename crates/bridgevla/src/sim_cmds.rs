@@ -102,7 +102,12 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
         &args.out,
         &|task, outcome| {
             if let EpisodeOutcome::Failed(reason) = outcome {
-                bar.println(format!("expert failed on {task}: {reason}"));
+                let line = format!("expert failed on {task}: {reason}");
+                if bar.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    bar.println(line);
+                }
             }
             bar.inc(1);
         },

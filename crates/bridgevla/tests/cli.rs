@@ -286,3 +286,95 @@ fn render_an_episode_frame() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("frame 3"));
     std::fs::remove_dir_all(&root).ok();
 }
+
+#[test]
+fn tasks_gen_show_and_resume() {
+    let out = bridgevla().args(["tasks", "--json"]).output().unwrap();
+    assert!(out.status.success());
+    let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<&str> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        names.len() >= 12 && names.contains(&"open_drawer"),
+        "{names:?}"
+    );
+
+    let dir = temp_dir("gen");
+    let report = dir.join("report.json");
+    let gen_demos = || {
+        bridgevla()
+            .args([
+                "gen",
+                "--tasks",
+                "push_buttons,stack_blocks",
+                "--episodes",
+                "2",
+            ])
+            .args(["--image-size", "32", "--out"])
+            .arg(dir.join("data"))
+            .arg("--report")
+            .arg(&report)
+            .output()
+            .unwrap()
+    };
+    let out = gen_demos();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    for task in ["push_buttons", "stack_blocks"] {
+        assert_eq!(json["tasks"][task]["episodes"], 2, "{json}");
+        assert_eq!(json["tasks"][task]["expert_success"], 2, "{json}");
+    }
+    let episode = dir.join("data/stack_blocks/all_variations/episodes/episode1");
+    let written = std::fs::metadata(episode.join("episode.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    // A second run keeps what is there.
+    let out = gen_demos();
+    assert!(out.status.success());
+    let kept = std::fs::metadata(episode.join("episode.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(written, kept);
+
+    let sheet = dir.join("sheet.png");
+    let out = bridgevla()
+        .args(["show", "--episode"])
+        .arg(&episode)
+        .arg("--out")
+        .arg(&sheet)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = image::open(&sheet).unwrap().to_rgb8();
+    // Four camera columns; frame 0 plus the expert's keyframes as rows.
+    assert_eq!(img.width(), 4 * 32 + 3 * 3);
+    assert!(img.height() >= 3 * 32, "{}", img.height());
+
+    let out = bridgevla()
+        .args(["gen", "--tasks", "fold_laundry", "--out"])
+        .arg(dir.join("bad"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("fold_laundry") && err.contains("open_drawer"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -102,10 +102,13 @@ impl Task for InsertOntoSquarePeg {
         Ok(TaskInstance {
             expert,
             success: Box::new(move |scene, gripper| {
-                let p = scene.pose(ring).translation;
+                // Around the peg (within the hole's play on each axis) and lowered.
+                let p = scene.pose(ring).translation - peg_at;
+                let play = HOLE - PEG_HALF.x + 0.003;
                 !super::held(gripper, ring)
-                    && (p.truncate() - peg_at.truncate()).length() < HOLE - PEG_HALF.x + 0.002
-                    && p.z < peg_top - 0.01
+                    && p.x.abs() < play
+                    && p.y.abs() < play
+                    && p.z + peg_at.z < peg_top - 0.01
             }),
         })
     }

@@ -81,7 +81,7 @@ impl Task for ReachAndDrag {
         let stick_yaw = rng.random_range(-0.3..0.3f32);
         let stick_at = Vec3::new(
             rng.random_range(0.05..0.15),
-            rng.random_range(-0.4..-0.35),
+            rng.random_range(-0.32..-0.28),
             TABLE_TOP + STICK_HALF.z,
         );
         let stick_pose = Pose::new(Quat::from_rotation_z(stick_yaw), stick_at);
