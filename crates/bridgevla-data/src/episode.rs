@@ -258,61 +258,125 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
 
 /// Reads an episode folder written by [`write_episode`].
 pub fn read_episode(dir: &Path) -> Result<Episode> {
-    let path = dir.join("episode.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    let meta: EpisodeMeta = serde_json::from_str(&text).map_err(|e| DataError::Inconsistent {
-        path: path.clone(),
-        message: format!("episode.json is malformed or truncated: {e}"),
-    })?;
-    if meta.format != FORMAT {
-        return Err(DataError::Inconsistent {
-            path,
-            message: format!("unknown format '{}' (expected {FORMAT})", meta.format),
-        });
+    let lazy = LazyEpisode::open(dir)?;
+    let mut episode = lazy.episode.clone();
+    for (i, frame) in episode.frames.iter_mut().enumerate() {
+        frame.cameras = lazy.cameras(i)?;
     }
-    let mut frames = Vec::with_capacity(meta.frames.len());
-    for (i, f) in meta.frames.iter().enumerate() {
-        if f.cameras.len() != meta.cameras.len() {
-            return Err(DataError::Inconsistent {
+    Ok(episode)
+}
+
+/// An episode whose low-dimensional stream is in memory and whose images stay on
+/// disk until a frame is asked for (a trainer touches a few frames of many episodes).
+#[derive(Debug, Clone)]
+pub struct LazyEpisode {
+    pub dir: PathBuf,
+    /// Every frame, with empty `cameras`.
+    pub episode: Episode,
+    cameras: Vec<Vec<Camera>>,
+}
+
+impl LazyEpisode {
+    /// Reads and checks `episode.json` in `dir`.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let path = dir.join("episode.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+        let meta: EpisodeMeta =
+            serde_json::from_str(&text).map_err(|e| DataError::Inconsistent {
                 path: path.clone(),
-                message: format!(
+                message: format!("episode.json is malformed or truncated: {e}"),
+            })?;
+        if meta.format != FORMAT {
+            return Err(DataError::Inconsistent {
+                path,
+                message: format!("unknown format '{}' (expected {FORMAT})", meta.format),
+            });
+        }
+        let bad = |message: String| DataError::Inconsistent {
+            path: path.clone(),
+            message,
+        };
+        let mut frames = Vec::with_capacity(meta.frames.len());
+        let mut cameras = Vec::with_capacity(meta.frames.len());
+        for (i, f) in meta.frames.iter().enumerate() {
+            if f.cameras.len() != meta.cameras.len() {
+                return Err(bad(format!(
                     "frame {i} lists {} cameras, the episode {}",
                     f.cameras.len(),
                     meta.cameras.len()
-                ),
+                )));
+            }
+            let mut cams = Vec::with_capacity(f.cameras.len());
+            for (name, c) in meta.cameras.iter().zip(&f.cameras) {
+                let m = glam::Mat4::from_cols_array_2d(&c.extrinsics).transpose();
+                cams.push(Camera {
+                    width: c.width,
+                    height: c.height,
+                    intrinsics: Intrinsics::from_matrix(c.intrinsics)
+                        .map_err(|e| bad(format!("frame {i} camera {name}: {e}")))?,
+                    extrinsics: Pose::from_matrix(&m)
+                        .map_err(|e| bad(format!("frame {i} camera {name} extrinsics: {e}")))?,
+                    near: c.near,
+                    far: c.far,
+                });
+            }
+            cameras.push(cams);
+            frames.push(Frame {
+                gripper_pose: Pose::from_xyz_quat(f.gripper_pose)
+                    .map_err(|e| bad(format!("frame {i} gripper pose: {e}")))?,
+                gripper_open: f.gripper_open,
+                joint_velocities: f.joint_velocities.clone(),
+                ignore_collisions: f.ignore_collisions,
+                cameras: Vec::new(),
             });
         }
-        let mut cams = Vec::new();
-        for (name, c) in meta.cameras.iter().zip(&f.cameras) {
-            let (w, h) = (c.width, c.height);
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            episode: Episode {
+                task: meta.task,
+                variation: meta.variation,
+                instructions: meta.instructions,
+                seed: meta.seed,
+                camera_names: meta.cameras,
+                frames,
+            },
+            cameras,
+        })
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.episode.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.episode.frames.is_empty()
+    }
+
+    /// Reads every camera's images of frame `i`.
+    pub fn cameras(&self, i: usize) -> Result<Vec<CameraFrame>> {
+        let cams = self.cameras.get(i).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "{}: frame {i} of an episode with {} frames",
+                self.dir.display(),
+                self.len()
+            ))
+        })?;
+        let dir = &self.dir;
+        let mut out = Vec::with_capacity(cams.len());
+        for (name, camera) in self.episode.camera_names.iter().zip(cams) {
+            let (w, h) = (camera.width, camera.height);
             let rgb = load_png(&dir.join(format!("{name}_rgb/{i}.png")), w, h)?;
             let depth = load_png(&dir.join(format!("{name}_depth/{i}.png")), w, h)?
                 .into_iter()
-                .map(|p| decode_depth(p, c.near, c.far))
+                .map(|p| decode_depth(p, camera.near, camera.far))
                 .collect();
             let mask = load_png(&dir.join(format!("{name}_mask/{i}.png")), w, h)?
                 .into_iter()
                 .map(|p| p[0] as u32 + 256 * p[1] as u32 + 65536 * p[2] as u32)
                 .collect();
-            let m = glam::Mat4::from_cols_array_2d(&c.extrinsics).transpose();
-            let camera = Camera {
-                width: w,
-                height: h,
-                intrinsics: Intrinsics::from_matrix(c.intrinsics).map_err(|e| {
-                    DataError::Inconsistent {
-                        path: path.clone(),
-                        message: format!("frame {i} camera {name}: {e}"),
-                    }
-                })?,
-                extrinsics: Pose::from_matrix(&m).map_err(|e| DataError::Inconsistent {
-                    path: path.clone(),
-                    message: format!("frame {i} camera {name} extrinsics: {e}"),
-                })?,
-                near: c.near,
-                far: c.far,
-            };
-            cams.push(CameraFrame {
-                camera,
+            out.push(CameraFrame {
+                camera: camera.clone(),
                 rgb: RgbImage {
                     width: w,
                     height: h,
@@ -326,27 +390,17 @@ pub fn read_episode(dir: &Path) -> Result<Episode> {
                 mask,
             });
         }
-        frames.push(Frame {
-            gripper_pose: Pose::from_xyz_quat(f.gripper_pose).map_err(|e| {
-                DataError::Inconsistent {
-                    path: path.clone(),
-                    message: format!("frame {i} gripper pose: {e}"),
-                }
-            })?,
-            gripper_open: f.gripper_open,
-            joint_velocities: f.joint_velocities.clone(),
-            ignore_collisions: f.ignore_collisions,
-            cameras: cams,
-        });
+        Ok(out)
     }
-    Ok(Episode {
-        task: meta.task,
-        variation: meta.variation,
-        instructions: meta.instructions,
-        seed: meta.seed,
-        camera_names: meta.cameras,
-        frames,
-    })
+
+    /// The model's input cloud at frame `i` (all cameras fused, cropped to `bounds`).
+    pub fn cloud(&self, i: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
+        let cams = self.cameras(i)?;
+        let mut cloud = fuse(cams.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
+            .map_err(|e| DataError::Invalid(format!("{} frame {i}: {e}", self.dir.display())))?;
+        cloud.crop(bounds);
+        Ok(cloud)
+    }
 }
 
 #[cfg(test)]

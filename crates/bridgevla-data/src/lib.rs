@@ -5,7 +5,7 @@ pub mod episode;
 mod error;
 pub mod keyframes;
 
-pub use episode::{CameraFrame, Episode, Frame, read_episode, write_episode};
+pub use episode::{CameraFrame, Episode, Frame, LazyEpisode, read_episode, write_episode};
 pub use error::DataError;
 pub use keyframes::{keyframes, training_pairs};
 

@@ -235,7 +235,6 @@ pub fn record_expert(task: &str, variation: usize, seed: u64, camera_size: usize
 mod tests {
     use super::*;
     use crate::gripper::top_down;
-    use rand::Rng;
 
     #[test]
     fn bad_requests_are_reported() {
@@ -281,7 +280,6 @@ mod tests {
     /// Doing nothing, or moving at random, does not pass any task's success check.
     #[test]
     fn idle_and_random_policies_fail() {
-        let bounds = bridgevla_geom::Bounds::RLBENCH;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         for task in tasks::all() {
             for seed in 0..2u64 {
@@ -297,19 +295,7 @@ mod tests {
                 );
                 let mut random = Env::new(task.name(), 0, seed, 16).unwrap();
                 for _ in 0..6 {
-                    let p = Vec3::new(
-                        rng.random_range(bounds.min().x..bounds.max().x),
-                        rng.random_range(bounds.min().y..bounds.max().y),
-                        rng.random_range(crate::scene::TABLE_TOP..bounds.max().z),
-                    );
-                    let q = glam::Quat::from_euler(
-                        glam::EulerRot::XYZ,
-                        rng.random_range(-3.1..3.1),
-                        rng.random_range(-1.5..1.5),
-                        rng.random_range(-3.1..3.1),
-                    );
-                    let action =
-                        Action::new(Pose::new(q, p), rng.random_bool(0.5), rng.random_bool(0.5));
+                    let action = crate::motion::random_action(&mut rng);
                     if random.step(&action).done {
                         break;
                     }

@@ -78,6 +78,26 @@ impl Action {
     }
 }
 
+/// A uniformly random action: a position in the workspace above the table, any
+/// orientation, random gripper state and collision flag (the "random" reference policy).
+pub fn random_action(rng: &mut impl rand::Rng) -> Action {
+    use std::f32::consts::{FRAC_PI_2, PI};
+    let b = Bounds::RLBENCH;
+    let (lo, hi) = (b.min(), b.max());
+    let p = Vec3::new(
+        rng.random_range(lo.x..hi.x),
+        rng.random_range(lo.y..hi.y),
+        rng.random_range(crate::scene::TABLE_TOP..hi.z),
+    );
+    let q = Quat::from_euler(
+        glam::EulerRot::XYZ,
+        rng.random_range(-PI..PI),
+        rng.random_range(-FRAC_PI_2..FRAC_PI_2),
+        rng.random_range(-PI..PI),
+    );
+    Action::new(Pose::new(q, p), rng.random_bool(0.5), rng.random_bool(0.5))
+}
+
 /// Why an action could not be carried out (the episode ends as a failure).
 #[derive(Debug, Clone, PartialEq)]
 pub enum MotionFailure {

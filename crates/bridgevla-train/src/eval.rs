@@ -1,0 +1,156 @@
+//! The evaluation protocol: per task, `episodes` episodes for each of `seeds` seeds,
+//! at most 25 keyframe actions each, binary success; mean and standard deviation of
+//! the per-seed success rates. Episodes run in parallel.
+
+use crate::policy::{Policy, Prediction};
+use crate::{Result, TrainError};
+use bridgevla_sim::env::MAX_ACTIONS;
+use bridgevla_sim::{Action, Env, Task};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// What acts in the episodes.
+pub enum Agent<'a> {
+    /// A trained model.
+    Model(&'a Policy),
+    /// The scripted expert (the upper reference point).
+    Expert,
+    /// Stays where it is.
+    Noop,
+    /// Uniformly random poses, gripper states and collision flags.
+    Random,
+}
+
+/// Per-task results.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TaskResult {
+    pub success_mean: f64,
+    pub success_std: f64,
+    pub episodes: usize,
+    /// Success rate of each seed.
+    pub per_seed: Vec<f64>,
+}
+
+/// `{"tasks": {"<task>": {...}}, "mean": f}`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct EvalReport {
+    pub tasks: BTreeMap<String, TaskResult>,
+    pub mean: f64,
+}
+
+/// The simulator seed of evaluation episode `episode` of `seed` (disjoint from the
+/// demo seeds of `bridgevla gen`, which hash the task name).
+pub fn eval_seed(seed: usize, episode: usize) -> u64 {
+    0x00e7_a100_0000_0000 | ((seed as u64) << 20) | episode as u64
+}
+
+/// One episode; `first_prediction` receives the model's first prediction (for pictures).
+pub fn run_episode(
+    agent: &Agent,
+    task: &dyn Task,
+    variation: usize,
+    sim_seed: u64,
+    camera_size: usize,
+    first_prediction: Option<&mut Option<Prediction>>,
+) -> Result<bool> {
+    let mut env = Env::new(task.name(), variation, sim_seed, camera_size)?;
+    let instruction = env.instructions().into_iter().next().unwrap_or_default();
+    let expert = env.expert_actions().to_vec();
+    let mut rng = ChaCha8Rng::seed_from_u64(sim_seed ^ 0x5eed);
+    let mut keep = first_prediction;
+    for k in 0..MAX_ACTIONS {
+        let action = match agent {
+            Agent::Model(policy) => {
+                let prediction = policy.act(&env.observe(), &instruction)?;
+                let action = prediction.action;
+                if let Some(slot) = keep.take() {
+                    *slot = Some(prediction);
+                }
+                action
+            }
+            Agent::Expert => match expert.get(k) {
+                Some(a) => *a,
+                None => break,
+            },
+            Agent::Noop => Action::new(env.gripper.pose(&env.scene), env.gripper.open, false),
+            Agent::Random => bridgevla_sim::motion::random_action(&mut rng),
+        };
+        if env.step(&action).done {
+            break;
+        }
+    }
+    Ok(env.success())
+}
+
+/// Evaluates `agent` on `tasks`. Writes `<task>.png` (views and heatmaps of the first
+/// prediction of the first episode) into `pictures` for a model agent.
+pub fn evaluate(
+    agent: &Agent,
+    tasks: &[&'static dyn Task],
+    episodes: usize,
+    seeds: usize,
+    camera_size: usize,
+    pictures: Option<&Path>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<EvalReport> {
+    if episodes == 0 || seeds == 0 {
+        return Err(TrainError::Invalid(format!(
+            "episodes ({episodes}) and seeds ({seeds}) must be at least 1"
+        )));
+    }
+    let jobs: Vec<(usize, usize, usize)> = (0..tasks.len())
+        .flat_map(|t| (0..seeds).flat_map(move |s| (0..episodes).map(move |e| (t, s, e))))
+        .collect();
+    let outcomes: Vec<(usize, usize, bool)> = jobs
+        .par_iter()
+        .map(|&(t, s, e)| {
+            let task = tasks[t];
+            let variation = (e + s * episodes) % task.variations();
+            let mut first = None;
+            let want_picture = pictures.is_some() && s == 0 && e == 0;
+            let slot = if want_picture { Some(&mut first) } else { None };
+            let ok = run_episode(agent, task, variation, eval_seed(s, e), camera_size, slot)?;
+            if let (Some(dir), Some(p)) = (pictures, first) {
+                crate::plot::views_with_heatmaps(
+                    &dir.join(format!("{}.png", task.name())),
+                    &[(&p.views[0], &p.heatmaps[0]), (&p.views[1], &p.heatmaps[1])],
+                )?;
+            }
+            progress();
+            Ok((t, s, ok))
+        })
+        .collect::<Result<_>>()?;
+    let mut tasks_out = BTreeMap::new();
+    for (t, task) in tasks.iter().enumerate() {
+        let per_seed: Vec<f64> = (0..seeds)
+            .map(|s| {
+                let wins = outcomes
+                    .iter()
+                    .filter(|o| o.0 == t && o.1 == s && o.2)
+                    .count();
+                wins as f64 / episodes as f64
+            })
+            .collect();
+        let mean = per_seed.iter().sum::<f64>() / seeds as f64;
+        let var = per_seed.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / seeds as f64;
+        tasks_out.insert(
+            task.name().to_string(),
+            TaskResult {
+                success_mean: mean,
+                success_std: var.sqrt(),
+                episodes: episodes * seeds,
+                per_seed,
+            },
+        );
+    }
+    let mean =
+        tasks_out.values().map(|r| r.success_mean).sum::<f64>() / tasks_out.len().max(1) as f64;
+    Ok(EvalReport {
+        tasks: tasks_out,
+        mean,
+    })
+}

@@ -1,0 +1,149 @@
+//! One sample -> what the network sees and must predict in both passes.
+//!
+//! Pass 1 renders the whole workspace cube; pass 2 renders the cloud zoomed by 4
+//! around the ground truth plus uniform noise (+-0.1 cube units, the reference's
+//! training recipe). The cloud and target are first moved together by one random
+//! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees).
+
+use crate::Result;
+use crate::samples::Sample;
+use bridgevla_geom::heatmap::target_heatmaps;
+use bridgevla_geom::{
+    Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Renderer, RigidAugmentation,
+    RotationBins, ViewImage, WorldPoint, Zoom,
+};
+use bridgevla_model::{PaliGemma, PaliGemmaConfig, PromptTokenizer};
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Standard deviation of the ground-truth Gaussians (pixels), as the reference.
+pub const SIGMA: f32 = 1.5;
+/// Noise on the pass-2 zoom centre during training (cube units).
+pub const ZOOM_NOISE: f32 = 0.1;
+
+/// The network inputs and labels of one sample.
+#[derive(Debug, Clone)]
+pub struct Inputs {
+    /// `[V, 3, S, S]` per pass.
+    pub pixels: [Tensor; 2],
+    /// Target probability maps `[V, S, S]` per pass.
+    pub targets: [Tensor; 2],
+    /// The pass-2 target's pixel in each view (where the action heads read features).
+    pub points: Vec<PixelCoord>,
+    pub rotation: [usize; 3],
+    pub gripper: u32,
+    pub collision: u32,
+    pub prompt: Vec<u32>,
+}
+
+/// Turns samples into [`Inputs`].
+#[derive(Debug, Clone)]
+pub struct Preparer {
+    pub renderer: Renderer,
+    pub bounds: Bounds,
+    pub augmentation: RigidAugmentation,
+    pub bins: RotationBins,
+    pub tokenizer: PromptTokenizer,
+    pub device: Device,
+}
+
+impl Preparer {
+    pub fn new(
+        config: &PaliGemmaConfig,
+        tokenizer: PromptTokenizer,
+        device: &Device,
+    ) -> Result<Self> {
+        Ok(Self {
+            renderer: Renderer::new(config.vision.image_size),
+            bounds: Bounds::RLBENCH,
+            augmentation: RigidAugmentation::default(),
+            bins: RotationBins::new(config.bridgevla.rotation_bins)?,
+            tokenizer,
+            device: device.clone(),
+        })
+    }
+
+    /// The views of a cube-space cloud as pixel values `[V, 3, S, S]`, and the images.
+    pub fn views(&self, cloud: &PointCloud<Cube>) -> Result<(Tensor, [ViewImage; 3])> {
+        let images = self.renderer.render(cloud);
+        let size = self.renderer.size();
+        let planes = images
+            .iter()
+            .map(|v| PaliGemma::pixels_from_rgb(&v.rgb, size, &self.device))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok((Tensor::stack(&planes, 0)?, images))
+    }
+
+    fn targets(&self, point: CubePoint) -> Result<Tensor> {
+        let size = self.renderer.size();
+        let maps = target_heatmaps(&self.renderer, point, SIGMA)?;
+        let values: Vec<f32> = maps.into_iter().flat_map(|m| m.into_values()).collect();
+        Ok(Tensor::from_vec(values, (3, size, size), &self.device)?)
+    }
+
+    /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
+    pub fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (cloud, pose) = self.augmentation.apply(
+            &sample.cloud,
+            &sample.target.pose,
+            &self.bounds,
+            rng.random(),
+        );
+        let mut cloud = cloud;
+        cloud.crop(&self.bounds);
+        let cube = cloud.to_cube(&self.bounds);
+        let target = self.bounds.to_cube(WorldPoint(pose.translation));
+        let (pixels1, _) = self.views(&cube)?;
+        let targets1 = self.targets(target)?;
+        let mut noise = || rng.random_range(-ZOOM_NOISE..=ZOOM_NOISE);
+        let centre = CubePoint(target.0 + glam::Vec3::new(noise(), noise(), noise()));
+        let zoom = Zoom::around(centre);
+        let zoomed_target = zoom.apply(target);
+        let (pixels2, _) = self.views(&cube.zoomed(&zoom))?;
+        let targets2 = self.targets(zoomed_target)?;
+        let q = pose.rotation;
+        let rotation = self.bins.quat_to_bins(DQuat::from_xyzw(
+            q.x as f64, q.y as f64, q.z as f64, q.w as f64,
+        ))?;
+        Ok(Inputs {
+            pixels: [pixels1, pixels2],
+            targets: [targets1, targets2],
+            points: self.renderer.project(zoomed_target).to_vec(),
+            rotation,
+            gripper: u32::from(sample.target.gripper_open),
+            collision: u32::from(sample.target.ignore_collisions),
+            prompt: self.tokenizer.encode(&sample.instruction)?,
+        })
+    }
+}
+
+/// A batch of [`Inputs`] stacked along a new first axis.
+pub struct Batch {
+    pub pixels: [Tensor; 2],
+    pub targets: [Tensor; 2],
+    pub points: Vec<Vec<PixelCoord>>,
+    pub rotation: Vec<[usize; 3]>,
+    pub gripper: Vec<u32>,
+    pub collision: Vec<u32>,
+    pub prompts: Vec<Vec<u32>>,
+}
+
+impl Batch {
+    pub fn stack(items: &[Inputs]) -> Result<Self> {
+        let stack = |f: &dyn Fn(&Inputs) -> &Tensor| -> Result<Tensor> {
+            let parts: Vec<&Tensor> = items.iter().map(f).collect();
+            Ok(Tensor::stack(&parts, 0)?)
+        };
+        Ok(Self {
+            pixels: [stack(&|i| &i.pixels[0])?, stack(&|i| &i.pixels[1])?],
+            targets: [stack(&|i| &i.targets[0])?, stack(&|i| &i.targets[1])?],
+            points: items.iter().map(|i| i.points.clone()).collect(),
+            rotation: items.iter().map(|i| i.rotation).collect(),
+            gripper: items.iter().map(|i| i.gripper).collect(),
+            collision: items.iter().map(|i| i.collision).collect(),
+            prompts: items.iter().map(|i| i.prompt.clone()).collect(),
+        })
+    }
+}

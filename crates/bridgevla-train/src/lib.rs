@@ -1,0 +1,24 @@
+//! `bridgevla-train`: learning BridgeVLA from demonstrations and measuring it.
+//!
+//! - [`samples`]: training samples from episodes on disk (keyframes, demo
+//!   augmentation, fused clouds, targets).
+//! - [`inputs`]: one sample -> the two passes' views, target heatmaps and labels
+//!   (joint rigid augmentation, zoom around the target plus noise).
+//! - [`optim`]: AdamW with a saveable state, warmup + cosine schedule, clipping.
+//! - [`train`]: the training loop, run folders, checkpoints and resume.
+//! - [`policy`]: coarse-to-fine inference, observation -> action.
+//! - [`eval`]: the evaluation protocol against `bridgevla-sim`.
+
+mod error;
+pub mod eval;
+pub mod inputs;
+pub mod optim;
+pub mod plot;
+pub mod policy;
+pub mod samples;
+pub mod train;
+
+pub use error::TrainError;
+pub use policy::Policy;
+
+pub type Result<T, E = TrainError> = std::result::Result<T, E>;

@@ -1,0 +1,103 @@
+//! Coarse-to-fine inference: observation -> cloud -> three views -> pass 1 ->
+//! translation -> zoom -> pass 2 -> the full action. The one function the
+//! evaluator, the server and users call.
+
+use crate::inputs::Preparer;
+use crate::{Result, TrainError};
+use bridgevla_geom::camera::fuse;
+use bridgevla_geom::heatmap::decode;
+use bridgevla_geom::{CubePoint, Heatmap, Pose, Quat, ViewImage, Zoom};
+use bridgevla_model::{BridgeVla, PromptTokenizer};
+use bridgevla_sim::{Action, Observation};
+use candle_core::{D, Device, Tensor};
+use std::path::Path;
+
+/// A trained BridgeVLA ready to act.
+pub struct Policy {
+    pub model: BridgeVla,
+    pub preparer: Preparer,
+}
+
+/// An action and what led to it, for pictures.
+pub struct Prediction {
+    pub action: Action,
+    /// The rendered views of pass 1 and pass 2.
+    pub views: [[ViewImage; 3]; 2],
+    /// The predicted probability maps of both passes.
+    pub heatmaps: [[Heatmap; 3]; 2],
+}
+
+impl Policy {
+    pub fn new(model: BridgeVla, tokenizer: PromptTokenizer, device: &Device) -> Result<Self> {
+        let preparer = Preparer::new(model.config(), tokenizer, device)?;
+        Ok(Self { model, preparer })
+    }
+
+    /// Loads a checkpoint folder (`config.json`, `model.safetensors`, `tokenizer.json`).
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let (model, _) = BridgeVla::from_dir(dir, device, false, 0)?;
+        let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
+        Self::new(model, tokenizer, device)
+    }
+
+    fn pass(&self, pixels: &Tensor, prompt: &[u32]) -> Result<(Tensor, [Heatmap; 3])> {
+        let out = self.model.pass(&pixels.unsqueeze(0)?, &[prompt.to_vec()])?;
+        let size = self.preparer.renderer.size();
+        let mut maps = Vec::with_capacity(3);
+        for v in 0..3 {
+            let logits: Vec<f32> = out.heatmaps.get(0)?.get(v)?.flatten_all()?.to_vec1()?;
+            maps.push(Heatmap::new(size, logits)?.softmax());
+        }
+        let maps: [Heatmap; 3] = maps
+            .try_into()
+            .map_err(|_| TrainError::Invalid("expected three heatmaps".into()))?;
+        Ok((out.tokens, maps))
+    }
+
+    /// The action for `observation` under `instruction`.
+    pub fn act(&self, observation: &Observation, instruction: &str) -> Result<Prediction> {
+        let p = &self.preparer;
+        let mut cloud = fuse(
+            observation
+                .cameras
+                .iter()
+                .map(|c| (&c.camera, &c.depth, &c.rgb)),
+        )?;
+        cloud.crop(&p.bounds);
+        if cloud.is_empty() {
+            return Err(TrainError::Invalid(
+                "the observation has no point inside the workspace".into(),
+            ));
+        }
+        let cube = cloud.to_cube(&p.bounds);
+        let prompt = p.tokenizer.encode(instruction)?;
+        let (pixels1, views1) = p.views(&cube)?;
+        let (_, maps1) = self.pass(&pixels1, &prompt)?;
+        let coarse = decode(&maps1)?.point;
+        let zoom = Zoom::around(coarse);
+        let (pixels2, views2) = p.views(&cube.zoomed(&zoom))?;
+        let (tokens, maps2) = self.pass(&pixels2, &prompt)?;
+        let fine = decode(&maps2)?.point;
+        let points = vec![p.renderer.project(fine).to_vec()];
+        let heads = self.model.actions(&tokens, &points, None, false)?;
+        let mut bins = [0usize; 3];
+        for (axis, logits) in heads.rotation.iter().enumerate() {
+            bins[axis] = logits.argmax(D::Minus1)?.get(0)?.to_scalar::<u32>()? as usize;
+        }
+        let q = p.bins.bins_to_quat(bins)?;
+        let rotation = Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32);
+        let flag = |t: &Tensor| -> Result<bool> {
+            Ok(t.argmax(D::Minus1)?.get(0)?.to_scalar::<u32>()? == 1)
+        };
+        let world = p.bounds.to_world(CubePoint(zoom.invert(fine).0));
+        Ok(Prediction {
+            action: Action::new(
+                Pose::new(rotation, world.0),
+                flag(&heads.gripper)?,
+                flag(&heads.collision)?,
+            ),
+            views: [views1, views2],
+            heatmaps: [maps1, maps2],
+        })
+    }
+}

@@ -1,0 +1,134 @@
+//! Training samples from episodes on disk: keyframes by the reference heuristic, demo
+//! augmentation (every 10th frame also starts a chain), the collision flag read from
+//! the frame before each keyframe.
+
+use crate::{Result, TrainError};
+use bridgevla_data::{Episode, LazyEpisode, keyframes, training_pairs};
+use bridgevla_geom::{Bounds, PointCloud, Pose, World};
+use std::path::Path;
+
+/// What the policy must output for one observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Target {
+    pub pose: Pose,
+    pub gripper_open: bool,
+    pub ignore_collisions: bool,
+}
+
+/// One training pair: observation frame -> target keyframe of an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pair {
+    pub episode: usize,
+    pub observation: usize,
+    pub keyframe: usize,
+}
+
+/// A loaded sample.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    pub cloud: PointCloud<World>,
+    pub instruction: String,
+    pub target: Target,
+}
+
+/// The episodes of some tasks and their training pairs, images left on disk.
+pub struct Dataset {
+    pub tasks: Vec<String>,
+    pub episodes: Vec<LazyEpisode>,
+    pub pairs: Vec<Pair>,
+    /// Pair indices per task (same order as `tasks`), for task-uniform sampling.
+    pub by_task: Vec<Vec<usize>>,
+}
+
+impl Dataset {
+    /// Opens up to `max_episodes` episodes (all when `None`) of each task under `root`
+    /// (`<root>/<task>/all_variations/episodes/episode<N>`).
+    pub fn open(root: &Path, tasks: &[String], max_episodes: Option<usize>) -> Result<Self> {
+        let mut episodes = Vec::new();
+        let mut pairs = Vec::new();
+        let mut by_task = Vec::new();
+        for task in tasks {
+            let mut mine = Vec::new();
+            let mut index = 0;
+            let mut found = 0;
+            loop {
+                if max_episodes.is_some_and(|m| found >= m) {
+                    break;
+                }
+                let dir = Episode::dir(root, task, index);
+                if !dir.exists() {
+                    // Gaps are episodes the expert failed; stop after a long run of them.
+                    if index > found + 50 {
+                        break;
+                    }
+                    index += 1;
+                    continue;
+                }
+                let lazy = LazyEpisode::open(&dir)?;
+                let keys = keyframes(&lazy.episode.motion());
+                let e = episodes.len();
+                for (observation, keyframe) in training_pairs(&keys, lazy.len(), 10) {
+                    mine.push(pairs.len());
+                    pairs.push(Pair {
+                        episode: e,
+                        observation,
+                        keyframe,
+                    });
+                }
+                episodes.push(lazy);
+                found += 1;
+                index += 1;
+            }
+            if mine.is_empty() {
+                return Err(TrainError::Invalid(format!(
+                    "no episodes of task {task:?} under {} (expected {}); record some with `bridgevla gen`",
+                    root.display(),
+                    Episode::dir(root, task, 0).display()
+                )));
+            }
+            by_task.push(mine);
+        }
+        Ok(Self {
+            tasks: tasks.to_vec(),
+            episodes,
+            pairs,
+            by_task,
+        })
+    }
+
+    /// Number of episodes per task.
+    pub fn episodes_per_task(&self) -> Vec<usize> {
+        let mut counts = vec![0; self.tasks.len()];
+        for e in &self.episodes {
+            if let Some(t) = self.tasks.iter().position(|t| *t == e.episode.task) {
+                counts[t] += 1;
+            }
+        }
+        counts
+    }
+
+    /// Loads pair `index`: the cropped fused cloud of its observation frame, the first
+    /// instruction phrasing chosen by `phrasing`, and the keyframe's target.
+    pub fn sample(&self, index: usize, phrasing: usize, bounds: &Bounds) -> Result<Sample> {
+        let pair = self.pairs[index];
+        let lazy = &self.episodes[pair.episode];
+        let frames = &lazy.episode.frames;
+        let key = &frames[pair.keyframe];
+        // The flag that drove the motion into the keyframe is on the frame before it.
+        let before = &frames[pair.keyframe.saturating_sub(1)];
+        let instructions = &lazy.episode.instructions;
+        let instruction = instructions
+            .get(phrasing % instructions.len().max(1))
+            .cloned()
+            .unwrap_or_default();
+        Ok(Sample {
+            cloud: lazy.cloud(pair.observation, bounds)?,
+            instruction,
+            target: Target {
+                pose: key.gripper_pose,
+                gripper_open: key.gripper_open,
+                ignore_collisions: before.ignore_collisions,
+            },
+        })
+    }
+}

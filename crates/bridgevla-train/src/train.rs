@@ -1,0 +1,431 @@
+//! The fine-tuning loop and its run folder.
+//!
+//! ```text
+//! RUN/config.json         the TrainConfig (what `--resume` reads back)
+//! RUN/metrics.jsonl       one line per step: losses, learning rate, gradient norm, samples/s
+//! RUN/loss.png            loss curves
+//! RUN/checkpoint/         config.json, model.safetensors, tokenizer.json,
+//!                         optimizer.safetensors, state.json (written to a temporary
+//!                         folder, then swapped in: a kill -9 leaves the last whole one)
+//! ```
+//!
+//! The batch of step `s` depends only on the run seed and `s`, so a resumed run sees
+//! exactly the data the uninterrupted run would have.
+
+use crate::inputs::{Batch, Inputs, Preparer};
+use crate::optim::{AdamW, learning_rate};
+use crate::samples::Dataset;
+use crate::{Result, TrainError};
+use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss};
+use bridgevla_model::tokenizer::byte_level_tokenizer;
+use bridgevla_model::weights::LoadedParams;
+use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Everything that defines a run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainConfig {
+    pub data: PathBuf,
+    pub tasks: Vec<String>,
+    /// Demos per task to use (all when `None`).
+    pub demos: Option<usize>,
+    pub preset: String,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub weight_decay: f64,
+    pub clip: f64,
+    pub seed: u64,
+    pub save_every: usize,
+    /// Data-loading threads.
+    pub workers: usize,
+}
+
+impl TrainConfig {
+    /// Defaults for `preset` on the data in `data`.
+    pub fn new(data: PathBuf, tasks: Vec<String>, preset: &str) -> Self {
+        Self {
+            data,
+            tasks,
+            demos: None,
+            preset: preset.to_string(),
+            steps: 1000,
+            batch: 8,
+            lr: 3e-4,
+            warmup: 50,
+            weight_decay: 1e-4,
+            clip: 1.0,
+            seed: 0,
+            save_every: 100,
+            workers: 2,
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Invalid(m));
+        if self.tasks.is_empty() {
+            return bad("no tasks to train on".into());
+        }
+        if self.batch == 0 || self.steps == 0 || self.save_every == 0 {
+            return bad(format!(
+                "batch ({}), steps ({}) and save_every ({}) must be at least 1",
+                self.batch, self.steps, self.save_every
+            ));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad(format!("learning rate must be positive, got {}", self.lr));
+        }
+        Ok(())
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StepMetrics {
+    pub step: usize,
+    pub loss: f32,
+    pub heatmap: f32,
+    pub rotation: f32,
+    pub gripper: f32,
+    pub collision: f32,
+    pub lr: f64,
+    pub grad_norm: f32,
+    pub samples_per_s: f32,
+}
+
+/// The checkpoint folder of a run.
+pub fn checkpoint_dir(run: &Path) -> PathBuf {
+    run.join("checkpoint")
+}
+
+#[derive(Serialize, Deserialize)]
+struct CheckpointState {
+    step: usize,
+}
+
+fn mix(seed: u64, step: usize, item: usize) -> u64 {
+    let mut z = seed
+        ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (item as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The inputs of item `item` of step `step`: a task drawn uniformly, then a pair of it.
+fn make_item(
+    data: &Dataset,
+    prep: &Preparer,
+    seed: u64,
+    step: usize,
+    item: usize,
+) -> Result<Inputs> {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, step, item));
+    let task = rng.random_range(0..data.by_task.len());
+    let pairs = &data.by_task[task];
+    let pair = pairs[rng.random_range(0..pairs.len())];
+    let sample = data.sample(pair, rng.random_range(0..16), &prep.bounds)?;
+    prep.training(&sample, rng.random())
+}
+
+fn make_batch(data: &Dataset, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Batch> {
+    let items = (0..cfg.batch)
+        .map(|i| make_item(data, prep, cfg.seed, step, i))
+        .collect::<Result<Vec<_>>>()?;
+    Batch::stack(&items)
+}
+
+/// A model, its parameters and optimiser, at some step.
+struct State {
+    model: BridgeVla,
+    params: LoadedParams,
+    opt: AdamW,
+    tokenizer: PromptTokenizer,
+    step: usize,
+}
+
+fn fresh(cfg: &TrainConfig, device: &Device) -> Result<State> {
+    let config = preset::preset(&cfg.preset)?;
+    let tokenizer = byte_level_tokenizer()?;
+    if tokenizer.get_vocab_size(true) != config.text.vocab_size {
+        return Err(TrainError::Invalid(format!(
+            "preset {} has a vocabulary of {} tokens; training from scratch needs the byte-level one ({})",
+            cfg.preset,
+            config.text.vocab_size,
+            tokenizer.get_vocab_size(true)
+        )));
+    }
+    let (model, params) = BridgeVla::random(&config, cfg.seed, device, true)?;
+    let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    Ok(State {
+        tokenizer: PromptTokenizer::new(tokenizer, &config),
+        model,
+        params,
+        opt,
+        step: 0,
+    })
+}
+
+fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<State> {
+    let dir = checkpoint_dir(run);
+    let state_path = dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let saved: CheckpointState =
+        serde_json::from_str(&text).map_err(|e| TrainError::io(&state_path, e))?;
+    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
+    let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    opt.load(&dir.join("optimizer.safetensors"), saved.step)?;
+    Ok(State {
+        model,
+        params,
+        opt,
+        tokenizer,
+        step: saved.step,
+    })
+}
+
+fn save_checkpoint(run: &Path, state: &State) -> Result<()> {
+    let dir = checkpoint_dir(run);
+    let tmp = run.join("checkpoint.tmp");
+    let old = run.join("checkpoint.old");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    state.model.save(&state.params, &tmp)?;
+    let tok = tmp.join("tokenizer.json");
+    state
+        .tokenizer
+        .tokenizer()
+        .save(&tok, false)
+        .map_err(|e| TrainError::io(&tok, e))?;
+    state.opt.save(&tmp.join("optimizer.safetensors"))?;
+    let s = tmp.join("state.json");
+    std::fs::write(
+        &s,
+        serde_json::to_string(&CheckpointState { step: state.step }).unwrap_or_default(),
+    )
+    .map_err(|e| TrainError::io(&s, e))?;
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+        }
+        std::fs::rename(&dir, &old).map_err(|e| TrainError::io(&dir, e))?;
+    }
+    std::fs::rename(&tmp, &dir).map_err(|e| TrainError::io(&tmp, e))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Reads `metrics.jsonl`, keeping only steps before `before` (a resumed run redoes the rest).
+pub fn read_metrics(run: &Path, before: usize) -> Result<Vec<StepMetrics>> {
+    let path = run.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(Vec::new());
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<StepMetrics>(l).ok())
+        .filter(|m| m.step < before)
+        .collect())
+}
+
+fn write_metrics(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
+    let path = run.join("metrics.jsonl");
+    let mut text = String::new();
+    for m in metrics {
+        text.push_str(&serde_json::to_string(m).unwrap_or_default());
+        text.push('\n');
+    }
+    std::fs::write(&path, text).map_err(|e| TrainError::io(&path, e))
+}
+
+fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
+    let get = |f: fn(&StepMetrics) -> f32| metrics.iter().map(f).collect::<Vec<_>>();
+    crate::plot::loss_curves(
+        &run.join("loss.png"),
+        &[
+            ("total", [0, 0, 0], get(|m| m.loss)),
+            ("heatmap", [200, 30, 30], get(|m| m.heatmap)),
+            ("rotation", [30, 90, 200], get(|m| m.rotation)),
+            ("gripper", [30, 160, 60], get(|m| m.gripper)),
+            ("collision", [200, 140, 0], get(|m| m.collision)),
+        ],
+    )
+}
+
+/// What a caller sees of the run as it goes.
+pub trait Progress {
+    fn start(&mut self, first_step: usize, total: usize);
+    /// Called after every step; returning `false` stops the run there (as an
+    /// interruption would: what is after the last checkpoint is redone on resume).
+    fn step(&mut self, metrics: &StepMetrics) -> bool;
+    fn checkpoint(&mut self, step: usize);
+}
+
+/// Trains (or, when `RUN/checkpoint` exists and `resume`, continues) the run in `run`.
+pub fn train(
+    run: &Path,
+    cfg: &TrainConfig,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<Vec<StepMetrics>> {
+    cfg.check()?;
+    std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
+    let cfg_path = run.join("config.json");
+    let mut state = if resume && checkpoint_dir(run).join("state.json").is_file() {
+        restore(run, cfg, device)?
+    } else {
+        if checkpoint_dir(run).exists() && !resume {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run; pass --resume to continue it or choose another folder",
+                run.display()
+            )));
+        }
+        fresh(cfg, device)?
+    };
+    std::fs::write(
+        &cfg_path,
+        serde_json::to_string_pretty(cfg).unwrap_or_default(),
+    )
+    .map_err(|e| TrainError::io(&cfg_path, e))?;
+    let data = Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?;
+    let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;
+    let mut metrics = read_metrics(run, state.step)?;
+    write_metrics(run, &metrics)?;
+    let metrics_path = run.join("metrics.jsonl");
+    progress.start(state.step, cfg.steps);
+    let first = state.step;
+    let workers = cfg.workers.max(1);
+    let mut result = Ok(());
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Batch>)>(2 * workers);
+        for w in 0..workers {
+            let tx = tx.clone();
+            let (data, prep) = (&data, &prep);
+            scope.spawn(move || {
+                for step in (first + w..cfg.steps).step_by(workers) {
+                    if tx.send((step, make_batch(data, prep, cfg, step))).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let mut waiting: BTreeMap<usize, Result<Batch>> = BTreeMap::new();
+        let mut keep_going = true;
+        while keep_going && state.step < cfg.steps {
+            let batch = loop {
+                if let Some(b) = waiting.remove(&state.step) {
+                    break Some(b);
+                }
+                match rx.recv() {
+                    Ok((s, b)) => {
+                        waiting.insert(s, b);
+                    }
+                    Err(_) => break None,
+                }
+            };
+            let Some(batch) = batch else {
+                result = Err(TrainError::Invalid("the data loaders stopped early".into()));
+                break;
+            };
+            let started = Instant::now();
+            let outcome = batch.and_then(|b| train_step(&mut state, cfg, &b));
+            match outcome {
+                Ok(mut m) => {
+                    m.samples_per_s = cfg.batch as f32 / started.elapsed().as_secs_f32().max(1e-6);
+                    keep_going = progress.step(&m);
+                    if let Err(e) = append_line(
+                        &metrics_path,
+                        &serde_json::to_string(&m).unwrap_or_default(),
+                    ) {
+                        result = Err(e);
+                        break;
+                    }
+                    metrics.push(m);
+                }
+                Err(e) => {
+                    result = Err(e);
+                    break;
+                }
+            }
+            state.step += 1;
+            if state.step % cfg.save_every == 0 || state.step == cfg.steps {
+                let saved = save_checkpoint(run, &state).and_then(|()| plot(run, &metrics));
+                if let Err(e) = saved {
+                    result = Err(e);
+                    break;
+                }
+                progress.checkpoint(state.step);
+            }
+        }
+        // Unblock the loaders so that the scope can end.
+        drop(rx);
+    });
+    result?;
+    Ok(metrics)
+}
+
+fn train_step(state: &mut State, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
+    let model = &state.model;
+    let out1 = model.pass(&b.pixels[0], &b.prompts)?;
+    let h1 = heatmap_loss(&out1.heatmaps, &b.targets[0])?;
+    let out2 = model.pass(&b.pixels[1], &b.prompts)?;
+    let h2 = heatmap_loss(&out2.heatmaps, &b.targets[1])?;
+    let actions = model.actions(&out2.tokens, &b.points, Some(&b.rotation), true)?;
+    let targets = ActionTargets {
+        rotation: b.rotation.clone(),
+        gripper: b.gripper.clone(),
+        collision: b.collision.clone(),
+    };
+    let losses = bridgevla_loss((h1 + h2)?, &actions, &targets)?;
+    let loss = losses.total.to_scalar::<f32>()?;
+    if !loss.is_finite() {
+        return Err(TrainError::Invalid(format!(
+            "the loss became {loss} at step {}; lower the learning rate",
+            state.step
+        )));
+    }
+    let grads = losses.total.backward()?;
+    let norm = state.opt.grad_norm(&grads)?;
+    let scale = if norm > cfg.clip as f32 {
+        cfg.clip / norm as f64
+    } else {
+        1.0
+    };
+    let lr = learning_rate(state.step, cfg.steps, cfg.warmup, cfg.lr);
+    state.opt.update(&grads, lr, scale)?;
+    let scalar = |t: &candle_core::Tensor| t.to_scalar::<f32>();
+    Ok(StepMetrics {
+        step: state.step,
+        loss,
+        heatmap: scalar(&losses.heatmap)?,
+        rotation: scalar(&losses.rotation)?,
+        gripper: scalar(&losses.gripper)?,
+        collision: scalar(&losses.collision)?,
+        lr,
+        grad_norm: norm,
+        samples_per_s: 0.0,
+    })
+}
+
+fn append_line(path: &Path, line: &str) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| TrainError::io(path, e))?;
+    writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
+}

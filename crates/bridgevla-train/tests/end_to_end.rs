@@ -1,0 +1,119 @@
+//! A tiny run end to end: demos -> train -> checkpoint -> resume -> evaluate.
+
+use bridgevla_sim::demos::generate;
+use bridgevla_sim::task_by_name;
+use bridgevla_train::Policy;
+use bridgevla_train::eval::{Agent, evaluate};
+use bridgevla_train::train::{
+    Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, train,
+};
+use candle_core::Device;
+use std::path::PathBuf;
+
+/// Stops the run after step `stop_after` (an interruption).
+struct Quiet {
+    stop_after: usize,
+}
+impl Progress for Quiet {
+    fn start(&mut self, _: usize, _: usize) {}
+    fn step(&mut self, m: &StepMetrics) -> bool {
+        m.step < self.stop_after
+    }
+    fn checkpoint(&mut self, _: usize) {}
+}
+fn run_on() -> Quiet {
+    Quiet {
+        stop_after: usize::MAX,
+    }
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("bridgevla-e2e-{}-{name}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    dir
+}
+
+#[test]
+fn train_checkpoint_resume_evaluate() {
+    let data = temp("data");
+    let tasks = ["push_buttons", "stack_blocks"];
+    let list: Vec<_> = tasks.iter().map(|t| task_by_name(t).unwrap()).collect();
+    let report = generate(&list, 2, 0, 32, &data, &|_, _| {}).unwrap();
+    assert!(report.tasks.values().all(|t| t.expert_success == 2));
+
+    let mut cfg = TrainConfig::new(data.clone(), tasks.map(String::from).to_vec(), "tiny");
+    cfg.steps = 6;
+    cfg.batch = 2;
+    cfg.save_every = 2;
+    cfg.warmup = 2;
+    let device = Device::Cpu;
+
+    // Uninterrupted.
+    let whole = temp("whole");
+    let all = train(&whole, &cfg, false, &device, &mut run_on()).unwrap();
+    assert_eq!(all.len(), 6);
+    assert!(all.iter().all(|m| m.loss.is_finite() && m.loss > 0.0));
+    for file in ["config.json", "metrics.jsonl", "loss.png"] {
+        assert!(whole.join(file).is_file(), "{file}");
+    }
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "optimizer.safetensors",
+        "state.json",
+    ] {
+        assert!(checkpoint_dir(&whole).join(file).is_file(), "{file}");
+    }
+
+    // Interrupted after 5 steps (the last checkpoint is at 4), then resumed to 6.
+    let part = temp("part");
+    let cut = train(&part, &cfg, false, &device, &mut Quiet { stop_after: 4 }).unwrap();
+    assert_eq!(cut.len(), 5);
+    // A second fresh start on a used folder is refused.
+    assert!(train(&part, &cfg, false, &device, &mut run_on()).is_err());
+    // Metrics written after the checkpoint are dropped on resume.
+    let resumed = train(&part, &cfg, true, &device, &mut run_on()).unwrap();
+    assert_eq!(
+        resumed.iter().map(|m| m.step).collect::<Vec<_>>(),
+        (0..6).collect::<Vec<_>>()
+    );
+    let on_disk = read_metrics(&part, usize::MAX).unwrap();
+    assert_eq!(on_disk.len(), 6);
+    for (a, b) in all.iter().zip(&resumed) {
+        assert!(
+            (a.loss - b.loss).abs() <= 1e-4 * a.loss.abs(),
+            "step {}: {} vs {}",
+            a.step,
+            a.loss,
+            b.loss
+        );
+    }
+
+    // The checkpoint acts in the benchmark.
+    let policy = Policy::from_checkpoint(&checkpoint_dir(&part), &device).unwrap();
+    let pictures = temp("pictures");
+    std::fs::create_dir_all(&pictures).unwrap();
+    let report = evaluate(
+        &Agent::Model(&policy),
+        &list[..1],
+        1,
+        1,
+        32,
+        Some(&pictures),
+        &|| {},
+    )
+    .unwrap();
+    let r = &report.tasks["push_buttons"];
+    assert_eq!(r.episodes, 1);
+    assert!((0.0..=1.0).contains(&r.success_mean));
+    assert!(pictures.join("push_buttons.png").is_file());
+    // Reference points: the expert succeeds, doing nothing does not.
+    let expert = evaluate(&Agent::Expert, &list, 2, 1, 16, None, &|| {}).unwrap();
+    assert_eq!(expert.mean, 1.0);
+    let noop = evaluate(&Agent::Noop, &list, 2, 1, 16, None, &|| {}).unwrap();
+    assert_eq!(noop.mean, 0.0);
+    for dir in [data, whole, part, pictures] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
