@@ -11,7 +11,7 @@ use crate::{Result, SimError};
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::{Camera, DepthImage, Intrinsics, Pose, RgbImage};
 use glam::Vec3;
-use rapier3d::prelude::{QueryFilter, Ray};
+use rapier3d::prelude::{ColliderHandle, QueryFilter, Ray};
 
 /// RLBench's camera names, in the order episodes store them.
 pub const CAMERA_NAMES: [&str; 4] = ["front", "left_shoulder", "right_shoulder", "wrist"];
@@ -103,56 +103,205 @@ impl CameraRig {
     }
 
     /// Renders every camera: RGB, metric depth along the optical axis and object masks.
+    ///
+    /// Each collider is ray cast only over the pixels its bounding box covers on
+    /// screen, nearest boxes first, skipping pixels that already hold something nearer
+    /// than the box: the same nearest hit as casting every pixel's ray through the
+    /// scene's BVH ([`CameraRig::render_reference`]), several times faster.
     pub fn render(&self, scene: &Scene, gripper_pose: &Pose) -> Vec<CameraFrame> {
+        self.cameras(gripper_pose)
+            .into_iter()
+            .map(|camera| {
+                let (w, h) = (camera.width, camera.height);
+                let rays: Vec<Vec3> = (0..w * h)
+                    .map(|i| camera.pixel_ray((i % w) as f32, (i / w) as f32).1)
+                    .collect();
+                let origin = camera.extrinsics.translation;
+                let mut best = vec![f32::INFINITY; w * h];
+                let mut hits: Vec<Option<(ColliderHandle, Vec3)>> = vec![None; w * h];
+                let mut order: Vec<(f32, ColliderHandle)> = scene
+                    .world
+                    .colliders
+                    .iter()
+                    .map(|(handle, c)| (aabb_distance(origin, &c.compute_aabb()), handle))
+                    .collect();
+                order.sort_by(|a, b| a.0.total_cmp(&b.0));
+                for (near, handle) in order {
+                    let collider = &scene.world.colliders[handle];
+                    let aabb = collider.compute_aabb();
+                    let [u0, u1, v0, v1] = screen_rect(&camera, &aabb);
+                    // Cast in the shape's frame: one transform per collider, not per ray.
+                    let pose = collider.position();
+                    let inverse = pose.rotation.inverse();
+                    let local_origin = inverse * (origin - pose.translation);
+                    let shape = collider.shape();
+                    for v in v0..v1 {
+                        for u in u0..u1 {
+                            let i = v * w + u;
+                            if near >= best[i] {
+                                continue;
+                            }
+                            let ray = Ray::new(local_origin, inverse * rays[i]);
+                            if let Some(hit) = shape.cast_local_ray_and_get_normal(
+                                &ray,
+                                best[i].min(FAR * 4.0),
+                                true,
+                            ) && hit.time_of_impact < best[i]
+                            {
+                                best[i] = hit.time_of_impact;
+                                hits[i] = Some((handle, pose.rotation * hit.normal));
+                            }
+                        }
+                    }
+                }
+                self.shade(scene, camera, &rays, &best, &hits)
+            })
+            .collect()
+    }
+
+    /// The straightforward renderer: one BVH ray cast per pixel (the check for [`CameraRig::render`]).
+    pub fn render_reference(&self, scene: &Scene, gripper_pose: &Pose) -> Vec<CameraFrame> {
         let query = scene
             .world
             .query_pipeline_with_filter(QueryFilter::default());
         self.cameras(gripper_pose)
             .into_iter()
             .map(|camera| {
-                let n = camera.width * camera.height;
-                let mut rgb = vec![SKY; n];
-                let mut depth = vec![FAR; n];
-                let mut mask = vec![0u32; n];
-                let axis = camera.extrinsics.transform_vector(Vec3::Z);
-                for v in 0..camera.height {
-                    for u in 0..camera.width {
-                        let (origin, dir) = camera.pixel_ray(u as f32, v as f32);
-                        let ray = Ray::new(origin, dir);
-                        let max_toi = FAR / dir.dot(axis).max(1e-3);
-                        let Some((handle, hit)) =
-                            query.cast_ray_and_get_normal(&ray, max_toi, true)
-                        else {
-                            continue;
-                        };
-                        let z = hit.time_of_impact * dir.dot(axis);
-                        if z < NEAR {
-                            continue;
-                        }
-                        let i = v * camera.width + u;
-                        let data = scene.world.colliders[handle].user_data;
-                        let base = collider_colour(data);
-                        let shade = AMBIENT + DIFFUSE * hit.normal.dot(self.light).max(0.0);
-                        rgb[i] = base.map(|c| (f32::from(c) * shade).round().min(255.0) as u8);
-                        depth[i] = z.min(FAR);
-                        mask[i] = collider_object_id(data);
+                let (w, h) = (camera.width, camera.height);
+                let rays: Vec<Vec3> = (0..w * h)
+                    .map(|i| camera.pixel_ray((i % w) as f32, (i / w) as f32).1)
+                    .collect();
+                let origin = camera.extrinsics.translation;
+                let mut best = vec![f32::INFINITY; w * h];
+                let mut hits = vec![None; w * h];
+                for (i, dir) in rays.iter().enumerate() {
+                    let ray = Ray::new(origin, *dir);
+                    if let Some((handle, hit)) =
+                        query.cast_ray_and_get_normal(&ray, FAR * 4.0, true)
+                    {
+                        best[i] = hit.time_of_impact;
+                        hits[i] = Some((handle, hit.normal));
                     }
                 }
-                CameraFrame {
-                    rgb: RgbImage {
-                        width: camera.width,
-                        height: camera.height,
-                        data: rgb,
-                    },
-                    depth: DepthImage {
-                        width: camera.width,
-                        height: camera.height,
-                        data: depth,
-                    },
-                    mask,
-                    camera,
-                }
+                self.shade(scene, camera, &rays, &best, &hits)
             })
             .collect()
+    }
+
+    /// Colour, depth and mask images from the nearest hit per pixel.
+    fn shade(
+        &self,
+        scene: &Scene,
+        camera: Camera,
+        rays: &[Vec3],
+        best: &[f32],
+        hits: &[Option<(ColliderHandle, Vec3)>],
+    ) -> CameraFrame {
+        let n = camera.width * camera.height;
+        let mut rgb = vec![SKY; n];
+        let mut depth = vec![FAR; n];
+        let mut mask = vec![0u32; n];
+        let axis = camera.extrinsics.transform_vector(Vec3::Z);
+        for i in 0..n {
+            let Some((handle, normal)) = hits[i] else {
+                continue;
+            };
+            let z = best[i] * rays[i].dot(axis);
+            if !(NEAR..FAR).contains(&z) {
+                continue;
+            }
+            let data = scene.world.colliders[handle].user_data;
+            let shade = AMBIENT + DIFFUSE * normal.dot(self.light).max(0.0);
+            rgb[i] = collider_colour(data).map(|c| (f32::from(c) * shade).round().min(255.0) as u8);
+            depth[i] = z;
+            mask[i] = collider_object_id(data);
+        }
+        let (width, height) = (camera.width, camera.height);
+        CameraFrame {
+            rgb: RgbImage {
+                width,
+                height,
+                data: rgb,
+            },
+            depth: DepthImage {
+                width,
+                height,
+                data: depth,
+            },
+            mask,
+            camera,
+        }
+    }
+}
+
+/// Distance from `p` to the box (0 inside).
+fn aabb_distance(p: Vec3, aabb: &rapier3d::parry::bounding_volume::Aabb) -> f32 {
+    let d = (aabb.mins - p).max(p - aabb.maxs).max(Vec3::ZERO);
+    d.length()
+}
+
+/// Pixel columns `u0..u1` and rows `v0..v1` that the box can cover (all of them when
+/// part of it is behind the camera).
+fn screen_rect(camera: &Camera, aabb: &rapier3d::parry::bounding_volume::Aabb) -> [usize; 4] {
+    let (w, h) = (camera.width, camera.height);
+    let full = [0, w, 0, h];
+    let (mut lo, mut hi) = (
+        glam::Vec2::splat(f32::INFINITY),
+        glam::Vec2::splat(f32::NEG_INFINITY),
+    );
+    for k in 0..8 {
+        let corner = Vec3::new(
+            if k & 1 == 0 { aabb.mins.x } else { aabb.maxs.x },
+            if k & 2 == 0 { aabb.mins.y } else { aabb.maxs.y },
+            if k & 4 == 0 { aabb.mins.z } else { aabb.maxs.z },
+        );
+        match camera.project(corner) {
+            Some((u, v, z)) if z > NEAR => {
+                lo = lo.min(glam::Vec2::new(u, v));
+                hi = hi.max(glam::Vec2::new(u, v));
+            }
+            _ => return full,
+        }
+    }
+    // Pixel (u, v) casts its ray through integer coordinates; keep a pixel of margin.
+    let clamp = |x: f32, n: usize| x.clamp(0.0, n as f32) as usize;
+    [
+        clamp(lo.x.floor() - 1.0, w),
+        clamp(hi.x.ceil() + 2.0, w),
+        clamp(lo.y.floor() - 1.0, h),
+        clamp(hi.y.ceil() + 2.0, h),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::env::Env;
+
+    /// The fast renderer matches one BVH ray cast per pixel.
+    #[test]
+    fn fast_render_matches_reference() {
+        for (task, seed) in [("put_item_in_drawer", 3), ("turn_tap", 1), ("close_jar", 2)] {
+            let env = Env::new(task, 0, seed, 64).unwrap();
+            let pose = env.gripper.pose(&env.scene);
+            let fast = env.camera_rig().render(&env.scene, &pose);
+            let slow = env.camera_rig().render_reference(&env.scene, &pose);
+            for (a, b) in fast.iter().zip(&slow) {
+                let differ = a.mask.iter().zip(&b.mask).filter(|(x, y)| x != y).count();
+                // Ties on shared faces may go either way; nothing else may differ.
+                assert!(
+                    differ <= a.mask.len() / 500,
+                    "{task}: {differ} mask pixels differ"
+                );
+                let depth_err = a
+                    .depth
+                    .data
+                    .iter()
+                    .zip(&b.depth.data)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(depth_err < 1e-3, "{task}: depth differs by {depth_err}");
+                assert!(a.mask.iter().any(|&m| m > 2), "{task}: no object in view");
+            }
+        }
     }
 }

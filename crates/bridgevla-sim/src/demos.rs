@@ -10,17 +10,19 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// Per-task counts of a generation run.
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct TaskReport {
     pub episodes: usize,
     pub expert_success: usize,
+    /// Wall time spent recording this task's new episodes, summed over threads (s).
+    pub record_seconds: f64,
     /// `episode i (seed s): reason` for every episode the expert failed (not written).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub failures: Vec<String>,
 }
 
 /// `{"tasks": {"<task>": {"episodes": N, "expert_success": K}}}`.
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct GenReport {
     pub tasks: BTreeMap<String, TaskReport>,
 }
@@ -96,12 +98,13 @@ pub fn generate(
     let jobs: Vec<(usize, usize)> = (0..tasks.len())
         .flat_map(|t| (0..episodes).map(move |e| (t, e)))
         .collect();
-    let outcomes: Vec<(usize, EpisodeOutcome)> = jobs
+    let outcomes: Vec<(usize, EpisodeOutcome, f64)> = jobs
         .par_iter()
         .map(|&(t, e)| {
+            let started = std::time::Instant::now();
             let outcome = generate_episode(tasks[t], e, seed, camera_size, out)?;
             progress(tasks[t].name(), &outcome);
-            Ok((t, outcome))
+            Ok((t, outcome, started.elapsed().as_secs_f64()))
         })
         .collect::<Result<_>>()?;
     let mut report = GenReport::default();
@@ -114,10 +117,13 @@ pub fn generate(
             },
         );
     }
-    for (t, outcome) in outcomes {
+    for (t, outcome, seconds) in outcomes {
         let Some(entry) = report.tasks.get_mut(tasks[t].name()) else {
             continue;
         };
+        if outcome != EpisodeOutcome::Kept {
+            entry.record_seconds += seconds;
+        }
         match outcome {
             EpisodeOutcome::Written { .. } | EpisodeOutcome::Kept => entry.expert_success += 1,
             EpisodeOutcome::Failed(reason) => entry.failures.push(reason),

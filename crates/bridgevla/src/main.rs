@@ -3,6 +3,7 @@
 mod model_cmds;
 mod render;
 mod sim_cmds;
+mod train_cmds;
 
 use clap::{Parser, Subcommand};
 
@@ -31,6 +32,12 @@ enum Command {
     Gen(sim_cmds::GenArgs),
     /// Draw a contact sheet of an episode's cameras at every keyframe.
     Show(sim_cmds::ShowArgs),
+    /// Train BridgeVLA on recorded demos (resumable run folder).
+    Train(train_cmds::TrainArgs),
+    /// Evaluate a checkpoint (or a reference policy) in the benchmark.
+    Eval(train_cmds::EvalArgs),
+    /// Record demos, train the small preset, evaluate: the whole pipeline on a laptop CPU.
+    Quickstart(train_cmds::QuickstartArgs),
     /// Write the backbone's last hidden state for three images and a prompt (to compare implementations).
     VlmHidden(model_cmds::VlmHiddenArgs),
 }
@@ -42,6 +49,9 @@ fn main() -> std::process::ExitCode {
         Command::Preset(args) => model_cmds::run_preset(&args),
         Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
         Command::Tasks(args) => sim_cmds::run_tasks(&args),
+        Command::Train(args) => train_cmds::run_train(&args),
+        Command::Eval(args) => train_cmds::run_eval(&args),
+        Command::Quickstart(args) => train_cmds::run_quickstart(&args),
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),
     };

@@ -114,10 +114,18 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
     )?;
     bar.finish_and_clear();
     let minutes = start.elapsed().as_secs_f64() / 60.0;
-    println!("{:<30} {:>8} {:>15}", "task", "episodes", "expert success");
+    println!(
+        "{:<30} {:>8} {:>15} {:>18}",
+        "task", "episodes", "expert success", "episodes/min/core"
+    );
     for (name, t) in &report.tasks {
+        let rate = if t.record_seconds > 0.0 {
+            format!("{:.1}", 60.0 * t.episodes as f64 / t.record_seconds)
+        } else {
+            "(kept)".into()
+        };
         println!(
-            "{name:<30} {:>8} {:>10} ({:>3.0}%)",
+            "{name:<30} {:>8} {:>10} ({:>3.0}%) {rate:>18}",
             t.episodes,
             t.expert_success,
             100.0 * t.expert_success as f64 / t.episodes.max(1) as f64

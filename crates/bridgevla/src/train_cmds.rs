@@ -1,0 +1,284 @@
+//! `train`, `eval` and `quickstart`: learn from demos, act in the benchmark, report.
+
+use crate::sim_cmds::parse_tasks;
+use anyhow::{Context, Result, bail};
+use bridgevla_sim::demos;
+use bridgevla_train::Policy;
+use bridgevla_train::eval::{Agent, EvalReport, evaluate};
+use bridgevla_train::train::{Progress, StepMetrics, TrainConfig, checkpoint_dir, train};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Episode root written by `bridgevla gen`.
+    #[arg(long, required_unless_present = "resume")]
+    data: Option<PathBuf>,
+    /// Tasks to train on: comma-separated names or `all`.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Model preset (`bridgevla preset --help` lists them).
+    #[arg(long, default_value = "small")]
+    preset: String,
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Peak learning rate (linear warmup, then cosine decay to 10 %).
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    /// Demos per task to use (default: all on disk).
+    #[arg(long)]
+    demos: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 100)]
+    save_every: usize,
+    /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the interrupted run in this folder from its last checkpoint (its config is reused).
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["data", "out"])]
+    resume: Option<PathBuf>,
+}
+
+/// A progress bar over training steps.
+struct Bar(ProgressBar);
+
+impl Progress for Bar {
+    fn start(&mut self, first: usize, total: usize) {
+        self.0.set_length(total as u64);
+        self.0.set_position(first as u64);
+        self.0.reset_eta();
+    }
+    fn step(&mut self, m: &StepMetrics) -> bool {
+        self.0.set_message(format!(
+            "loss {:.3} (heatmap {:.3}) {:.1} samples/s",
+            m.loss, m.heatmap, m.samples_per_s
+        ));
+        self.0.inc(1);
+        true
+    }
+    fn checkpoint(&mut self, step: usize) {
+        if self.0.is_hidden() {
+            eprintln!("checkpoint at step {step}");
+        }
+    }
+}
+
+fn bar(template: &str) -> Result<ProgressBar> {
+    Ok(ProgressBar::new(0)
+        .with_style(ProgressStyle::with_template(template)?.progress_chars("=> ")))
+}
+
+fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
+    let mut progress = Bar(bar(
+        "{spinner} training [{bar:30}] step {pos}/{len} ETA {eta} {msg}",
+    )?);
+    let metrics = train(run, cfg, resume, &Device::Cpu, &mut progress)?;
+    progress.0.finish_and_clear();
+    if let Some(last) = metrics.last() {
+        println!(
+            "step {}: loss {:.4} (heatmap {:.4}, rotation {:.4}, gripper {:.4}, collision {:.4})",
+            last.step + 1,
+            last.loss,
+            last.heatmap,
+            last.rotation,
+            last.gripper,
+            last.collision
+        );
+    }
+    println!(
+        "run -> {} (checkpoint {}, metrics.jsonl, loss.png)",
+        run.display(),
+        checkpoint_dir(run).display()
+    );
+    Ok(())
+}
+
+pub fn run_train(args: &TrainArgs) -> Result<()> {
+    if let Some(run) = &args.resume {
+        let path = run.join("config.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{} is not a run folder (no config.json)", run.display()))?;
+        let cfg: TrainConfig = serde_json::from_str(&text)
+            .with_context(|| format!("{} is malformed", path.display()))?;
+        return run_training(run, &cfg, true);
+    }
+    let (Some(data), Some(out)) = (&args.data, &args.out) else {
+        bail!("--data and --out are required for a new run");
+    };
+    let tasks = parse_tasks(&args.tasks)?
+        .iter()
+        .map(|t| t.name().to_string())
+        .collect();
+    let mut cfg = TrainConfig::new(data.clone(), tasks, &args.preset);
+    cfg.steps = args.steps;
+    cfg.batch = args.batch;
+    cfg.lr = args.lr;
+    cfg.demos = args.demos;
+    cfg.seed = args.seed;
+    cfg.save_every = args.save_every;
+    run_training(out, &cfg, false)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// A run folder (its checkpoint/) or a checkpoint folder.
+    #[arg(long, required_unless_present = "policy")]
+    checkpoint: Option<PathBuf>,
+    /// A reference policy instead of a checkpoint.
+    #[arg(long, value_parser = ["expert", "noop", "random"], conflicts_with = "checkpoint")]
+    policy: Option<String>,
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Episodes per task and seed.
+    #[arg(long, default_value_t = 25)]
+    episodes: usize,
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+    /// Camera image size (must match the demos the model learned from).
+    #[arg(long, default_value_t = 128)]
+    image_size: usize,
+    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean"}`.
+    #[arg(long, value_name = "FILE.json")]
+    json: Option<PathBuf>,
+}
+
+fn print_report(report: &EvalReport) {
+    println!(
+        "{:<30} {:>8} {:>9} {:>7}",
+        "task", "episodes", "success", "std"
+    );
+    for (name, r) in &report.tasks {
+        println!(
+            "{name:<30} {:>8} {:>8.1}% {:>6.1}%",
+            r.episodes,
+            100.0 * r.success_mean,
+            100.0 * r.success_std
+        );
+    }
+    println!("{:<30} {:>8} {:>8.1}%", "mean", "", 100.0 * report.mean);
+}
+
+fn run_evaluation(
+    agent: &Agent,
+    tasks: &[&'static dyn bridgevla_sim::Task],
+    episodes: usize,
+    seeds: usize,
+    image_size: usize,
+    json: Option<&Path>,
+) -> Result<EvalReport> {
+    let pictures = json.and_then(Path::parent).map(|p| p.join("eval_pictures"));
+    if let Some(dir) = &pictures {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let total = (tasks.len() * episodes * seeds) as u64;
+    let pb = bar("{spinner} evaluating [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
+    pb.set_length(total);
+    let report = evaluate(
+        agent,
+        tasks,
+        episodes,
+        seeds,
+        image_size,
+        pictures.as_deref(),
+        &|| pb.inc(1),
+    )?;
+    pb.finish_and_clear();
+    print_report(&report);
+    if let Some(path) = json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        println!("results -> {}", path.display());
+        if let (Some(dir), Agent::Model(_)) = (&pictures, agent) {
+            println!("views and predicted heatmaps per task -> {}", dir.display());
+        }
+    }
+    Ok(report)
+}
+
+pub fn run_eval(args: &EvalArgs) -> Result<()> {
+    let tasks = parse_tasks(&args.tasks)?;
+    let policy;
+    let agent = match (&args.checkpoint, args.policy.as_deref()) {
+        (Some(dir), _) => {
+            let dir = if dir.join("checkpoint").is_dir() {
+                checkpoint_dir(dir)
+            } else {
+                dir.clone()
+            };
+            policy = Policy::from_checkpoint(&dir, &Device::Cpu)
+                .with_context(|| format!("cannot load the checkpoint {}", dir.display()))?;
+            Agent::Model(&policy)
+        }
+        (None, Some("expert")) => Agent::Expert,
+        (None, Some("noop")) => Agent::Noop,
+        (None, Some("random")) => Agent::Random,
+        _ => bail!("pass --checkpoint RUN or --policy expert|noop|random"),
+    };
+    run_evaluation(
+        &agent,
+        &tasks,
+        args.episodes,
+        args.seeds,
+        args.image_size,
+        args.json.as_deref(),
+    )?;
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct QuickstartArgs {
+    /// Folder for the demos, the run and `eval.json`.
+    #[arg(long, default_value = "runs/quickstart")]
+    out: PathBuf,
+    /// Training steps of the small preset.
+    #[arg(long, default_value_t = 300)]
+    steps: usize,
+}
+
+/// The quickstart's tasks: short ones, one of each kind of motion.
+const QUICKSTART_TASKS: &str = "push_buttons,slide_block_to_color_target,place_block_in_plate";
+
+pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
+    let tasks = parse_tasks(QUICKSTART_TASKS)?;
+    let data = args.out.join("demos");
+    println!(
+        "1/3 recording 10 expert demos per task ({QUICKSTART_TASKS}) -> {}",
+        data.display()
+    );
+    let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
+    pb.set_length((tasks.len() * 10) as u64);
+    let report = demos::generate(&tasks, 10, 0, 128, &data, &|_, _| pb.inc(1))?;
+    pb.finish_and_clear();
+    for (name, t) in &report.tasks {
+        println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
+    }
+    let run = args.out.join("run");
+    println!(
+        "2/3 training the small preset for {} steps -> {}",
+        args.steps,
+        run.display()
+    );
+    let names = tasks.iter().map(|t| t.name().to_string()).collect();
+    let mut cfg = TrainConfig::new(data, names, "small");
+    cfg.steps = args.steps;
+    cfg.batch = 4;
+    cfg.save_every = 50;
+    let resume = checkpoint_dir(&run).join("state.json").is_file();
+    run_training(&run, &cfg, resume)?;
+    println!("3/3 evaluating (10 episodes per task, 1 seed)");
+    let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu)?;
+    run_evaluation(
+        &Agent::Model(&policy),
+        &tasks,
+        10,
+        1,
+        128,
+        Some(&args.out.join("eval.json")),
+    )?;
+    Ok(())
+}
