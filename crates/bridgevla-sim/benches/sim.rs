@@ -12,9 +12,10 @@ fn sim(c: &mut Criterion) {
         b.iter(|| black_box(env.observe()))
     });
     let pose = env.gripper.pose(&env.scene);
-    c.bench_function("render 4 cameras x 128^2, one BVH ray cast per pixel (reference)", |b| {
-        b.iter(|| black_box(env.camera_rig().render_reference(&env.scene, &pose)))
-    });
+    c.bench_function(
+        "render 4 cameras x 128^2, one BVH ray cast per pixel (reference)",
+        |b| b.iter(|| black_box(env.camera_rig().render_reference(&env.scene, &pose))),
+    );
     let mut env = Env::new("put_item_in_drawer", 0, 7, 128).unwrap_or_else(|e| panic!("{e}"));
     c.bench_function("physics step (put_item_in_drawer)", |b| {
         b.iter(|| env.scene.step(1))
