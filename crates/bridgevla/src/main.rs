@@ -1,5 +1,6 @@
 //! `bridgevla`: the one command-line program of the project.
 
+mod bench_cmd;
 mod model_cmds;
 mod render;
 mod sim_cmds;
@@ -38,6 +39,8 @@ enum Command {
     Eval(train_cmds::EvalArgs),
     /// Record demos, train the small preset, evaluate: the whole pipeline on a laptop CPU.
     Quickstart(train_cmds::QuickstartArgs),
+    /// Measure end-to-end inference latency (observation -> action, both passes).
+    Bench(bench_cmd::BenchArgs),
     /// Write the backbone's last hidden state for three images and a prompt (to compare implementations).
     VlmHidden(model_cmds::VlmHiddenArgs),
 }
@@ -49,6 +52,7 @@ fn main() -> std::process::ExitCode {
         Command::Preset(args) => model_cmds::run_preset(&args),
         Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
         Command::Tasks(args) => sim_cmds::run_tasks(&args),
+        Command::Bench(args) => bench_cmd::run_bench(&args),
         Command::Train(args) => train_cmds::run_train(&args),
         Command::Eval(args) => train_cmds::run_eval(&args),
         Command::Quickstart(args) => train_cmds::run_quickstart(&args),
