@@ -29,6 +29,8 @@ pub const GRIPPER_STEPS: usize = 30;
 pub const MIN_MOTION_FRAMES: usize = 5;
 /// Penetration the planner tolerates (resting contact, grasped objects on the table).
 pub const PENETRATION_TOLERANCE: f32 = 0.003;
+/// Penetration into fixed furniture at which a motion stops (the arm is blocked).
+pub const BLOCKING_DEPTH: f32 = 0.005;
 /// The planner does not check the first few millimetres of a path: a gripper that
 /// starts in contact (after a push) must be able to back off.
 pub const ESCAPE_DISTANCE: f32 = 0.015;
@@ -160,13 +162,30 @@ impl<'a> Planner<'a> {
 
     /// The object the gripper (and what it holds) would penetrate at `pose`, if any.
     pub fn collision_at(&self, pose: &Pose) -> Option<String> {
+        self.penetrated(pose, false, PENETRATION_TOLERANCE)
+    }
+
+    /// The fixed furniture (table, chest, ...) the gripper would be pushed into at
+    /// `pose` by more than `tolerance`: a real arm stops there even when told to ignore
+    /// collisions, while a kinematic body would pass through.
+    pub fn blocked_at(&self, pose: &Pose) -> Option<String> {
+        self.penetrated(pose, true, BLOCKING_DEPTH)
+    }
+
+    fn penetrated(&self, pose: &Pose, fixed_only: bool, tolerance: f32) -> Option<String> {
         let scene = self.scene;
         let own = [
             Some(self.gripper.body(scene)),
             self.gripper.grasp.map(|g| scene.objects[g.object].body),
         ];
-        let predicate =
-            |_, c: &rapier3d::prelude::Collider| !c.is_sensor() && !own.contains(&c.parent());
+        let predicate = |_, c: &rapier3d::prelude::Collider| {
+            !c.is_sensor()
+                && !own.contains(&c.parent())
+                && (!fixed_only
+                    || c.parent()
+                        .and_then(|b| scene.world.bodies.get(b))
+                        .is_none_or(|b| b.is_fixed()))
+        };
         let filter = QueryFilter {
             predicate: Some(&predicate),
             ..QueryFilter::default()
@@ -177,7 +196,7 @@ impl<'a> Planner<'a> {
                 let hit =
                     parry::query::contact(&part_pose, shape, other.position(), other.shape(), 0.0);
                 if let Ok(Some(contact)) = hit
-                    && contact.dist < -PENETRATION_TOLERANCE
+                    && contact.dist < -tolerance
                 {
                     let id = crate::scene::collider_object_id(other.user_data);
                     let name = scene
@@ -288,6 +307,7 @@ pub fn execute(
         let frames = ((total / frame_dt).ceil() as usize).max(MIN_MOTION_FRAMES);
         let steps = frames * STEPS_PER_FRAME;
         let mut last = gripper.pose(scene);
+        let mut was_blocked = Planner::new(scene, gripper).blocked_at(&last).is_some();
         for k in 1..=steps {
             let mut t = total * k as f32 / steps as f32;
             let mut pose = *path.last().unwrap_or(&action.pose);
@@ -298,6 +318,13 @@ pub fn execute(
                 }
                 t -= dt;
             }
+            let blocked = Planner::new(scene, gripper).blocked_at(&pose).is_some();
+            if blocked && !was_blocked {
+                // Pushed into furniture: the motion ends where it is (one that starts
+                // inside may back out).
+                break;
+            }
+            was_blocked = blocked;
             gripper.drive_to(scene, &pose);
             scene.step(1);
             if k % STEPS_PER_FRAME == 0 {

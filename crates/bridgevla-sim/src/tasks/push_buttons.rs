@@ -1,5 +1,6 @@
 //! push_buttons (RLBench, one button): press the button of the named colour. Buttons
-//! are caps on sprung prismatic joints; success is a press deeper than 8 mm.
+//! are caps on sprung prismatic joints; success is a press deeper than 8 mm of the
+//! named button before any other.
 
 use super::{Task, TaskInstance, colours_with, phrasings, spread_positions};
 use crate::Result;
@@ -9,6 +10,7 @@ use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 pub struct PushButtons;
 
@@ -47,6 +49,7 @@ impl Task for PushButtons {
         let colours = colours_with(BUTTONS[variation], 3, rng);
         let spots = spread_positions(rng, 3, [0.05, 0.45], [-0.3, 0.3], 0.15)?;
         let mut target = (0, 0.0, Vec3::ZERO);
+        let mut others = Vec::new();
         for (k, (&colour, at)) in colours.iter().zip(&spots).enumerate() {
             let housing = scene.add_object(
                 &format!("{}_button_housing", COLOURS[colour].0),
@@ -80,6 +83,8 @@ impl Task for PushButtons {
             );
             if k == 0 {
                 target = (cap, rest, *at);
+            } else {
+                others.push((cap, rest));
             }
         }
         let (cap, rest, at) = target;
@@ -90,9 +95,18 @@ impl Task for PushButtons {
             Action::new(top_down(at.with_z(top + 0.1), 0.0), false, false),
             Action::new(top_down(at.with_z(press), 0.0), false, true),
         ];
+        // Pressing another button first fails the episode (checked at every frame).
+        let wrong = AtomicBool::new(false);
         Ok(TaskInstance {
             expert,
-            success: Box::new(move |scene, _| rest - scene.pose(cap).translation.z > PRESSED),
+            success: Box::new(move |scene, _| {
+                let pressed =
+                    |(cap, rest): (usize, f32)| rest - scene.pose(cap).translation.z > PRESSED;
+                if others.iter().any(|&o| pressed(o)) {
+                    wrong.store(true, Ordering::Relaxed);
+                }
+                !wrong.load(Ordering::Relaxed) && pressed((cap, rest))
+            }),
         })
     }
 }

@@ -1,6 +1,6 @@
 //! turn_tap (RLBench): turn the left or the right handle of a tap by a quarter turn.
-//! Each handle is a bar on a revolute joint about the vertical; success is a turn of
-//! more than 60 degrees.
+//! Each handle is a bar on a revolute joint about the vertical; success is an
+//! anticlockwise turn of 60 to 120 degrees.
 
 use super::{Task, TaskInstance, phrasings};
 use crate::Result;
@@ -104,8 +104,11 @@ impl Task for TurnTap {
         let rest = scene.pose(handle).rotation;
         Ok(TaskInstance {
             expert,
+            // Turned anticlockwise (seen from above) by 60 to 120 degrees.
             success: Box::new(move |scene, _| {
-                scene.pose(handle).rotation.angle_between(rest) > 60f32.to_radians()
+                let (axis, angle) = (rest.inverse() * scene.pose(handle).rotation).to_axis_angle();
+                let signed = if axis.z < 0.0 { -angle } else { angle };
+                (60f32.to_radians()..120f32.to_radians()).contains(&signed)
             }),
         })
     }
