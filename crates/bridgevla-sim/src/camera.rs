@@ -113,9 +113,7 @@ impl CameraRig {
             .into_iter()
             .map(|camera| {
                 let (w, h) = (camera.width, camera.height);
-                let rays: Vec<Vec3> = (0..w * h)
-                    .map(|i| camera.pixel_ray((i % w) as f32, (i / w) as f32).1)
-                    .collect();
+                let rays = pixel_rays(&camera);
                 let origin = camera.extrinsics.translation;
                 let mut best = vec![f32::INFINITY; w * h];
                 let mut hits: Vec<Option<(ColliderHandle, Vec3)>> = vec![None; w * h];
@@ -168,9 +166,7 @@ impl CameraRig {
             .into_iter()
             .map(|camera| {
                 let (w, h) = (camera.width, camera.height);
-                let rays: Vec<Vec3> = (0..w * h)
-                    .map(|i| camera.pixel_ray((i % w) as f32, (i / w) as f32).1)
-                    .collect();
+                let rays = pixel_rays(&camera);
                 let origin = camera.extrinsics.translation;
                 let mut best = vec![f32::INFINITY; w * h];
                 let mut hits = vec![None; w * h];
@@ -232,6 +228,14 @@ impl CameraRig {
             camera,
         }
     }
+}
+
+/// The unit direction of every pixel's ray, row-major (all start at the camera centre).
+fn pixel_rays(camera: &Camera) -> Vec<Vec3> {
+    let w = camera.width;
+    (0..w * camera.height)
+        .map(|i| camera.pixel_ray((i % w) as f32, (i / w) as f32).1)
+        .collect()
 }
 
 /// Distance from `p` to the box (0 inside).

@@ -2,7 +2,7 @@
 //! target of the named colour, with the fingers closed (a contact-rich, collision-
 //! ignoring motion).
 
-use super::{Task, TaskInstance, phrasings, spread_positions};
+use super::{Task, TaskInstance, phrasings};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -66,7 +66,6 @@ impl Task for SlideBlockToColorTarget {
                 goal = at;
             }
         }
-        let _ = spread_positions;
         let dir = (goal - block_at).normalize_or(Vec3::X);
         let push_yaw = dir.y.atan2(dir.x);
         let block = scene.add_object(
