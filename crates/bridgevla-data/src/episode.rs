@@ -33,6 +33,11 @@ pub struct CameraFrame {
     pub mask: Vec<u32>,
 }
 
+/// The world-frame cloud of several cameras' images, fused, uncropped.
+pub fn fused_cloud(cameras: &[CameraFrame]) -> bridgevla_geom::Result<PointCloud<World>> {
+    fuse(cameras.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
+}
+
 /// One recorded time step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
@@ -73,8 +78,7 @@ impl Episode {
                 self.frames.len()
             ))
         })?;
-        fuse(f.cameras.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
-            .map_err(|e| DataError::Invalid(format!("frame {frame}: {e}")))
+        fused_cloud(&f.cameras).map_err(|e| DataError::Invalid(format!("frame {frame}: {e}")))
     }
 
     /// The model's input cloud at `frame`: all cameras fused, non-finite and
@@ -395,8 +399,7 @@ impl LazyEpisode {
 
     /// The model's input cloud at frame `i` (all cameras fused, cropped to `bounds`).
     pub fn cloud(&self, i: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
-        let cams = self.cameras(i)?;
-        let mut cloud = fuse(cams.iter().map(|c| (&c.camera, &c.depth, &c.rgb)))
+        let mut cloud = fused_cloud(&self.cameras(i)?)
             .map_err(|e| DataError::Invalid(format!("{} frame {i}: {e}", self.dir.display())))?;
         cloud.crop(bounds);
         Ok(cloud)

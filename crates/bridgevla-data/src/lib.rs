@@ -5,7 +5,9 @@ pub mod episode;
 mod error;
 pub mod keyframes;
 
-pub use episode::{CameraFrame, Episode, Frame, LazyEpisode, read_episode, write_episode};
+pub use episode::{
+    CameraFrame, Episode, Frame, LazyEpisode, fused_cloud, read_episode, write_episode,
+};
 pub use error::DataError;
 pub use keyframes::{keyframes, training_pairs};
 

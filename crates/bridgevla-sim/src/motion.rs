@@ -139,13 +139,9 @@ fn interpolate(a: &Pose, b: &Pose, t: f32) -> Pose {
     )
 }
 
-fn angle_between(a: Quat, b: Quat) -> f32 {
-    a.angle_between(b)
-}
-
 fn segment_time(a: &Pose, b: &Pose) -> f32 {
     let d = a.translation.distance(b.translation) / LINEAR_SPEED;
-    let r = angle_between(a.rotation, b.rotation) / ANGULAR_SPEED;
+    let r = a.rotation.angle_between(b.rotation) / ANGULAR_SPEED;
     d.max(r)
 }
 
@@ -217,7 +213,7 @@ impl<'a> Planner<'a> {
         for pair in path.windows(2) {
             let (a, b) = (&pair[0], &pair[1]);
             let d = a.translation.distance(b.translation) / 0.005;
-            let r = angle_between(a.rotation, b.rotation) / 0.05;
+            let r = a.rotation.angle_between(b.rotation) / 0.05;
             let samples = d.max(r).ceil().max(1.0) as usize;
             for k in 1..=samples {
                 let pose = interpolate(a, b, k as f32 / samples as f32);

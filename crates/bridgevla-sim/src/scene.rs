@@ -108,12 +108,6 @@ impl Part {
             ..Self::cuboid(Vec3::new(half, half, 0.0005), at, colour)
         }
     }
-
-    /// The same part rotated by `rotation` about its own origin.
-    pub fn rotated(mut self, rotation: Quat) -> Self {
-        self.pose.rotation = (self.pose.rotation * rotation).normalize();
-        self
-    }
 }
 
 /// An object in the scene: a rigid body and its parts.
@@ -253,15 +247,6 @@ impl Scene {
         self.objects.len() - 1
     }
 
-    /// Sets the friction coefficient of every part of object `index` (default 0.9).
-    pub fn set_friction(&mut self, index: usize, friction: f32) {
-        for &c in &self.objects[index].colliders {
-            if let Some(collider) = self.world.colliders.get_mut(c) {
-                collider.set_friction(friction);
-            }
-        }
-    }
-
     /// The index of the object called `name`.
     pub fn find(&self, name: &str) -> Result<usize> {
         self.objects
@@ -382,17 +367,4 @@ impl Scene {
         }
         top
     }
-}
-
-/// A random pose on the table: position `(x, y)` in the given ranges at height `z`
-/// and a yaw in `[-yaw, yaw]`.
-pub fn table_pose(rng: &mut impl rand::Rng, x: [f32; 2], y: [f32; 2], z: f32, yaw: f32) -> Pose {
-    let px = rng.random_range(x[0]..=x[1]);
-    let py = rng.random_range(y[0]..=y[1]);
-    let a = if yaw > 0.0 {
-        rng.random_range(-yaw..=yaw)
-    } else {
-        0.0
-    };
-    Pose::new(Quat::from_rotation_z(a), Vec3::new(px, py, z))
 }

@@ -4,7 +4,7 @@
 
 use crate::inputs::Preparer;
 use crate::{Result, TrainError};
-use bridgevla_geom::camera::fuse;
+use bridgevla_data::fused_cloud;
 use bridgevla_geom::heatmap::decode;
 use bridgevla_geom::{CubePoint, Heatmap, Pose, Quat, ViewImage, Zoom};
 use bridgevla_model::{BridgeVla, PromptTokenizer};
@@ -57,12 +57,7 @@ impl Policy {
     /// The action for `observation` under `instruction`.
     pub fn act(&self, observation: &Observation, instruction: &str) -> Result<Prediction> {
         let p = &self.preparer;
-        let mut cloud = fuse(
-            observation
-                .cameras
-                .iter()
-                .map(|c| (&c.camera, &c.depth, &c.rgb)),
-        )?;
+        let mut cloud = fused_cloud(&observation.cameras)?;
         cloud.crop(&p.bounds);
         if cloud.is_empty() {
             return Err(TrainError::Invalid(

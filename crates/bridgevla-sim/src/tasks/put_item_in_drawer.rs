@@ -33,8 +33,8 @@ impl Task for PutItemInDrawer {
 
     fn instructions(&self, variation: usize) -> Vec<String> {
         let (item, drawer) = split(variation);
+        let level = ["lower", "middle", "upper"][drawer];
         let (item, drawer) = (ITEMS[item].0, DRAWER_NAMES[drawer]);
-        let level = ["lower", "middle", "upper"][split(variation).1];
         vec![
             format!("put the {item} in the {drawer} drawer"),
             format!("open the {drawer} drawer and put the {item} inside"),
