@@ -139,16 +139,17 @@ impl BridgeVla {
         let hidden = self.backbone.forward(pixels, prompts)?;
         let g = self.config.vision.grid();
         let d = self.config.text.hidden_size;
-        let tokens = hidden
-            .narrow(1, 0, v * g * g)?
-            .reshape((b, v, g, g, d))?
-            .permute((0, 1, 4, 2, 3))?
-            .contiguous()?;
+        // The backbone's image tokens are channels-last already: the heatmap head's layout.
+        let grid = hidden.narrow(1, 0, v * g * g)?.reshape((b * v, g, g, d))?;
         let size = g * self.config.vision.patch_size;
         let heatmaps = self
             .heatmap
-            .forward(&tokens.reshape((b * v, d, g, g))?)?
+            .forward_nhwc(&grid)?
             .reshape((b, v, size, size))?;
+        let tokens = grid
+            .reshape((b, v, g, g, d))?
+            .permute((0, 1, 4, 2, 3))?
+            .contiguous()?;
         Ok(PassOutputs { heatmaps, tokens })
     }
 

@@ -136,10 +136,9 @@ impl Gemma {
                 .reshape((b, s, hq * hd))?;
             x = (x + layer.o_proj.forward(&a)?)?;
             let h = layer.post_attention_layernorm.forward(&x)?;
-            let gate = layer.gate_proj.forward(&h)?.gelu()?;
-            let h = layer
-                .down_proj
-                .forward(&(gate * layer.up_proj.forward(&h)?)?)?;
+            let gated =
+                crate::kernels::geglu(&layer.gate_proj.forward(&h)?, &layer.up_proj.forward(&h)?)?;
+            let h = layer.down_proj.forward(&gated)?;
             x = (x + h)?;
         }
         self.norm.forward(&x)

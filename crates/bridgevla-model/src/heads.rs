@@ -38,10 +38,42 @@ impl Conv {
         })
     }
 
+    /// Channels-last convolution, `x [N, H, W, C]` -> `[N, H, W, out]`, as one matmul
+    /// over the k x k neighbourhoods (im2col): candle's CPU convolution and its backward
+    /// pass are several times slower than its matmul on these small maps.
+    fn forward_nhwc(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, h, wd, c) = x.dims4()?;
+        let (out, _, k, _) = self.weight.dims4()?;
+        let p = self.padding;
+        let cols = if k == 1 {
+            x.clone()
+        } else {
+            let padded = x.pad_with_zeros(1, p, p)?.pad_with_zeros(2, p, p)?;
+            let mut taps = Vec::with_capacity(k * k);
+            for dy in 0..k {
+                for dx in 0..k {
+                    taps.push(padded.narrow(1, dy, h)?.narrow(2, dx, wd)?);
+                }
+            }
+            Tensor::cat(&taps, 3)?
+        };
+        // Weight [out, C, k, k] -> [out, (dy, dx, C)], the order of the columns above.
+        let w = self
+            .weight
+            .permute((0, 2, 3, 1))?
+            .reshape((out, k * k * c))?;
+        let y = cols
+            .reshape((n * h * wd, k * k * c))?
+            .matmul(&w.t()?)?
+            .broadcast_add(&self.bias)?;
+        Ok(y.reshape((n, h, wd, out))?)
+    }
+
+    /// `x [N, C, H, W]` -> `[N, out, H, W]` (PyTorch's layout).
+    #[cfg(test)]
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, 1, 1, 1)?;
-        let c = self.bias.dim(0)?;
-        Ok(y.broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?)
+        let y = self.forward_nhwc(&x.permute((0, 2, 3, 1))?.contiguous()?)?;
+        Ok(y.permute((0, 3, 1, 2))?.contiguous()?)
     }
 }
 
@@ -87,39 +119,48 @@ impl HeatmapHead {
 
     /// Token maps `[N, D, g, g]` -> heatmap logits `[N, g * factor, g * factor]` (f32).
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        let (n, _, g, _) = tokens.dims4()?;
+        self.forward_nhwc(&tokens.permute((0, 2, 3, 1))?.contiguous()?)
+    }
+
+    /// Channels-last token maps `[N, g, g, D]` -> heatmap logits `[N, g * f, g * f]` (f32).
+    pub fn forward_nhwc(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (n, g, _, _) = tokens.dims4()?;
         let f = self.factor;
         let x = tokens.to_dtype(DType::F32)?;
-        let low = self.low[0].forward(&x)?.relu()?;
-        let low = self.low[1].forward(&low)?.relu()?;
-        let low = self.low[2].forward(&low)?; // [N, 1, g, g]
-        let mask = self.mask[1].forward(&self.mask[0].forward(&x)?.relu()?)?;
-        // Channel k * f^2 + (fy * f + fx) weighs neighbour k for sub-pixel (fy, fx). The
-        // 9 neighbours go last so that the softmax and the blend reduce a contiguous axis.
-        let mask = (mask * 0.1)?
-            .reshape((n, 9, f * f * g * g))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let mask = candle_nn::ops::softmax(&mask, D::Minus1)?.reshape((n, f * f, g * g, 9))?;
-        // The 3x3 neighbourhood of every low-resolution cell: [N, 1, g*g, 9].
-        let padded = low.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+        let low = self.low[0].forward_nhwc(&x)?.relu()?;
+        let low = self.low[1].forward_nhwc(&low)?.relu()?;
+        let low = self.low[2].forward_nhwc(&low)?; // [N, g, g, 1]
+        // Channel k * f^2 + (fy * f + fx) weighs neighbour k for sub-pixel (fy, fx).
+        // Reordering the 1x1 convolution's rows to (fy, fx, k) puts the 9 neighbours
+        // last, so the softmax and the blend reduce a contiguous axis with no copy.
+        let m = &self.mask[1];
+        let inp = m.weight.dim(1)?;
+        let by_subpixel = Conv {
+            weight: m
+                .weight
+                .reshape((9, f * f, inp))?
+                .transpose(0, 1)?
+                .reshape((f * f * 9, inp, 1, 1))?,
+            bias: m.bias.reshape((9, f * f))?.t()?.flatten_all()?,
+            padding: 0,
+        };
+        let mask = by_subpixel.forward_nhwc(&self.mask[0].forward_nhwc(&x)?.relu()?)?;
+        let mask =
+            crate::kernels::softmax_last_dim(&(mask * 0.1)?.reshape((n, g * g, f * f, 9))?)?;
+        // The 3x3 neighbourhood of every low-resolution cell: [N, g*g, 1, 9].
+        let padded = low.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let mut shifted = Vec::with_capacity(9);
         for dy in 0..3 {
             for dx in 0..3 {
-                shifted.push(
-                    padded
-                        .narrow(2, dy, g)?
-                        .narrow(3, dx, g)?
-                        .reshape((n, g * g))?,
-                );
+                shifted.push(padded.narrow(1, dy, g)?.narrow(2, dx, g)?);
             }
         }
-        let neighbours = Tensor::stack(&shifted, D::Minus1)?.reshape((n, 1, g * g, 9))?;
+        let neighbours = Tensor::cat(&shifted, 3)?.reshape((n, g * g, 1, 9))?;
         let up = mask
             .broadcast_mul(&neighbours)?
             .sum(D::Minus1)?
-            .reshape((n, f, f, g, g))?;
-        Ok(up.permute((0, 3, 1, 4, 2))?.reshape((n, g * f, g * f))?)
+            .reshape((n, g, g, f, f))?;
+        Ok(up.permute((0, 1, 3, 2, 4))?.reshape((n, g * f, g * f))?)
     }
 }
 

@@ -11,6 +11,7 @@ pub mod config;
 mod error;
 pub mod gemma;
 pub mod heads;
+pub mod kernels;
 pub mod loss;
 pub mod nn;
 pub mod paligemma;

@@ -1,7 +1,7 @@
 //! Differentiable building blocks, composed from candle ops that have backward passes.
 
-use crate::Result;
-use candle_core::{D, DType, Tensor};
+use crate::{Result, kernels};
+use candle_core::{DType, Tensor};
 
 /// `y = x W^T + b` with `W` of shape `[out, in]` (PyTorch's layout).
 #[derive(Debug, Clone)]
@@ -38,13 +38,7 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        Ok(normed
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)?)
+        Ok(kernels::layer_norm(x, &self.weight, &self.bias, self.eps)?)
     }
 }
 
@@ -59,21 +53,14 @@ impl RmsNorm {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dtype = x.dtype();
         let x = x.to_dtype(DType::F32)?;
-        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = x.broadcast_div(&(ms + self.eps)?.sqrt()?)?;
-        let scale = (self.weight.to_dtype(DType::F32)? + 1.0)?;
-        Ok(normed.broadcast_mul(&scale)?.to_dtype(dtype)?)
+        let weight = self.weight.to_dtype(DType::F32)?;
+        Ok(kernels::rms_norm(&x, &weight, self.eps)?.to_dtype(dtype)?)
     }
 }
 
-/// Softmax over the last dimension (candle's `softmax_last_dim` has no backward pass).
-pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    Ok(candle_nn::ops::softmax(x, D::Minus1)?)
-}
-
 /// Scaled dot-product attention, bidirectional: `q [.., n, d]`, `k`, `v [.., m, d]`;
-/// `key_bias` (broadcast to the scores `[.., n, m]`) is added before the softmax, e.g.
-/// a large negative value on padding keys.
+/// `key_bias` (`[B, 1, 1, m]` or `[B, m]`, B dividing the leading dimensions) is added
+/// to the scores before the softmax, e.g. a large negative value on padding keys.
 pub fn attention(
     q: &Tensor,
     k: &Tensor,
@@ -81,12 +68,7 @@ pub fn attention(
     scale: f64,
     key_bias: Option<&Tensor>,
 ) -> Result<Tensor> {
-    let scores = (q.matmul(&k.t()?)? * scale)?;
-    let scores = match key_bias {
-        Some(bias) => scores.broadcast_add(bias)?,
-        None => scores,
-    };
-    Ok(softmax(&scores)?.matmul(v)?)
+    Ok(kernels::attention(q, k, v, scale, key_bias)?)
 }
 
 #[cfg(test)]

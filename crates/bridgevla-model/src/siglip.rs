@@ -119,7 +119,9 @@ impl SiglipVision {
                 .reshape((b, n, c.hidden_size))?;
             x = (x + layer.out_proj.forward(&a)?)?;
             let h = layer.layer_norm2.forward(&x)?;
-            let h = layer.fc2.forward(&layer.fc1.forward(&h)?.gelu()?)?;
+            let h = layer
+                .fc2
+                .forward(&crate::kernels::gelu_tanh(&layer.fc1.forward(&h)?)?)?;
             x = (x + h)?;
         }
         self.post_layernorm.forward(&x)

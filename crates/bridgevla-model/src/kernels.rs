@@ -1,0 +1,1050 @@
+//! Fused, multi-threaded CPU kernels with hand-written backward passes, as candle custom
+//! ops: softmax, GELU (tanh), GeGLU, RMSNorm, LayerNorm and a blocked attention that
+//! never holds more than one block of query rows' scores.
+//!
+//! Why: candle's CPU composition of these (one pass and one new tensor per elementary
+//! op, most of them on one thread) cost more than the matmuls of the small presets. Each
+//! kernel falls back to that composition off the CPU or outside f32 (CUDA, bf16), and a
+//! test compares values and gradients with it. Backward passes are first-order only:
+//! their results carry no graph.
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Shape, Storage, Tensor, bail,
+};
+use rayon::prelude::*;
+
+type CResult<T> = candle_core::Result<T>;
+
+/// Elements per parallel task: below this, thread hand-off costs more than it saves.
+const GRAIN: usize = 16 * 1024;
+
+/// Query rows per attention block.
+const ATTENTION_BLOCK: usize = 64;
+
+fn fused(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == DType::F32
+}
+
+fn cpu_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> CResult<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        bail!("{op}: expected f32 data")
+    };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => bail!("{op}: expected a contiguous tensor"),
+    }
+}
+
+/// Runs `f` on the f32 data of a CPU tensor (made contiguous first).
+fn with_data<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> CResult<R>) -> CResult<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(s) => f(cpu_slice(s, layout, op)?),
+        _ => bail!("{op}: expected a CPU tensor"),
+    }
+}
+
+/// Rows of `width` per parallel task.
+fn rows_per_task(width: usize) -> usize {
+    (GRAIN / width.max(1)).max(1)
+}
+
+fn last_dim(layout: &Layout) -> CResult<usize> {
+    match layout.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => bail!(
+            "expected a non-empty last dimension, got {:?}",
+            layout.dims()
+        ),
+    }
+}
+
+/// Row-wise map over `rows` of `width`: `f(row index within task start, input rows, output rows)`.
+fn map_rows(x: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    let chunk = rows_per_task(width) * width;
+    out.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(o, x)| {
+            for (o, x) in o.chunks_mut(width).zip(x.chunks(width)) {
+                f(x, o)
+            }
+        });
+    out
+}
+
+fn softmax_row(x: &[f32], out: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0f32;
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = (v - max).exp();
+        sum += *o;
+    }
+    let inv = 1.0 / sum;
+    out.iter_mut().for_each(|o| *o *= inv);
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "bridgevla-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = cpu_slice(storage, layout, self.name())?;
+        let d = last_dim(layout)?;
+        Ok((
+            CpuStorage::F32(map_rows(x, d, softmax_row)),
+            layout.shape().clone(),
+        ))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        let d = res.dim(D::Minus1)?;
+        let dx = with_data(res, self.name(), |y| {
+            with_data(grad, self.name(), |g| {
+                let mut out = vec![0f32; y.len()];
+                let chunk = rows_per_task(d) * d;
+                out.par_chunks_mut(chunk)
+                    .zip(y.par_chunks(chunk).zip(g.par_chunks(chunk)))
+                    .for_each(|(o, (y, g))| {
+                        for ((o, y), g) in o.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
+                            let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+                            for ((o, &y), &g) in o.iter_mut().zip(y).zip(g) {
+                                *o = y * (g - dot);
+                            }
+                        }
+                    });
+                Ok(out)
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, res.shape(), res.device())?))
+    }
+}
+
+/// Softmax over the last dimension.
+pub fn softmax_last_dim(x: &Tensor) -> CResult<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(Softmax)
+    } else {
+        reference::softmax_last_dim(x)
+    }
+}
+
+const GELU_C: f32 = 0.797_884_6; // sqrt(2 / pi)
+const GELU_A: f32 = 0.044_715;
+
+fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + (GELU_C * (x + GELU_A * x * x * x)).tanh())
+}
+
+/// d gelu(x) / dx.
+fn gelu_grad(x: f32) -> f32 {
+    let t = (GELU_C * (x + GELU_A * x * x * x)).tanh();
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_A * x * x)
+}
+
+/// Element-wise map over equal-length slices, in parallel.
+fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; a.len()];
+    out.par_chunks_mut(GRAIN)
+        .zip(a.par_chunks(GRAIN).zip(b.par_chunks(GRAIN)))
+        .for_each(|(o, (a, b))| {
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                *o = f(a, b);
+            }
+        });
+    out
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "bridgevla-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = cpu_slice(storage, layout, self.name())?;
+        Ok((
+            CpuStorage::F32(zip_map(x, x, |x, _| gelu(x))),
+            layout.shape().clone(),
+        ))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        let dx = with_data(arg, self.name(), |x| {
+            with_data(grad, self.name(), |g| {
+                Ok(zip_map(x, g, |x, g| g * gelu_grad(x)))
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// GELU with the tanh approximation (`gelu_pytorch_tanh`, candle's `gelu`).
+pub fn gelu_tanh(x: &Tensor) -> CResult<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        reference::gelu_tanh(x)
+    }
+}
+
+struct GeGlu;
+
+impl CustomOp2 for GeGlu {
+    fn name(&self) -> &'static str {
+        "bridgevla-geglu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let gate = cpu_slice(s1, l1, self.name())?;
+        let up = cpu_slice(s2, l2, self.name())?;
+        if l1.shape() != l2.shape() {
+            bail!("geglu: gate {:?} and up {:?} differ", l1.dims(), l2.dims())
+        }
+        Ok((
+            CpuStorage::F32(zip_map(gate, up, |g, u| gelu(g) * u)),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        gate: &Tensor,
+        up: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (dg, du) = with_data(gate, self.name(), |g| {
+            with_data(up, self.name(), |u| {
+                with_data(grad, self.name(), |gr| {
+                    let dg = zip_map(g, gr, |g, gr| gr * gelu_grad(g));
+                    let dg = zip_map(&dg, u, |a, u| a * u);
+                    let du = zip_map(g, gr, |g, gr| gr * gelu(g));
+                    Ok((dg, du))
+                })
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dg, gate.shape(), gate.device())?),
+            Some(Tensor::from_vec(du, up.shape(), up.device())?),
+        ))
+    }
+}
+
+/// `gelu_tanh(gate) * up`, Gemma's gated MLP activation.
+pub fn geglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
+    if fused(gate) && fused(up) {
+        gate.contiguous()?.apply_op2(&up.contiguous()?, GeGlu)
+    } else {
+        reference::geglu(gate, up)
+    }
+}
+
+/// Sums per-task partial column sums of `width` into one vector.
+fn sum_partials(partials: Vec<Vec<f32>>, width: usize) -> Vec<f32> {
+    partials.into_iter().fold(vec![0f32; width], |mut acc, p| {
+        acc.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+        acc
+    })
+}
+
+/// Normalisation of rows: RMSNorm `x / rms(x) * (offset + w)` (Gemma: offset 1) when
+/// `centre` is false, LayerNorm `(x - mean) / std * w + b` when true.
+struct Norm {
+    eps: f32,
+    centre: bool,
+    offset: f32,
+}
+
+impl Norm {
+    const RMS: &'static str = "bridgevla-rms-norm";
+    const LAYER: &'static str = "bridgevla-layer-norm";
+
+    /// (mean, 1 / std) of a row.
+    fn stats(&self, x: &[f32]) -> (f32, f32) {
+        let n = x.len() as f32;
+        let mean = if self.centre {
+            x.iter().sum::<f32>() / n
+        } else {
+            0.0
+        };
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        (mean, 1.0 / (var + self.eps).sqrt())
+    }
+
+    fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
+        let d = w.len();
+        map_rows(x, d, |x, o| {
+            let (mean, r) = self.stats(x);
+            for (i, (o, &v)) in o.iter_mut().zip(x).enumerate() {
+                *o = (v - mean) * r * (self.offset + w[i]) + b.map_or(0.0, |b| b[i]);
+            }
+        })
+    }
+
+    /// (dx, dw, db) of the rows `x` with upstream gradient `g`.
+    fn backward(&self, x: &[f32], w: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let d = w.len();
+        let mut dx = vec![0f32; x.len()];
+        let chunk = rows_per_task(d) * d;
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+            .par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
+            .map(|(dx, (x, g))| {
+                let mut dw = vec![0f32; d];
+                let mut db = vec![0f32; d];
+                let mut gy = vec![0f32; d];
+                for ((dx, x), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
+                    let (mean, r) = self.stats(x);
+                    let (mut sum_gy, mut sum_gy_xhat) = (0f32, 0f32);
+                    for i in 0..d {
+                        let xhat = (x[i] - mean) * r;
+                        gy[i] = g[i] * (self.offset + w[i]);
+                        sum_gy += gy[i];
+                        sum_gy_xhat += gy[i] * xhat;
+                        dw[i] += g[i] * xhat;
+                        db[i] += g[i];
+                    }
+                    let n = d as f32;
+                    let (mean_gy, mean_gy_xhat) = (sum_gy / n, sum_gy_xhat / n);
+                    for i in 0..d {
+                        let xhat = (x[i] - mean) * r;
+                        let centred = if self.centre { gy[i] - mean_gy } else { gy[i] };
+                        dx[i] = r * (centred - xhat * mean_gy_xhat);
+                    }
+                }
+                (dw, db)
+            })
+            .collect();
+        let (dw, db): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
+        (dx, sum_partials(dw, d), sum_partials(db, d))
+    }
+
+    fn check(&self, x: &Layout, w: &Layout) -> CResult<()> {
+        if last_dim(x)? != w.shape().elem_count() || w.dims().len() != 1 {
+            bail!("norm: input {:?} with weight {:?}", x.dims(), w.dims())
+        }
+        Ok(())
+    }
+}
+
+impl CustomOp2 for Norm {
+    fn name(&self) -> &'static str {
+        Self::RMS
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        self.check(l1, l2)?;
+        let x = cpu_slice(s1, l1, Self::RMS)?;
+        let w = cpu_slice(s2, l2, Self::RMS)?;
+        Ok((
+            CpuStorage::F32(self.forward(x, w, None)),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = with_data(x, Self::RMS, |xs| {
+            with_data(w, Self::RMS, |ws| {
+                with_data(grad, Self::RMS, |g| Ok(self.backward(xs, ws, g)))
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
+        ))
+    }
+}
+
+impl CustomOp3 for Norm {
+    fn name(&self) -> &'static str {
+        Self::LAYER
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        self.check(l1, l2)?;
+        self.check(l1, l3)?;
+        let x = cpu_slice(s1, l1, Self::LAYER)?;
+        let w = cpu_slice(s2, l2, Self::LAYER)?;
+        let b = cpu_slice(s3, l3, Self::LAYER)?;
+        Ok((
+            CpuStorage::F32(self.forward(x, w, Some(b))),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let name = Self::LAYER;
+        let (dx, dw, db) = with_data(x, name, |xs| {
+            with_data(w, name, |ws| {
+                with_data(grad, name, |g| Ok(self.backward(xs, ws, g)))
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
+            Some(Tensor::from_vec(db, b.shape(), b.device())?),
+        ))
+    }
+}
+
+/// Gemma's RMSNorm over the last dimension, `x / sqrt(mean(x^2) + eps) * (1 + w)`.
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> CResult<Tensor> {
+    if fused(x) && fused(weight) {
+        let op = Norm {
+            eps: eps as f32,
+            centre: false,
+            offset: 1.0,
+        };
+        x.contiguous()?.apply_op2(&weight.contiguous()?, op)
+    } else {
+        reference::rms_norm(x, weight, eps)
+    }
+}
+
+/// LayerNorm over the last dimension, `(x - mean) / sqrt(var + eps) * w + b`.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResult<Tensor> {
+    if fused(x) && fused(weight) && fused(bias) {
+        let op = Norm {
+            eps: eps as f32,
+            centre: true,
+            offset: 0.0,
+        };
+        x.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+    } else {
+        reference::layer_norm(x, weight, bias, eps)
+    }
+}
+
+/// A row-major matrix view: element `(r, c)` at `data[r * rs + c * cs]`.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    fn rows(data: &'a [f32], width: usize) -> Self {
+        Self {
+            data,
+            rs: width,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of a row-major matrix of `width` columns.
+    fn transposed(data: &'a [f32], width: usize) -> Self {
+        Self {
+            data,
+            rs: 1,
+            cs: width,
+        }
+    }
+
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `dst [m, n] (row-major) = (accumulate ? dst : 0) + scale * lhs [m, k] * rhs [k, n]`,
+/// single-threaded (callers parallelise over blocks).
+fn matmul_into(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    lhs: Mat,
+    rhs: Mat,
+    scale: f32,
+    accumulate: bool,
+) {
+    assert!(
+        dst.len() >= m * n && lhs.fits(m, k) && rhs.fits(k, n),
+        "matmul_into: operands too small"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: the assert above keeps every index the kernel touches inside the slices,
+    // and `dst` does not alias the operands (it is borrowed mutably).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            scale,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// Bidirectional attention of `q [G, n, d]` over `k [G, m, d]`, `v [G, m, e]` (G = the
+/// flattened leading dimensions), with an optional additive key bias shared by
+/// `group` consecutive G entries (`bias [G / group, m]`).
+struct Attention {
+    scale: f32,
+    bias: Option<Vec<f32>>,
+    group: usize,
+}
+
+/// The shapes of one attention call: (G, n, m, d, e).
+fn attention_dims(
+    q: &[usize],
+    k: &[usize],
+    v: &[usize],
+) -> CResult<(usize, usize, usize, usize, usize)> {
+    let split = |s: &[usize]| -> Option<(usize, usize, usize)> {
+        let (&c, rest) = s.split_last()?;
+        let (&r, lead) = rest.split_last()?;
+        Some((lead.iter().product(), r, c))
+    };
+    match (split(q), split(k), split(v)) {
+        (Some((g, n, d)), Some((gk, m, dk)), Some((gv, mv, e)))
+            if g == gk && g == gv && d == dk && m == mv && m > 0 =>
+        {
+            Ok((g, n, m, d, e))
+        }
+        _ => bail!("attention: q {q:?}, k {k:?} and v {v:?} do not fit"),
+    }
+}
+
+impl Attention {
+    /// Softmax probabilities of one block of query rows: `p [rows, m]`.
+    fn probabilities(
+        &self,
+        p: &mut [f32],
+        q: &[f32],
+        k: &[f32],
+        gi: usize,
+        dims: (usize, usize, usize),
+    ) {
+        let (rows, m, d) = dims;
+        matmul_into(
+            p,
+            (rows, m, d),
+            Mat::rows(q, d),
+            Mat::transposed(k, d),
+            self.scale,
+            false,
+        );
+        let bias = self
+            .bias
+            .as_ref()
+            .map(|b| &b[(gi / self.group) * m..(gi / self.group + 1) * m]);
+        for row in p.chunks_mut(m) {
+            if let Some(b) = bias {
+                row.iter_mut().zip(b).for_each(|(s, b)| *s += b);
+            }
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for s in row.iter_mut() {
+                *s = (*s - max).exp();
+                sum += *s;
+            }
+            let inv = 1.0 / sum;
+            row.iter_mut().for_each(|s| *s *= inv);
+        }
+    }
+
+    fn check_bias(&self, g: usize, m: usize) -> CResult<()> {
+        if let Some(b) = &self.bias
+            && (self.group == 0 || !g.is_multiple_of(self.group) || b.len() != g / self.group * m)
+        {
+            bail!(
+                "attention: key bias of {} values for {g} heads of {m} keys in groups of {}",
+                b.len(),
+                self.group
+            )
+        }
+        Ok(())
+    }
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "bridgevla-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let (g, n, m, d, e) = attention_dims(l1.dims(), l2.dims(), l3.dims())?;
+        self.check_bias(g, m)?;
+        let q = cpu_slice(s1, l1, self.name())?;
+        let k = cpu_slice(s2, l2, self.name())?;
+        let v = cpu_slice(s3, l3, self.name())?;
+        let mut out = vec![0f32; g * n * e];
+        if n > 0 && e > 0 {
+            out.par_chunks_mut(n * e)
+                .enumerate()
+                .flat_map(|(gi, o)| {
+                    o.par_chunks_mut(ATTENTION_BLOCK * e)
+                        .enumerate()
+                        .map(move |(bi, ob)| (gi, bi, ob))
+                })
+                .for_each(|(gi, bi, ob)| {
+                    let rows = ob.len() / e;
+                    let r0 = bi * ATTENTION_BLOCK;
+                    let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
+                    let kg = &k[gi * m * d..(gi + 1) * m * d];
+                    let vg = &v[gi * m * e..(gi + 1) * m * e];
+                    let mut p = vec![0f32; rows * m];
+                    self.probabilities(&mut p, qb, kg, gi, (rows, m, d));
+                    matmul_into(
+                        ob,
+                        (rows, e, m),
+                        Mat::rows(&p, m),
+                        Mat::rows(vg, e),
+                        1.0,
+                        false,
+                    );
+                });
+        }
+        let mut shape = l1.dims().to_vec();
+        if let Some(last) = shape.last_mut() {
+            *last = e;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(shape)))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (g, n, m, d, e) = attention_dims(q.dims(), k.dims(), v.dims())?;
+        let name = self.name();
+        let (dq, dk, dv) = with_data(q, name, |q| {
+            with_data(k, name, |k| {
+                with_data(v, name, |v| {
+                    with_data(grad, name, |go| {
+                        Ok(self.backward(q, k, v, go, (g, n, m, d, e)))
+                    })
+                })
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dq, q.shape(), q.device())?),
+            Some(Tensor::from_vec(dk, k.shape(), k.device())?),
+            Some(Tensor::from_vec(dv, v.shape(), v.device())?),
+        ))
+    }
+}
+
+impl Attention {
+    /// Flash-style backward: per head, per block of query rows, recompute the
+    /// probabilities, then `dV += P^T dO`, `dS = P (dO V^T - rowsum(P dO V^T))`,
+    /// `dQ = scale dS K`, `dK += scale dS^T Q`.
+    #[allow(clippy::type_complexity)]
+    fn backward(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        go: &[f32],
+        (g, n, m, d, e): (usize, usize, usize, usize, usize),
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let mut dq = vec![0f32; g * n * d];
+        let mut dk = vec![0f32; g * m * d];
+        let mut dv = vec![0f32; g * m * e];
+        if n == 0 || d == 0 {
+            return (dq, dk, dv);
+        }
+        dq.par_chunks_mut(n * d)
+            .zip(
+                dk.par_chunks_mut(m * d)
+                    .zip(dv.par_chunks_mut(m * e.max(1))),
+            )
+            .enumerate()
+            .for_each(|(gi, (dq, (dk, dv)))| {
+                let kg = &k[gi * m * d..(gi + 1) * m * d];
+                let vg = &v[gi * m * e..(gi + 1) * m * e];
+                let mut p = vec![0f32; ATTENTION_BLOCK * m];
+                let mut dp = vec![0f32; ATTENTION_BLOCK * m];
+                for r0 in (0..n).step_by(ATTENTION_BLOCK) {
+                    let rows = ATTENTION_BLOCK.min(n - r0);
+                    let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
+                    let gob = &go[(gi * n + r0) * e..(gi * n + r0 + rows) * e];
+                    let p = &mut p[..rows * m];
+                    let dp = &mut dp[..rows * m];
+                    self.probabilities(p, qb, kg, gi, (rows, m, d));
+                    matmul_into(
+                        dv,
+                        (m, e, rows),
+                        Mat::transposed(p, m),
+                        Mat::rows(gob, e),
+                        1.0,
+                        true,
+                    );
+                    matmul_into(
+                        dp,
+                        (rows, m, e),
+                        Mat::rows(gob, e),
+                        Mat::transposed(vg, e),
+                        1.0,
+                        false,
+                    );
+                    for (ds, pr) in dp.chunks_mut(m).zip(p.chunks(m)) {
+                        let dot: f32 = ds.iter().zip(pr).map(|(a, b)| a * b).sum();
+                        ds.iter_mut()
+                            .zip(pr)
+                            .for_each(|(s, &pv)| *s = pv * (*s - dot));
+                    }
+                    let dqb = &mut dq[r0 * d..(r0 + rows) * d];
+                    matmul_into(
+                        dqb,
+                        (rows, d, m),
+                        Mat::rows(dp, m),
+                        Mat::rows(kg, d),
+                        self.scale,
+                        false,
+                    );
+                    matmul_into(
+                        dk,
+                        (m, d, rows),
+                        Mat::transposed(dp, m),
+                        Mat::rows(qb, d),
+                        self.scale,
+                        true,
+                    );
+                }
+            });
+        (dq, dk, dv)
+    }
+}
+
+/// Bidirectional scaled dot-product attention: `q [.., n, d]`, `k [.., m, d]`,
+/// `v [.., m, e]` -> `[.., n, e]`. `key_bias [B, m]` (e.g. a large negative value on
+/// padding keys) is added to the scores of every query of the `G / B` consecutive
+/// leading entries that belong to sample `b`.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    key_bias: Option<&Tensor>,
+) -> CResult<Tensor> {
+    if fused(q) && fused(k) && fused(v) && key_bias.is_none_or(fused) {
+        let (g, _, m, _, _) = attention_dims(q.dims(), k.dims(), v.dims())?;
+        let (bias, group) = match key_bias {
+            Some(b) => {
+                let b = b.flatten_all()?.to_vec1::<f32>()?;
+                let samples = b.len() / m;
+                if samples == 0 || !b.len().is_multiple_of(m) || !g.is_multiple_of(samples) {
+                    bail!(
+                        "attention: key bias of {} values for {g} heads of {m} keys",
+                        b.len()
+                    )
+                }
+                (Some(b), g / samples)
+            }
+            None => (None, 1),
+        };
+        let op = Attention {
+            scale: scale as f32,
+            bias,
+            group,
+        };
+        q.contiguous()?
+            .apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+    } else {
+        reference::attention(q, k, v, scale, key_bias)
+    }
+}
+
+/// The same functions as compositions of candle ops (which have backward passes): the
+/// fallback off the CPU or outside f32, and what the tests compare the kernels with.
+pub mod reference {
+    use super::CResult;
+    use candle_core::{D, Tensor};
+
+    pub fn softmax_last_dim(x: &Tensor) -> CResult<Tensor> {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+
+    pub fn gelu_tanh(x: &Tensor) -> CResult<Tensor> {
+        x.gelu()
+    }
+
+    pub fn geglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
+        gate.gelu()? * up
+    }
+
+    pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> CResult<Tensor> {
+        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+        x.broadcast_div(&(ms + eps)?.sqrt()?)?
+            .broadcast_mul(&(weight + 1.0)?)
+    }
+
+    pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResult<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        centred
+            .broadcast_div(&(var + eps)?.sqrt()?)?
+            .broadcast_mul(weight)?
+            .broadcast_add(bias)
+    }
+
+    /// `key_bias [B, m]` as in [`super::attention`].
+    pub fn attention(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        scale: f64,
+        key_bias: Option<&Tensor>,
+    ) -> CResult<Tensor> {
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let scores = match key_bias {
+            Some(bias) => {
+                let m = k.dim(D::Minus2)?;
+                let b = bias.elem_count() / m.max(1);
+                let shape = scores.dims().to_vec();
+                scores
+                    .reshape((b, (), m))?
+                    .broadcast_add(&bias.reshape((b, 1, m))?)?
+                    .reshape(shape)?
+            }
+            None => scores,
+        };
+        candle_nn::ops::softmax(&scores, D::Minus1)?.matmul(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// max |a - b| / max |b| over all elements.
+    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+            / scale
+    }
+
+    /// Runs `fused` and `reference` on the same inputs and compares values and the
+    /// gradients of a random projection of the output with respect to every input.
+    fn compare(
+        shapes: &[&[usize]],
+        seed: u64,
+        fused: impl Fn(&[Tensor]) -> CResult<Tensor>,
+        reference: impl Fn(&[Tensor]) -> CResult<Tensor>,
+    ) {
+        let dev = Device::Cpu;
+        let rng_tensor = |shape: &[usize], salt: u64| {
+            let n: usize = shape.iter().product();
+            let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(salt);
+            let v: Vec<f32> = (0..n)
+                .map(|_| {
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+                })
+                .collect();
+            Tensor::from_vec(v, shape, &dev).unwrap()
+        };
+        let vars: Vec<Var> = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| Var::from_tensor(&rng_tensor(s, i as u64 + 1)).unwrap())
+            .collect();
+        let inputs: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let ours = fused(&inputs).unwrap();
+        let theirs = reference(&inputs).unwrap();
+        let err = rel_err(&ours, &theirs);
+        assert!(err <= 1e-5, "values differ: {err} for {shapes:?}");
+        let r = rng_tensor(ours.dims(), 99);
+        let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (&theirs * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let a = g_ours.get(v.as_tensor()).expect("fused gradient");
+            let b = g_theirs.get(v.as_tensor()).expect("reference gradient");
+            let err = rel_err(a, b);
+            assert!(err <= 1e-5, "gradient {i} differs: {err} for {shapes:?}");
+        }
+    }
+
+    #[test]
+    fn softmax_matches_composition() {
+        for (seed, shape) in [&[1usize, 1][..], &[3, 9], &[2, 5, 17], &[7, 1000]]
+            .iter()
+            .enumerate()
+        {
+            compare(
+                &[shape],
+                seed as u64,
+                |t| softmax_last_dim(&t[0]),
+                |t| reference::softmax_last_dim(&t[0]),
+            );
+        }
+    }
+
+    #[test]
+    fn gelu_and_geglu_match_composition() {
+        for (seed, shape) in [&[1usize][..], &[3, 7], &[5, 4099]].iter().enumerate() {
+            compare(
+                &[shape],
+                seed as u64,
+                |t| gelu_tanh(&t[0]),
+                |t| reference::gelu_tanh(&t[0]),
+            );
+            compare(
+                &[shape, shape],
+                seed as u64,
+                |t| geglu(&t[0], &t[1]),
+                |t| reference::geglu(&t[0], &t[1]),
+            );
+        }
+    }
+
+    #[test]
+    fn norms_match_composition() {
+        for (seed, (rows, d)) in [(1usize, 3usize), (3, 7), (257, 33), (2, 128)]
+            .into_iter()
+            .enumerate()
+        {
+            let (x, w) = (&[rows, d][..], &[d][..]);
+            compare(
+                &[x, w],
+                seed as u64,
+                |t| rms_norm(&t[0], &t[1], 1e-6),
+                |t| reference::rms_norm(&t[0], &t[1], 1e-6),
+            );
+            compare(
+                &[x, w, w],
+                seed as u64,
+                |t| layer_norm(&t[0], &t[1], &t[2], 1e-6),
+                |t| reference::layer_norm(&t[0], &t[1], &t[2], 1e-6),
+            );
+        }
+    }
+
+    #[test]
+    fn attention_matches_composition() {
+        // (leading dims, n, m, d, e): odd sizes, more rows than one block, m != n.
+        let cases: [(&[usize], usize, usize, usize, usize); 4] = [
+            (&[1], 1, 1, 1, 1),
+            (&[2, 3], 5, 7, 4, 3),
+            (&[2], 131, 70, 16, 16),
+            (&[3, 1], 64, 65, 8, 5),
+        ];
+        for (seed, (lead, n, m, d, e)) in cases.into_iter().enumerate() {
+            let shape = |r: usize, c: usize| [lead, &[r, c]].concat();
+            let (q, k, v) = (shape(n, d), shape(m, d), shape(m, e));
+            let scale = 1.0 / (d as f64).sqrt();
+            compare(
+                &[&q, &k, &v],
+                seed as u64,
+                |t| attention(&t[0], &t[1], &t[2], scale, None),
+                |t| reference::attention(&t[0], &t[1], &t[2], scale, None),
+            );
+            // A key bias per sample (the first leading dimension), padding the last key.
+            let b = lead[0];
+            let mut bias = vec![0f32; b * m];
+            for s in 0..b {
+                if m > 1 {
+                    bias[s * m + m - 1] = -1e9;
+                }
+                bias[s * m] = 0.5 * s as f32;
+            }
+            let bias = Tensor::from_vec(bias, (b, 1, 1, m), &Device::Cpu).unwrap();
+            compare(
+                &[&q, &k, &v],
+                seed as u64 + 10,
+                |t| attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
+                |t| reference::attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
+            );
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let dev = Device::Cpu;
+        let q = Tensor::zeros((2, 3, 4), DType::F32, &dev).unwrap();
+        let k = Tensor::zeros((2, 5, 3), DType::F32, &dev).unwrap();
+        let e = attention(&q, &k, &k, 1.0, None).unwrap_err().to_string();
+        assert!(e.contains("do not fit"), "{e}");
+        let w = Tensor::zeros(3, DType::F32, &dev).unwrap();
+        let e = rms_norm(&q, &w, 1e-6).unwrap_err().to_string();
+        assert!(e.contains("weight"), "{e}");
+    }
+}
