@@ -145,9 +145,8 @@ impl HeatmapHead {
             padding: 0,
         };
         let mask = by_subpixel.forward_nhwc(&self.mask[0].forward_nhwc(&x)?.relu()?)?;
-        let mask =
-            crate::kernels::softmax_last_dim(&(mask * 0.1)?.reshape((n, g * g, f * f, 9))?)?;
-        // The 3x3 neighbourhood of every low-resolution cell: [N, g*g, 1, 9].
+        let mask = mask.reshape((n, g * g, f * f, 9))?;
+        // The 3x3 neighbourhood of every low-resolution cell: [N, g*g, 9].
         let padded = low.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let mut shifted = Vec::with_capacity(9);
         for dy in 0..3 {
@@ -155,11 +154,9 @@ impl HeatmapHead {
                 shifted.push(padded.narrow(1, dy, g)?.narrow(2, dx, g)?);
             }
         }
-        let neighbours = Tensor::cat(&shifted, 3)?.reshape((n, g * g, 1, 9))?;
-        let up = mask
-            .broadcast_mul(&neighbours)?
-            .sum(D::Minus1)?
-            .reshape((n, g, g, f, f))?;
+        let neighbours = Tensor::cat(&shifted, 3)?.reshape((n, g * g, 9))?;
+        let up =
+            crate::kernels::convex_upsample(&mask, &neighbours, 0.1)?.reshape((n, g, g, f, f))?;
         Ok(up.permute((0, 1, 3, 2, 4))?.reshape((n, g * f, g * f))?)
     }
 }

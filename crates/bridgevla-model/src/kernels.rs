@@ -136,14 +136,26 @@ pub fn softmax_last_dim(x: &Tensor) -> CResult<Tensor> {
 const GELU_C: f32 = 0.797_884_6; // sqrt(2 / pi)
 const GELU_A: f32 = 0.044_715;
 
-fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + (GELU_C * (x + GELU_A * x * x * x)).tanh())
+/// `tanh` as `1 - 2 / (exp(2z) + 1)`: libm's `tanhf` (through `expm1f`) cost several
+/// times `expf` here; this form is within 1e-7 absolute and saturates correctly.
+fn tanh(z: f32) -> f32 {
+    1.0 - 2.0 / ((2.0 * z).exp() + 1.0)
 }
 
-/// d gelu(x) / dx.
+/// (gelu(x), d gelu(x) / dx).
+fn gelu_and_grad(x: f32) -> (f32, f32) {
+    let t = tanh(GELU_C * (x + GELU_A * x * x * x));
+    let value = 0.5 * x * (1.0 + t);
+    let grad = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_A * x * x);
+    (value, grad)
+}
+
+fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh(GELU_C * (x + GELU_A * x * x * x)))
+}
+
 fn gelu_grad(x: f32) -> f32 {
-    let t = (GELU_C * (x + GELU_A * x * x * x)).tanh();
-    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_A * x * x)
+    gelu_and_grad(x).1
 }
 
 /// Element-wise map over equal-length slices, in parallel.
@@ -228,9 +240,19 @@ impl CustomOp2 for GeGlu {
         let (dg, du) = with_data(gate, self.name(), |g| {
             with_data(up, self.name(), |u| {
                 with_data(grad, self.name(), |gr| {
-                    let dg = zip_map(g, gr, |g, gr| gr * gelu_grad(g));
-                    let dg = zip_map(&dg, u, |a, u| a * u);
-                    let du = zip_map(g, gr, |g, gr| gr * gelu(g));
+                    let mut dg = vec![0f32; g.len()];
+                    let mut du = vec![0f32; g.len()];
+                    dg.par_chunks_mut(GRAIN)
+                        .zip(du.par_chunks_mut(GRAIN))
+                        .zip(g.par_chunks(GRAIN).zip(u.par_chunks(GRAIN)))
+                        .zip(gr.par_chunks(GRAIN))
+                        .for_each(|(((dg, du), (g, u)), gr)| {
+                            for i in 0..g.len() {
+                                let (value, slope) = gelu_and_grad(g[i]);
+                                dg[i] = gr[i] * slope * u[i];
+                                du[i] = gr[i] * value;
+                            }
+                        });
                     Ok((dg, du))
                 })
             })
@@ -248,6 +270,137 @@ pub fn geglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
         gate.contiguous()?.apply_op2(&up.contiguous()?, GeGlu)
     } else {
         reference::geglu(gate, up)
+    }
+}
+
+/// RAFT's convex upsampling: `out[p, s] = sum_k softmax(scale * logits[p, s, :])_k
+/// * neighbours[p, k]` over the K neighbours of low-resolution cell p, for each of its
+/// S sub-pixels.
+struct ConvexUpsample {
+    scale: f32,
+}
+
+impl ConvexUpsample {
+    /// (P, S, K) of logits `[.., P, S, K]` and neighbours `[.., P, K]` (leading dims folded into P).
+    fn dims(logits: &[usize], neighbours: &[usize]) -> CResult<(usize, usize, usize)> {
+        let n = logits.len();
+        if n < 2
+            || neighbours.len() != n - 1
+            || logits[..n - 2] != neighbours[..n - 2]
+            || logits[n - 1] != neighbours[n - 2]
+        {
+            bail!("convex upsampling: logits {logits:?} and neighbours {neighbours:?} do not fit")
+        }
+        let p = logits[..n - 2].iter().product();
+        Ok((p, logits[n - 2], logits[n - 1]))
+    }
+
+    /// Softmax weights of one sub-pixel's logits into `w`, and the blended value.
+    fn blend(&self, logits: &[f32], nb: &[f32], w: &mut [f32]) -> f32 {
+        let max = logits.iter().fold(f32::NEG_INFINITY, |m, &l| m.max(l)) * self.scale;
+        let mut sum = 0f32;
+        for (w, &l) in w.iter_mut().zip(logits) {
+            *w = (l * self.scale - max).exp();
+            sum += *w;
+        }
+        let inv = 1.0 / sum;
+        let mut out = 0f32;
+        for (w, &n) in w.iter_mut().zip(nb) {
+            *w *= inv;
+            out += *w * n;
+        }
+        out
+    }
+}
+
+impl CustomOp2 for ConvexUpsample {
+    fn name(&self) -> &'static str {
+        "bridgevla-convex-upsample"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let (_, s, k) = Self::dims(l1.dims(), l2.dims())?;
+        let logits = cpu_slice(s1, l1, self.name())?;
+        let nb = cpu_slice(s2, l2, self.name())?;
+        let mut out = vec![0f32; logits.len() / k.max(1)];
+        if k > 0 && s > 0 {
+            out.par_chunks_mut(s)
+                .zip(logits.par_chunks(s * k).zip(nb.par_chunks(k)))
+                .for_each(|(o, (l, nb))| {
+                    let mut w = vec![0f32; k];
+                    for (o, l) in o.iter_mut().zip(l.chunks(k)) {
+                        *o = self.blend(l, nb, &mut w);
+                    }
+                });
+        }
+        let dims = l1.dims();
+        Ok((CpuStorage::F32(out), Shape::from(&dims[..dims.len() - 1])))
+    }
+
+    fn bwd(
+        &self,
+        logits: &Tensor,
+        neighbours: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (_, s, k) = Self::dims(logits.dims(), neighbours.dims())?;
+        let name = self.name();
+        let (dl, dn) = with_data(logits, name, |l| {
+            with_data(neighbours, name, |nb| {
+                with_data(grad, name, |g| {
+                    let mut dl = vec![0f32; l.len()];
+                    let mut dn = vec![0f32; nb.len()];
+                    if k > 0 && s > 0 {
+                        dl.par_chunks_mut(s * k)
+                            .zip(dn.par_chunks_mut(k))
+                            .zip(l.par_chunks(s * k).zip(nb.par_chunks(k)))
+                            .zip(g.par_chunks(s))
+                            .for_each(|(((dl, dn), (l, nb)), g)| {
+                                let mut w = vec![0f32; k];
+                                for ((dl, l), &g) in dl.chunks_mut(k).zip(l.chunks(k)).zip(g) {
+                                    let out = self.blend(l, nb, &mut w);
+                                    for i in 0..k {
+                                        dl[i] = g * w[i] * (nb[i] - out) * self.scale;
+                                        dn[i] += g * w[i];
+                                    }
+                                }
+                            });
+                    }
+                    Ok((dl, dn))
+                })
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dl, logits.shape(), logits.device())?),
+            Some(Tensor::from_vec(
+                dn,
+                neighbours.shape(),
+                neighbours.device(),
+            )?),
+        ))
+    }
+}
+
+/// Convex upsampling: `logits [.., P, S, K]`, `neighbours [.., P, K]` -> `[.., P, S]`,
+/// each output the softmax(`scale * logits`)-weighted mean of its cell's neighbours.
+pub fn convex_upsample(logits: &Tensor, neighbours: &Tensor, scale: f64) -> CResult<Tensor> {
+    if fused(logits) && fused(neighbours) {
+        ConvexUpsample::dims(logits.dims(), neighbours.dims())?;
+        logits.contiguous()?.apply_op2(
+            &neighbours.contiguous()?,
+            ConvexUpsample {
+                scale: scale as f32,
+            },
+        )
+    } else {
+        reference::convex_upsample(logits, neighbours, scale)
     }
 }
 
@@ -829,6 +982,12 @@ pub mod reference {
         candle_nn::ops::softmax(x, D::Minus1)
     }
 
+    pub fn convex_upsample(logits: &Tensor, neighbours: &Tensor, scale: f64) -> CResult<Tensor> {
+        let w = softmax_last_dim(&(logits * scale)?)?;
+        w.broadcast_mul(&neighbours.unsqueeze(D::Minus2)?)?
+            .sum(D::Minus1)
+    }
+
     pub fn gelu_tanh(x: &Tensor) -> CResult<Tensor> {
         x.gelu()
     }
@@ -972,6 +1131,27 @@ mod tests {
                 seed as u64,
                 |t| geglu(&t[0], &t[1]),
                 |t| reference::geglu(&t[0], &t[1]),
+            );
+        }
+    }
+
+    #[test]
+    fn convex_upsampling_matches_composition() {
+        for (seed, (lead, s, k)) in [
+            (&[1usize][..], 1usize, 1usize),
+            (&[2, 3], 4, 9),
+            (&[5], 196, 9),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let l = [lead, &[s, k]].concat();
+            let n = [lead, &[k]].concat();
+            compare(
+                &[&l, &n],
+                seed as u64,
+                |t| convex_upsample(&t[0], &t[1], 0.1),
+                |t| reference::convex_upsample(&t[0], &t[1], 0.1),
             );
         }
     }
