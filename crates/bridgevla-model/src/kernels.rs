@@ -273,9 +273,9 @@ pub fn geglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
     }
 }
 
-/// RAFT's convex upsampling: `out[p, s] = sum_k softmax(scale * logits[p, s, :])_k
-/// * neighbours[p, k]` over the K neighbours of low-resolution cell p, for each of its
-/// S sub-pixels.
+/// RAFT's convex upsampling: for each of the S sub-pixels of low-resolution cell p,
+/// `out[p, s] = sum_k softmax(scale * logits[p, s, :])_k neighbours[p, k]` over the
+/// cell's K neighbours.
 struct ConvexUpsample {
     scale: f32,
 }

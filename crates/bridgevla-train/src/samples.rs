@@ -5,7 +5,23 @@
 use crate::{Result, TrainError};
 use bridgevla_data::{Episode, LazyEpisode, keyframes, training_pairs};
 use bridgevla_geom::{Bounds, PointCloud, Pose, World};
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// Memory the decoded-cloud cache may hold (bytes): every observation frame of a few
+/// hundred demos fits, so each PNG is decoded and fused once per run.
+pub const CLOUD_CACHE_BYTES: usize = 6 << 30;
+
+/// A decoded cloud and the bounds it was cropped to.
+type CachedCloud = (Bounds, Arc<PointCloud<World>>);
+
+/// Cropped fused clouds already decoded, by (episode, frame), and the bytes they hold.
+#[derive(Default)]
+struct CloudCache {
+    clouds: HashMap<(usize, usize), CachedCloud>,
+    bytes: usize,
+}
 
 /// What the policy must output for one observation.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,6 +54,7 @@ pub struct Dataset {
     pub pairs: Vec<Pair>,
     /// Pair indices per task (same order as `tasks`), for task-uniform sampling.
     pub by_task: Vec<Vec<usize>>,
+    cache: Mutex<CloudCache>,
 }
 
 impl Dataset {
@@ -93,6 +110,7 @@ impl Dataset {
             episodes,
             pairs,
             by_task,
+            cache: Mutex::default(),
         })
     }
 
@@ -105,6 +123,27 @@ impl Dataset {
             }
         }
         counts
+    }
+
+    /// The cropped fused cloud of a frame, decoded once and then served from memory
+    /// (while the cache has room).
+    fn cloud(&self, episode: usize, frame: usize, bounds: &Bounds) -> Result<PointCloud<World>> {
+        let key = (episode, frame);
+        if let Ok(cache) = self.cache.lock()
+            && let Some((b, cloud)) = cache.clouds.get(&key)
+            && b == bounds
+        {
+            return Ok(PointCloud::clone(cloud));
+        }
+        let cloud = self.episodes[episode].cloud(frame, bounds)?;
+        let bytes = cloud.len() * (std::mem::size_of::<glam::Vec3>() + 3);
+        if let Ok(mut cache) = self.cache.lock()
+            && cache.bytes + bytes <= CLOUD_CACHE_BYTES
+        {
+            cache.bytes += bytes;
+            cache.clouds.insert(key, (*bounds, Arc::new(cloud.clone())));
+        }
+        Ok(cloud)
     }
 
     /// Loads pair `index`: the cropped fused cloud of its observation frame, the first
@@ -122,7 +161,7 @@ impl Dataset {
             .cloned()
             .unwrap_or_default();
         Ok(Sample {
-            cloud: lazy.cloud(pair.observation, bounds)?,
+            cloud: self.cloud(pair.episode, pair.observation, bounds)?,
             instruction,
             target: Target {
                 pose: key.gripper_pose,

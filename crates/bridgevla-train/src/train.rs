@@ -142,16 +142,32 @@ fn make_batch(data: &Dataset, prep: &Preparer, cfg: &TrainConfig, step: usize) -
     Batch::stack(&items)
 }
 
-/// A model, its parameters and optimiser, at some step.
-struct State {
-    model: BridgeVla,
-    params: LoadedParams,
+/// A model, its parameters and optimiser, at some step: what a training step updates.
+pub struct Learner {
+    pub model: BridgeVla,
+    pub params: LoadedParams,
     opt: AdamW,
-    tokenizer: PromptTokenizer,
-    step: usize,
+    pub tokenizer: PromptTokenizer,
+    /// Steps taken.
+    pub step: usize,
 }
 
-fn fresh(cfg: &TrainConfig, device: &Device) -> Result<State> {
+impl Learner {
+    /// A fresh model of `cfg.preset` (random weights from `cfg.seed`) and optimiser.
+    pub fn new(cfg: &TrainConfig, device: &Device) -> Result<Self> {
+        fresh(cfg, device)
+    }
+
+    /// One training step on `batch` (both passes, all losses, backward, clipping,
+    /// AdamW at the schedule's rate for this step); counts the step.
+    pub fn step_on(&mut self, cfg: &TrainConfig, batch: &Batch) -> Result<StepMetrics> {
+        let m = train_step(self, cfg, batch)?;
+        self.step += 1;
+        Ok(m)
+    }
+}
+
+fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let config = preset::preset(&cfg.preset)?;
     let tokenizer = byte_level_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
@@ -164,7 +180,7 @@ fn fresh(cfg: &TrainConfig, device: &Device) -> Result<State> {
     }
     let (model, params) = BridgeVla::random(&config, cfg.seed, device, true)?;
     let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
-    Ok(State {
+    Ok(Learner {
         tokenizer: PromptTokenizer::new(tokenizer, &config),
         model,
         params,
@@ -173,7 +189,7 @@ fn fresh(cfg: &TrainConfig, device: &Device) -> Result<State> {
     })
 }
 
-fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<State> {
+fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = checkpoint_dir(run);
     let state_path = dir.join("state.json");
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
@@ -183,7 +199,7 @@ fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<State> {
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
     opt.load(&dir.join("optimizer.safetensors"), saved.step)?;
-    Ok(State {
+    Ok(Learner {
         model,
         params,
         opt,
@@ -192,7 +208,7 @@ fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<State> {
     })
 }
 
-fn save_checkpoint(run: &Path, state: &State) -> Result<()> {
+fn save_checkpoint(run: &Path, state: &Learner) -> Result<()> {
     let dir = checkpoint_dir(run);
     let tmp = run.join("checkpoint.tmp");
     let old = run.join("checkpoint.old");
@@ -377,7 +393,7 @@ pub fn train(
     Ok(metrics)
 }
 
-fn train_step(state: &mut State, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
+fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
     let model = &state.model;
     let out1 = model.pass(&b.pixels[0], &b.prompts)?;
     let h1 = heatmap_loss(&out1.heatmaps, &b.targets[0])?;

@@ -5,7 +5,10 @@ use bridgevla_model::tokenizer::byte_level_tokenizer;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
 use bridgevla_sim::Env;
 use bridgevla_train::Policy;
-use bridgevla_train::train::checkpoint_dir;
+use bridgevla_train::inputs::{Batch, Preparer};
+use bridgevla_train::optim::AdamW;
+use bridgevla_train::samples::{Sample, Target};
+use bridgevla_train::train::{Learner, TrainConfig, checkpoint_dir};
 use candle_core::Device;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -23,14 +26,119 @@ pub struct BenchArgs {
     /// Task whose first observation is used.
     #[arg(long, default_value = "open_drawer")]
     task: String,
-    /// Also write `{"median_s", "p99_s", "calls", ...}` here.
+    /// Also write the results here (latency: `{"median_s", "p99_s", "calls", ...}`;
+    /// training: `{"preset", "batch", "backbone_forward_ms", "backbone_train_step_ms",
+    /// "full_train_step_ms"}`).
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
+    /// Time training instead of inference: the backbone's forward pass, a backbone-only
+    /// training step and the full two-pass training step (medians of `--calls`).
+    #[arg(long)]
+    training: bool,
+    /// Samples per training batch (`--training`).
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+}
+
+/// Median of `calls` timed runs of `f` (after one warm-up run), in milliseconds.
+fn median_ms(calls: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut times = Vec::with_capacity(calls);
+    for _ in 0..calls.max(1) {
+        let start = Instant::now();
+        f()?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Training-step timings on real inputs: the benchmark's first observation of `--task`
+/// through the training data path (fused cloud, augmentation, both passes' views).
+fn run_training_bench(args: &BenchArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let data = PathBuf::from("(synthetic)");
+    let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
+    cfg.batch = args.batch;
+    let mut learner = Learner::new(&cfg, &device)?;
+    let prep = Preparer::new(learner.model.config(), learner.tokenizer.clone(), &device)?;
+    let env = Env::new(&args.task, 0, 0, 128)?;
+    let observation = env.observe();
+    let instruction = env.instructions().into_iter().next().unwrap_or_default();
+    let mut cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
+    cloud.crop(&prep.bounds);
+    let target = env
+        .expert_actions()
+        .first()
+        .copied()
+        .context("the task's expert has no action")?;
+    let sample = Sample {
+        cloud,
+        instruction,
+        target: Target {
+            pose: target.pose,
+            gripper_open: target.gripper_open,
+            ignore_collisions: target.ignore_collisions,
+        },
+    };
+    let items = (0..args.batch)
+        .map(|i| prep.training(&sample, i as u64))
+        .collect::<bridgevla_train::Result<Vec<_>>>()?;
+    let batch = Batch::stack(&items)?;
+    let calls = args.calls;
+    let model = learner.model.clone();
+    let backbone_forward_ms = median_ms(calls, || {
+        model.backbone().forward(&batch.pixels[0], &batch.prompts)?;
+        Ok(())
+    })?;
+    // Backbone only: forward, a loss on its last hidden state, backward, AdamW.
+    let backbone_vars: Vec<_> = learner
+        .params
+        .trainable
+        .iter()
+        .filter(|(name, _)| !name.starts_with("bridgevla."))
+        .cloned()
+        .collect();
+    let mut opt = AdamW::new(backbone_vars, cfg.weight_decay)?;
+    let backbone_train_step_ms = median_ms(calls, || {
+        let hidden = model.backbone().forward(&batch.pixels[0], &batch.prompts)?;
+        let grads = hidden.sqr()?.mean_all()?.backward()?;
+        opt.update(&grads, cfg.lr, 1.0)?;
+        Ok(())
+    })?;
+    let full_train_step_ms = median_ms(calls, || {
+        learner.step_on(&cfg, &batch)?;
+        Ok(())
+    })?;
+    println!(
+        "training, preset {}, batch {} (two-pass samples), median of {calls}:",
+        args.preset, args.batch
+    );
+    println!("  backbone forward          {backbone_forward_ms:9.1} ms");
+    println!("  backbone train step       {backbone_train_step_ms:9.1} ms");
+    println!("  full two-pass train step  {full_train_step_ms:9.1} ms");
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "preset": args.preset,
+            "batch": args.batch,
+            "backbone_forward_ms": backbone_forward_ms,
+            "backbone_train_step_ms": backbone_train_step_ms,
+            "full_train_step_ms": full_train_step_ms,
+            "calls": calls,
+            "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
 }
 
 /// End-to-end inference latency: observation (4 RGB-D cameras) -> fused cloud ->
 /// views -> pass 1 -> zoom -> pass 2 -> action.
 pub fn run_bench(args: &BenchArgs) -> Result<()> {
+    if args.training {
+        return run_training_bench(args);
+    }
     let device = Device::Cpu;
     let policy = match &args.checkpoint {
         Some(dir) => {

@@ -378,3 +378,43 @@ fn tasks_gen_show_and_resume() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn bench_training_writes_the_peer_schema() {
+    let dir = temp_dir("bench-training");
+    let json = dir.join("train.json");
+    let out = bridgevla()
+        .args([
+            "bench",
+            "--training",
+            "--preset",
+            "tiny",
+            "--batch",
+            "2",
+            "--calls",
+            "1",
+            "--task",
+            "push_buttons",
+            "--json",
+        ])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["preset"], "tiny");
+    assert_eq!(v["batch"], 2);
+    for key in [
+        "backbone_forward_ms",
+        "backbone_train_step_ms",
+        "full_train_step_ms",
+    ] {
+        assert!(v[key].as_f64().is_some_and(|t| t > 0.0), "{key}: {v}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
