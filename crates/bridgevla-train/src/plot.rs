@@ -50,6 +50,60 @@ pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<
     img.save(path).map_err(|e| TrainError::io(path, e))
 }
 
+/// Success rates (0..1, linear axis) against training steps, one line per series, 640x360.
+pub fn success_curve(
+    path: &Path,
+    steps: &[f32],
+    series: &[(String, [u8; 3], Vec<f32>)],
+) -> Result<()> {
+    let (w, h, pad) = (640u32, 360u32, 24u32);
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    for x in pad..w - pad {
+        img.put_pixel(x, h - pad, Rgb([0, 0, 0]));
+        // Grid lines at 20 % steps.
+        for k in 1..=5u32 {
+            if x % 4 == 0 {
+                img.put_pixel(x, h - pad - (h - 2 * pad) * k / 5, Rgb([200, 200, 200]));
+            }
+        }
+    }
+    for y in pad..h - pad {
+        img.put_pixel(pad, y, Rgb([0, 0, 0]));
+    }
+    let last = steps.iter().copied().fold(0f32, f32::max).max(1.0);
+    let at = |step: f32, v: f32| {
+        (
+            pad as f32 + (w - 2 * pad) as f32 * step / last,
+            (h - pad) as f32 - (h - 2 * pad) as f32 * v.clamp(0.0, 1.0),
+        )
+    };
+    for (_, colour, values) in series {
+        let points: Vec<(f32, f32)> = steps.iter().zip(values).map(|(&s, &v)| at(s, v)).collect();
+        for (x, y) in &points {
+            for dx in -2i32..=2 {
+                for dy in -2i32..=2 {
+                    let (px, py) = (*x as i32 + dx, *y as i32 + dy);
+                    if px >= 0 && py >= 0 && (px as u32) < w && (py as u32) < h {
+                        img.put_pixel(px as u32, py as u32, Rgb(*colour));
+                    }
+                }
+            }
+        }
+        for pair in points.windows(2) {
+            let ((x0, y0), (x1, y1)) = (pair[0], pair[1]);
+            let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
+            for k in 0..=n {
+                let t = k as f32 / n as f32;
+                let (px, py) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
+                if px >= 0.0 && py >= 0.0 && (px as u32) < w && (py as u32) < h {
+                    img.put_pixel(px as u32, py as u32, Rgb(*colour));
+                }
+            }
+        }
+    }
+    img.save(path).map_err(|e| TrainError::io(path, e))
+}
+
 /// One row per pass: each view with its predicted heatmap blended in red.
 pub fn views_with_heatmaps(path: &Path, rows: &[(&[ViewImage; 3], &[Heatmap; 3])]) -> Result<()> {
     let s = rows.first().map_or(1, |r| r.0[0].size) as u32;

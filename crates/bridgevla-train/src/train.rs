@@ -46,6 +46,27 @@ pub struct TrainConfig {
     pub save_every: usize,
     /// Data-loading threads.
     pub workers: usize,
+    /// Evaluate the policy on the training tasks at every checkpoint whose step is a
+    /// multiple of this (and at the end): `success.jsonl` and `success.png`.
+    #[serde(default)]
+    pub eval_every: Option<usize>,
+    /// Episodes per task of those evaluations (one seed).
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: usize,
+}
+
+fn default_eval_episodes() -> usize {
+    10
+}
+
+/// One line of `success.jsonl`: the evaluation at a training step.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SuccessPoint {
+    /// Steps trained.
+    pub step: usize,
+    /// Success rate per task.
+    pub tasks: BTreeMap<String, f64>,
+    pub mean: f64,
 }
 
 impl TrainConfig {
@@ -65,6 +86,8 @@ impl TrainConfig {
             seed: 0,
             save_every: 100,
             workers: 2,
+            eval_every: None,
+            eval_episodes: default_eval_episodes(),
         }
     }
 
@@ -72,6 +95,9 @@ impl TrainConfig {
         let bad = |m: String| Err(TrainError::Invalid(m));
         if self.tasks.is_empty() {
             return bad("no tasks to train on".into());
+        }
+        if self.eval_every == Some(0) || self.eval_episodes == 0 {
+            return bad("eval_every and eval_episodes must be at least 1".into());
         }
         if self.batch == 0 || self.steps == 0 || self.save_every == 0 {
             return bad(format!(
@@ -256,13 +282,78 @@ pub fn read_metrics(run: &Path, before: usize) -> Result<Vec<StepMetrics>> {
 }
 
 fn write_metrics(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
-    let path = run.join("metrics.jsonl");
+    write_lines(&run.join("metrics.jsonl"), metrics)
+}
+
+fn write_lines<T: Serialize>(path: &Path, items: &[T]) -> Result<()> {
     let mut text = String::new();
-    for m in metrics {
+    for m in items {
         text.push_str(&serde_json::to_string(m).unwrap_or_default());
         text.push('\n');
     }
-    std::fs::write(&path, text).map_err(|e| TrainError::io(&path, e))
+    std::fs::write(path, text).map_err(|e| TrainError::io(path, e))
+}
+
+/// Reads `success.jsonl`, keeping evaluations at steps up to `upto`.
+pub fn read_successes(run: &Path, upto: usize) -> Result<Vec<SuccessPoint>> {
+    let Ok(text) = std::fs::read_to_string(run.join("success.jsonl")) else {
+        return Ok(Vec::new());
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<SuccessPoint>(l).ok())
+        .filter(|p| p.step <= upto)
+        .collect())
+}
+
+/// Evaluates the current model on the training tasks (one seed, `eval_episodes` each,
+/// the benchmark's 128^2 cameras), appends to `success.jsonl`, redraws `success.png`.
+fn evaluate_now(
+    run: &Path,
+    state: &Learner,
+    cfg: &TrainConfig,
+    tasks: &[&'static dyn bridgevla_sim::Task],
+    device: &Device,
+    successes: &mut Vec<SuccessPoint>,
+) -> Result<SuccessPoint> {
+    let policy = crate::Policy::new(state.model.clone(), state.tokenizer.clone(), device)?;
+    let agent = crate::eval::Agent::Model(&policy);
+    let report = crate::eval::evaluate(&agent, tasks, cfg.eval_episodes, 1, 128, None, &|| {})?;
+    let point = SuccessPoint {
+        step: state.step,
+        tasks: report
+            .tasks
+            .iter()
+            .map(|(name, r)| (name.clone(), r.success_mean))
+            .collect(),
+        mean: report.mean,
+    };
+    successes.retain(|p| p.step != point.step);
+    successes.push(point.clone());
+    write_lines(&run.join("success.jsonl"), successes)?;
+    let steps: Vec<f32> = successes.iter().map(|p| p.step as f32).collect();
+    let mut series = vec![(
+        "mean".to_string(),
+        [0, 0, 0],
+        successes.iter().map(|p| p.mean as f32).collect::<Vec<_>>(),
+    )];
+    let palette = [
+        [200, 30, 30],
+        [30, 90, 200],
+        [30, 160, 60],
+        [200, 140, 0],
+        [140, 40, 160],
+        [0, 150, 150],
+    ];
+    for (i, task) in cfg.tasks.iter().enumerate() {
+        let values = successes
+            .iter()
+            .map(|p| p.tasks.get(task).copied().unwrap_or(0.0) as f32)
+            .collect();
+        series.push((task.clone(), palette[i % palette.len()], values));
+    }
+    crate::plot::success_curve(&run.join("success.png"), &steps, &series)?;
+    Ok(point)
 }
 
 fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
@@ -286,6 +377,8 @@ pub trait Progress {
     /// interruption would: what is after the last checkpoint is redone on resume).
     fn step(&mut self, metrics: &StepMetrics) -> bool;
     fn checkpoint(&mut self, step: usize);
+    /// Called after each evaluation during training (`eval_every`).
+    fn evaluated(&mut self, _point: &SuccessPoint) {}
 }
 
 /// Trains (or, when `RUN/checkpoint` exists and `resume`, continues) the run in `run`.
@@ -319,6 +412,13 @@ pub fn train(
     let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;
     let mut metrics = read_metrics(run, state.step)?;
     write_metrics(run, &metrics)?;
+    let mut successes = read_successes(run, state.step)?;
+    write_lines(&run.join("success.jsonl"), &successes)?;
+    let eval_tasks = cfg
+        .tasks
+        .iter()
+        .map(|t| bridgevla_sim::tasks::by_name(t))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
     let metrics_path = run.join("metrics.jsonl");
     progress.start(state.step, cfg.steps);
     let first = state.step;
@@ -384,6 +484,18 @@ pub fn train(
                     break;
                 }
                 progress.checkpoint(state.step);
+                let due = cfg
+                    .eval_every
+                    .is_some_and(|n| state.step % n == 0 || state.step == cfg.steps);
+                if due {
+                    match evaluate_now(run, &state, cfg, &eval_tasks, device, &mut successes) {
+                        Ok(point) => progress.evaluated(&point),
+                        Err(e) => {
+                            result = Err(e);
+                            break;
+                        }
+                    }
+                }
             }
         }
         // Unblock the loaders so that the scope can end.

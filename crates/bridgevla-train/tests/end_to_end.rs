@@ -5,7 +5,7 @@ use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, evaluate};
 use bridgevla_train::train::{
-    Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, train,
+    Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes, train,
 };
 use candle_core::Device;
 use std::path::PathBuf;
@@ -46,6 +46,8 @@ fn train_checkpoint_resume_evaluate() {
     cfg.batch = 2;
     cfg.save_every = 2;
     cfg.warmup = 2;
+    cfg.eval_every = Some(4);
+    cfg.eval_episodes = 1;
     let device = Device::Cpu;
 
     // Uninterrupted.
@@ -53,7 +55,15 @@ fn train_checkpoint_resume_evaluate() {
     let all = train(&whole, &cfg, false, &device, &mut run_on()).unwrap();
     assert_eq!(all.len(), 6);
     assert!(all.iter().all(|m| m.loss.is_finite() && m.loss > 0.0));
-    for file in ["config.json", "metrics.jsonl", "loss.png"] {
+    // Evaluated at step 4 and at the end.
+    let curve = read_successes(&whole, usize::MAX).unwrap();
+    assert_eq!(curve.iter().map(|p| p.step).collect::<Vec<_>>(), [4, 6]);
+    assert!(
+        curve
+            .iter()
+            .all(|p| (0.0..=1.0).contains(&p.mean) && p.tasks.len() == 2)
+    );
+    for file in ["config.json", "metrics.jsonl", "loss.png", "success.png"] {
         assert!(whole.join(file).is_file(), "{file}");
     }
     for file in [

@@ -5,7 +5,9 @@ use anyhow::{Context, Result, bail};
 use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, evaluate};
-use bridgevla_train::train::{Progress, StepMetrics, TrainConfig, checkpoint_dir, train};
+use bridgevla_train::train::{
+    Progress, StepMetrics, SuccessPoint, TrainConfig, checkpoint_dir, train,
+};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -36,6 +38,13 @@ pub struct TrainArgs {
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 100)]
     save_every: usize,
+    /// Evaluate on the training tasks at every checkpoint that is a multiple of this
+    /// many steps (and at the end): the success curve in success.jsonl / success.png.
+    #[arg(long)]
+    eval_every: Option<usize>,
+    /// Episodes per task of each of those evaluations.
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -64,6 +73,24 @@ impl Progress for Bar {
     fn checkpoint(&mut self, step: usize) {
         if self.0.is_hidden() {
             eprintln!("checkpoint at step {step}");
+        }
+    }
+    fn evaluated(&mut self, point: &SuccessPoint) {
+        let tasks: Vec<String> = point
+            .tasks
+            .iter()
+            .map(|(t, s)| format!("{t} {:.0}%", 100.0 * s))
+            .collect();
+        let line = format!(
+            "step {}: success {:.1}% ({})",
+            point.step,
+            100.0 * point.mean,
+            tasks.join(", ")
+        );
+        if self.0.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.0.println(line);
         }
     }
 }
@@ -121,6 +148,8 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.demos = args.demos;
     cfg.seed = args.seed;
     cfg.save_every = args.save_every;
+    cfg.eval_every = args.eval_every;
+    cfg.eval_episodes = args.eval_episodes;
     run_training(out, &cfg, false)
 }
 
