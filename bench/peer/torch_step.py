@@ -8,7 +8,8 @@ architecture bridgevla-model matches to 1e-4); the heads follow bridgevla-model'
 PyTorch comes from PyPI by hand (`pip install torch transformers`); tests never need it.
 
     cargo run --release -p bridgevla -- preset small --out /tmp/small
-    python3 bench/peer/torch_step.py /tmp/small
+    python3 bench/peer/torch_step.py /tmp/small [torch.json]
+    cargo run --release -p bridgevla -- bench --training --preset small --batch 8 --json ours.json
 """
 import json
 import statistics
@@ -108,11 +109,38 @@ def main(preset_dir):
             times.append(time.perf_counter() - t)
         return statistics.median(times)
 
+    def backbone():
+        return model(input_ids=ids, pixel_values=pixels, token_type_ids=zeros).last_hidden_state
+
+    backbone_opt = torch.optim.AdamW(list(model.parameters()), lr=1e-4)
+
+    def backbone_step():
+        loss = backbone().pow(2).mean()
+        backbone_opt.zero_grad()
+        loss.backward()
+        backbone_opt.step()
+
     with torch.no_grad():
-        fwd = timed(lambda: one_pass(), 10)
+        fwd = timed(backbone, 10)
+    backbone_train = timed(backbone_step, 5)
     train = timed(step, 5)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, f32, batch {BATCH}")
-    print(f"forward (one pass) {fwd * 1000:.0f} ms, train step (two-pass) {train * 1000:.0f} ms")
+    result = {
+        "preset": raw.get("bridgevla", {}).get("name", preset_dir),
+        "batch": BATCH,
+        "backbone_forward_ms": fwd * 1e3,
+        "backbone_train_step_ms": backbone_train * 1e3,
+        "full_train_step_ms": train * 1e3,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+    }
+    # The same table as `bridgevla bench --training`.
+    print(f"training, torch {torch.__version__}, batch {BATCH} (two-pass samples), median:")
+    print(f"  backbone forward          {result['backbone_forward_ms']:9.1f} ms")
+    print(f"  backbone train step       {result['backbone_train_step_ms']:9.1f} ms")
+    print(f"  full two-pass train step  {result['full_train_step_ms']:9.1f} ms")
+    if len(sys.argv) > 2:
+        with open(sys.argv[2], "w") as f:
+            json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
