@@ -2,7 +2,8 @@
 //! rotary position embeddings, multi-query attention (bidirectional over the prefix),
 //! GeGLU MLP, final norm. Names as transformers' `GemmaModel` under `language_model.model`.
 
-use crate::nn::{Linear, RmsNorm, attention};
+use crate::kernels::attention;
+use crate::nn::{Linear, RmsNorm};
 use crate::{Result, TextConfig, Weights};
 use candle_core::{D, DType, Device, Tensor};
 

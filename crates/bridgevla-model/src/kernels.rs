@@ -934,7 +934,7 @@ impl Attention {
 }
 
 /// Bidirectional scaled dot-product attention: `q [.., n, d]`, `k [.., m, d]`,
-/// `v [.., m, e]` -> `[.., n, e]`. `key_bias [B, m]` (e.g. a large negative value on
+/// `v [.., m, e]` -> `[.., n, e]`. `key_bias [B, m]` or `[B, 1, 1, m]` (e.g. a large negative value on
 /// padding keys) is added to the scores of every query of the `G / B` consecutive
 /// leading entries that belong to sample `b`.
 pub fn attention(

@@ -58,19 +58,6 @@ impl RmsNorm {
     }
 }
 
-/// Scaled dot-product attention, bidirectional: `q [.., n, d]`, `k`, `v [.., m, d]`;
-/// `key_bias` (`[B, 1, 1, m]` or `[B, m]`, B dividing the leading dimensions) is added
-/// to the scores before the softmax, e.g. a large negative value on padding keys.
-pub fn attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    key_bias: Option<&Tensor>,
-) -> Result<Tensor> {
-    Ok(kernels::attention(q, k, v, scale, key_bias)?)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -126,7 +113,7 @@ mod tests {
         };
         let x = Tensor::randn(0f32, 1.0, (2, 5, 4), &dev).unwrap();
         let h = rms.forward(&lin.forward(&x).unwrap()).unwrap();
-        let a = attention(&h, &h, &h, 0.5, None).unwrap();
+        let a = kernels::attention(&h, &h, &h, 0.5, None).unwrap();
         let loss = a.sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
         for v in [&w, &g] {

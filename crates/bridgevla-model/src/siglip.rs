@@ -1,7 +1,8 @@
 //! The SigLIP vision tower: patch embedding, learned position embeddings, pre-LN
 //! transformer encoder, final LayerNorm. Names as transformers' `SiglipVisionModel`.
 
-use crate::nn::{LayerNorm, Linear, attention};
+use crate::kernels::attention;
+use crate::nn::{LayerNorm, Linear};
 use crate::{Result, VisionConfig, Weights};
 use candle_core::Tensor;
 
