@@ -43,7 +43,8 @@ fn bench(c: &mut Criterion) {
                 // The bench reuses the same views for both passes: the cost is the same.
                 // Pass 1: heatmaps only; pass 2: heatmaps and every action head.
                 let p1 = model.pass(&b.pixels, &b.prompts).expect("pass 1");
-                let hm1 = heatmap_loss(&p1.heatmaps, &b.targets).expect("loss 1");
+                let hm1 =
+                    heatmap_loss(p1.heatmaps().expect("heatmaps"), &b.targets).expect("loss 1");
                 let pass2 = common::loss(&model, &b);
                 let total = (hm1 + pass2.total).expect("sum");
                 opt.backward_step(&total).expect("step");

@@ -2,6 +2,7 @@
 //! tokens, and the action heads on per-view features. One network serves both
 //! coarse-to-fine passes (the caller renders and zooms; see `bridgevla-geom`).
 
+use crate::config::TranslationHead;
 use crate::heads::{HeatmapHead, Mlp, RotationHead, view_features};
 use crate::weights::LoadedParams;
 use crate::{ModelError, PaliGemma, PaliGemmaConfig, Result, Weights};
@@ -14,19 +15,47 @@ use std::path::Path;
 pub struct BridgeVla {
     config: PaliGemmaConfig,
     backbone: PaliGemma,
-    heatmap: HeatmapHead,
+    translation: TranslationModule,
     gripper: Mlp,
     collision: Mlp,
     rotation: RotationHead,
 }
 
-/// What one pass of the backbone and heatmap head gives.
+/// The translation head of the configured kind.
+#[derive(Debug, Clone)]
+enum TranslationModule {
+    Heatmap(HeatmapHead),
+    /// On the concatenated mean-pooled tokens of the views.
+    Regression(Mlp),
+}
+
+/// A pass's translation output.
+#[derive(Debug, Clone)]
+pub enum Translation {
+    /// Heatmap logits `[B, V, H, W]` (f32), H = W = the model's image size.
+    Heatmaps(Tensor),
+    /// The regressed target `[B, 3]` in the pass's cube frame.
+    Position(Tensor),
+}
+
+/// What one pass of the backbone and the translation head gives.
 #[derive(Debug, Clone)]
 pub struct PassOutputs {
-    /// Heatmap logits `[B, V, H, W]` (f32), H = W = the model's image size.
-    pub heatmaps: Tensor,
+    pub translation: Translation,
     /// Image tokens `[B, V, D, g, g]`, for the action heads.
     pub tokens: Tensor,
+}
+
+impl PassOutputs {
+    /// The heatmap logits; an error for a regression model.
+    pub fn heatmaps(&self) -> Result<&Tensor> {
+        match &self.translation {
+            Translation::Heatmaps(h) => Ok(h),
+            Translation::Position(_) => Err(ModelError::Input(
+                "this model regresses the position; it has no heatmaps".into(),
+            )),
+        }
+    }
 }
 
 /// Action head logits.
@@ -63,7 +92,22 @@ impl BridgeVla {
         let features = Self::VIEWS * 2 * d;
         let hidden = config.bridgevla.head_hidden;
         Ok(Self {
-            heatmap: HeatmapHead::load(w, d, config.vision.patch_size, seed)?,
+            translation: match config.bridgevla.translation {
+                TranslationHead::Heatmap => TranslationModule::Heatmap(HeatmapHead::load(
+                    w,
+                    d,
+                    config.vision.patch_size,
+                    seed,
+                )?),
+                TranslationHead::Regression => TranslationModule::Regression(Mlp::load(
+                    w,
+                    "bridgevla.position",
+                    Self::VIEWS * d,
+                    hidden,
+                    3,
+                    seed,
+                )?),
+            },
             gripper: Mlp::load(w, "bridgevla.gripper", features, hidden, 2, seed)?,
             collision: Mlp::load(w, "bridgevla.collision", features, hidden, 2, seed)?,
             rotation: RotationHead::load(
@@ -133,7 +177,8 @@ impl BridgeVla {
         &self.backbone
     }
 
-    /// One pass: images `[B, V, C, H, W]` and prompts -> heatmap logits and image tokens.
+    /// One pass: images `[B, V, C, H, W]` and prompts -> the translation output and
+    /// image tokens.
     pub fn pass(&self, pixels: &Tensor, prompts: &[Vec<u32>]) -> Result<PassOutputs> {
         let (b, v, _, _, _) = pixels.dims5()?;
         let hidden = self.backbone.forward(pixels, prompts)?;
@@ -141,16 +186,27 @@ impl BridgeVla {
         let d = self.config.text.hidden_size;
         // The backbone's image tokens are channels-last already: the heatmap head's layout.
         let grid = hidden.narrow(1, 0, v * g * g)?.reshape((b * v, g, g, d))?;
-        let size = g * self.config.vision.patch_size;
-        let heatmaps = self
-            .heatmap
-            .forward_nhwc(&grid)?
-            .reshape((b, v, size, size))?;
+        let translation = match &self.translation {
+            TranslationModule::Heatmap(head) => {
+                let size = g * self.config.vision.patch_size;
+                Translation::Heatmaps(head.forward_nhwc(&grid)?.reshape((b, v, size, size))?)
+            }
+            TranslationModule::Regression(mlp) => {
+                let pooled = grid
+                    .reshape((b, v, g * g, d))?
+                    .mean(2)?
+                    .reshape((b, v * d))?;
+                Translation::Position(mlp.forward(&pooled)?)
+            }
+        };
         let tokens = grid
             .reshape((b, v, g, g, d))?
             .permute((0, 1, 4, 2, 3))?
             .contiguous()?;
-        Ok(PassOutputs { heatmaps, tokens })
+        Ok(PassOutputs {
+            translation,
+            tokens,
+        })
     }
 
     /// The action heads on the features at `points[b][view]` (heatmap pixels: the

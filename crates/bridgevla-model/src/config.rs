@@ -63,6 +63,35 @@ pub struct BridgeVlaConfig {
     pub freeze_vision: bool,
     /// Freeze the token embeddings (true when they arrive pre-trained).
     pub freeze_embeddings: bool,
+    /// How the network predicts the translation (the paper's heatmaps, or the
+    /// regression baseline of its table 1).
+    #[serde(default)]
+    pub translation: TranslationHead,
+}
+
+/// The translation output of each pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TranslationHead {
+    /// One heatmap per view, convex-upsampled from the image tokens (BridgeVLA).
+    #[default]
+    Heatmap,
+    /// The ablation: an MLP on the mean-pooled image tokens of each view regresses the
+    /// target's cube coordinates (MSE loss).
+    Regression,
+}
+
+impl std::str::FromStr for TranslationHead {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "heatmap" => Ok(Self::Heatmap),
+            "regression" => Ok(Self::Regression),
+            other => Err(ModelError::Config(format!(
+                "unknown translation head {other:?} (expected heatmap or regression)"
+            ))),
+        }
+    }
 }
 
 impl Default for BridgeVlaConfig {
@@ -73,6 +102,7 @@ impl Default for BridgeVlaConfig {
             rotation_bins: 72,
             freeze_vision: true,
             freeze_embeddings: true,
+            translation: TranslationHead::Heatmap,
         }
     }
 }

@@ -20,8 +20,8 @@ pub mod siglip;
 pub mod tokenizer;
 pub mod weights;
 
-pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs};
-pub use config::{BridgeVlaConfig, PaliGemmaConfig, TextConfig, VisionConfig};
+pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs, Translation};
+pub use config::{BridgeVlaConfig, PaliGemmaConfig, TextConfig, TranslationHead, VisionConfig};
 pub use error::ModelError;
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;

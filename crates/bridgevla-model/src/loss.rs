@@ -1,5 +1,6 @@
-//! BridgeVLA's losses: heatmap cross-entropy against soft targets, and cross-entropy
-//! for the rotation bins, the gripper and the collision flag (all weights 1).
+//! BridgeVLA's losses: heatmap cross-entropy against soft targets (or, for the
+//! regression ablation, the position's mean squared error), and cross-entropy for the
+//! rotation bins, the gripper and the collision flag (all weights 1).
 
 use crate::bridgevla::ActionOutputs;
 use crate::{ModelError, Result};
@@ -22,6 +23,18 @@ pub fn heatmap_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
         .sum(D::Minus1)?
         .neg()?;
     Ok(ce.mean_all()?)
+}
+
+/// Mean squared error of regressed positions `[B, 3]` against `targets [B, 3]`.
+pub fn position_loss(predicted: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    if predicted.dims() != targets.dims() {
+        return Err(ModelError::Input(format!(
+            "predicted positions {:?} and targets {:?} differ in shape",
+            predicted.dims(),
+            targets.dims()
+        )));
+    }
+    Ok((predicted - targets)?.sqr()?.mean_all()?)
 }
 
 fn class_loss(logits: &Tensor, labels: &[u32]) -> Result<Tensor> {
@@ -49,16 +62,17 @@ pub struct ActionTargets {
 #[derive(Debug, Clone)]
 pub struct Losses {
     pub total: Tensor,
-    pub heatmap: Tensor,
+    /// The translation loss (heatmaps, or the regression's MSE).
+    pub translation: Tensor,
     pub rotation: Tensor,
     pub gripper: Tensor,
     pub collision: Tensor,
 }
 
-/// `heatmap + rot_x + rot_y + rot_z + gripper + collision`; `heatmap` is the sum of
-/// the heatmap losses of the passes.
+/// `translation + rot_x + rot_y + rot_z + gripper + collision`; `translation` is the
+/// sum of the passes' translation losses.
 pub fn bridgevla_loss(
-    heatmap: Tensor,
+    translation: Tensor,
     actions: &ActionOutputs,
     targets: &ActionTargets,
 ) -> Result<Losses> {
@@ -74,12 +88,32 @@ pub fn bridgevla_loss(
     let rotation = rotation.ok_or_else(|| ModelError::Input("no rotation axes".into()))?;
     let gripper = class_loss(&actions.gripper, &targets.gripper)?;
     let collision = class_loss(&actions.collision, &targets.collision)?;
-    let total = (((&heatmap + &rotation)? + &gripper)? + &collision)?;
+    let total = (((&translation + &rotation)? + &gripper)? + &collision)?;
     Ok(Losses {
         total,
-        heatmap,
+        translation,
         rotation,
         gripper,
         collision,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn position_loss_is_the_mean_squared_error() {
+        let d = Device::Cpu;
+        let p = Tensor::new(&[[0.5f32, -0.5, 0.0], [1.0, 0.0, 0.0]], &d).unwrap();
+        let t = Tensor::new(&[[0.0f32, 0.0, 0.0], [0.0, 0.0, 2.0]], &d).unwrap();
+        let l = position_loss(&p, &t).unwrap().to_scalar::<f32>().unwrap();
+        // (0.25 + 0.25 + 0 + 1 + 0 + 4) / 6
+        assert!((l - 5.5 / 6.0).abs() < 1e-6, "{l}");
+        let e = position_loss(&p, &t.narrow(1, 0, 2).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("differ in shape"), "{e}");
+    }
 }

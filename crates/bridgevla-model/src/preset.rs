@@ -22,6 +22,7 @@ fn byte_level(vision: VisionConfig, text: TextConfig, head_hidden: [usize; 2]) -
             rotation_bins: 72,
             freeze_vision: false,
             freeze_embeddings: false,
+            translation: crate::TranslationHead::Heatmap,
         },
     }
 }

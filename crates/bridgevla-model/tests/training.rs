@@ -147,8 +147,18 @@ fn checkpoints_round_trip() {
     model.save(&params, &dir).unwrap();
     let (back, _) = BridgeVla::from_dir(&dir, &device, false, 0).unwrap();
     let b = batch(&model, 2, &device);
-    let a = model.pass(&b.pixels, &b.prompts).unwrap().heatmaps;
-    let c = back.pass(&b.pixels, &b.prompts).unwrap().heatmaps;
+    let a = model
+        .pass(&b.pixels, &b.prompts)
+        .unwrap()
+        .heatmaps()
+        .unwrap()
+        .clone();
+    let c = back
+        .pass(&b.pixels, &b.prompts)
+        .unwrap()
+        .heatmaps()
+        .unwrap()
+        .clone();
     let diff: f32 = (a - c)
         .unwrap()
         .abs()

@@ -5,8 +5,8 @@
 //! training recipe). The cloud and target are first moved together by one random
 //! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees).
 
-use crate::Result;
 use crate::samples::Sample;
+use crate::{Result, TrainError};
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
     Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Renderer, RigidAugmentation,
@@ -29,6 +29,8 @@ pub struct Inputs {
     pub pixels: [Tensor; 2],
     /// Target probability maps `[V, S, S]` per pass.
     pub targets: [Tensor; 2],
+    /// The target in each pass's cube frame (the regression ablation's label).
+    pub positions: [CubePoint; 2],
     /// The pass-2 target's pixel in each view (where the action heads read features).
     pub points: Vec<PixelCoord>,
     pub rotation: [usize; 3],
@@ -110,6 +112,7 @@ impl Preparer {
         Ok(Inputs {
             pixels: [pixels1, pixels2],
             targets: [targets1, targets2],
+            positions: [target, zoomed_target],
             points: self.renderer.project(zoomed_target).to_vec(),
             rotation,
             gripper: u32::from(sample.target.gripper_open),
@@ -123,6 +126,8 @@ impl Preparer {
 pub struct Batch {
     pub pixels: [Tensor; 2],
     pub targets: [Tensor; 2],
+    /// `[B, 3]` per pass.
+    pub positions: [Tensor; 2],
     pub points: Vec<Vec<PixelCoord>>,
     pub rotation: Vec<[usize; 3]>,
     pub gripper: Vec<u32>,
@@ -136,8 +141,24 @@ impl Batch {
             let parts: Vec<&Tensor> = items.iter().map(f).collect();
             Ok(Tensor::stack(&parts, 0)?)
         };
+        let device = match items.first() {
+            Some(i) => i.pixels[0].device().clone(),
+            None => {
+                return Err(TrainError::Invalid(
+                    "a batch needs at least one sample".into(),
+                ));
+            }
+        };
+        let positions = |pass: usize| -> Result<Tensor> {
+            let values: Vec<f32> = items
+                .iter()
+                .flat_map(|i| i.positions[pass].0.to_array())
+                .collect();
+            Ok(Tensor::from_vec(values, (items.len(), 3), &device)?)
+        };
         Ok(Self {
             pixels: [stack(&|i| &i.pixels[0])?, stack(&|i| &i.pixels[1])?],
+            positions: [positions(0)?, positions(1)?],
             targets: [stack(&|i| &i.targets[0])?, stack(&|i| &i.targets[1])?],
             points: items.iter().map(|i| i.points.clone()).collect(),
             rotation: items.iter().map(|i| i.rotation).collect(),

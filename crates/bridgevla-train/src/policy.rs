@@ -2,12 +2,12 @@
 //! translation -> zoom -> pass 2 -> the full action. The one function the
 //! evaluator, the server and users call.
 
-use crate::inputs::Preparer;
+use crate::inputs::{Preparer, SIGMA};
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
-use bridgevla_geom::heatmap::decode;
-use bridgevla_geom::{CubePoint, Heatmap, Pose, Quat, ViewImage, Zoom};
-use bridgevla_model::{BridgeVla, PromptTokenizer};
+use bridgevla_geom::heatmap::{decode, target_heatmaps};
+use bridgevla_geom::{CubePoint, Heatmap, Pose, Quat, Vec3, ViewImage, Zoom};
+use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
 use bridgevla_sim::{Action, Observation};
 use candle_core::{D, Device, Tensor};
 use std::path::Path;
@@ -40,18 +40,39 @@ impl Policy {
         Self::new(model, tokenizer, device)
     }
 
-    fn pass(&self, pixels: &Tensor, prompt: &[u32]) -> Result<(Tensor, [Heatmap; 3])> {
+    /// One pass: the image tokens, the three probability maps and the decoded target
+    /// in the pass's cube frame. A regression model's "maps" are Gaussians around its
+    /// regressed point, so that pictures show where it points either way.
+    fn pass(&self, pixels: &Tensor, prompt: &[u32]) -> Result<(Tensor, [Heatmap; 3], CubePoint)> {
         let out = self.model.pass(&pixels.unsqueeze(0)?, &[prompt.to_vec()])?;
-        let size = self.preparer.renderer.size();
-        let mut maps = Vec::with_capacity(3);
-        for v in 0..3 {
-            let logits: Vec<f32> = out.heatmaps.get(0)?.get(v)?.flatten_all()?.to_vec1()?;
-            maps.push(Heatmap::new(size, logits)?.softmax());
+        let renderer = &self.preparer.renderer;
+        match &out.translation {
+            Translation::Heatmaps(heatmaps) => {
+                let mut maps = Vec::with_capacity(3);
+                for v in 0..3 {
+                    let logits: Vec<f32> = heatmaps.get(0)?.get(v)?.flatten_all()?.to_vec1()?;
+                    maps.push(Heatmap::new(renderer.size(), logits)?.softmax());
+                }
+                let maps: [Heatmap; 3] = maps
+                    .try_into()
+                    .map_err(|_| TrainError::Invalid("expected three heatmaps".into()))?;
+                let point = decode(&maps)?.point;
+                Ok((out.tokens, maps, point))
+            }
+            Translation::Position(position) => {
+                let p: Vec<f32> = position.get(0)?.to_vec1()?;
+                if p.len() != 3 || p.iter().any(|x| !x.is_finite()) {
+                    return Err(TrainError::Invalid(format!(
+                        "the regressed position is {p:?}, not three finite coordinates"
+                    )));
+                }
+                // The zoom and the feature lookup need a point inside the cube.
+                let point =
+                    CubePoint(Vec3::new(p[0], p[1], p[2]).clamp(Vec3::splat(-1.0), Vec3::ONE));
+                let maps = target_heatmaps(renderer, point, SIGMA)?;
+                Ok((out.tokens, maps, point))
+            }
         }
-        let maps: [Heatmap; 3] = maps
-            .try_into()
-            .map_err(|_| TrainError::Invalid("expected three heatmaps".into()))?;
-        Ok((out.tokens, maps))
     }
 
     /// The action for `observation` under `instruction`.
@@ -67,12 +88,10 @@ impl Policy {
         let cube = cloud.to_cube(&p.bounds);
         let prompt = p.tokenizer.encode(instruction)?;
         let (pixels1, views1) = p.views(&cube)?;
-        let (_, maps1) = self.pass(&pixels1, &prompt)?;
-        let coarse = decode(&maps1)?.point;
+        let (_, maps1, coarse) = self.pass(&pixels1, &prompt)?;
         let zoom = Zoom::around(coarse);
         let (pixels2, views2) = p.views(&cube.zoomed(&zoom))?;
-        let (tokens, maps2) = self.pass(&pixels2, &prompt)?;
-        let fine = decode(&maps2)?.point;
+        let (tokens, maps2, fine) = self.pass(&pixels2, &prompt)?;
         let points = vec![p.renderer.project(fine).to_vec()];
         let heads = self.model.actions(&tokens, &points, None, false)?;
         let mut bins = [0usize; 3];

@@ -16,10 +16,11 @@ use crate::inputs::{Batch, Inputs, Preparer};
 use crate::optim::{AdamW, learning_rate};
 use crate::samples::Dataset;
 use crate::{Result, TrainError};
-use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss};
+use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
 use bridgevla_model::tokenizer::byte_level_tokenizer;
 use bridgevla_model::weights::LoadedParams;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
+use bridgevla_model::{Translation, TranslationHead};
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -53,6 +54,9 @@ pub struct TrainConfig {
     /// Episodes per task of those evaluations (one seed).
     #[serde(default = "default_eval_episodes")]
     pub eval_episodes: usize,
+    /// Heatmaps (BridgeVLA) or the position-regression ablation.
+    #[serde(default)]
+    pub translation: TranslationHead,
 }
 
 fn default_eval_episodes() -> usize {
@@ -88,6 +92,7 @@ impl TrainConfig {
             workers: 2,
             eval_every: None,
             eval_episodes: default_eval_episodes(),
+            translation: TranslationHead::Heatmap,
         }
     }
 
@@ -117,7 +122,10 @@ impl TrainConfig {
 pub struct StepMetrics {
     pub step: usize,
     pub loss: f32,
-    pub heatmap: f32,
+    /// Heatmap cross-entropy (or, for the regression ablation, the position MSE),
+    /// summed over both passes.
+    #[serde(alias = "heatmap")]
+    pub translation: f32,
     pub rotation: f32,
     pub gripper: f32,
     pub collision: f32,
@@ -194,7 +202,8 @@ impl Learner {
 }
 
 fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
-    let config = preset::preset(&cfg.preset)?;
+    let mut config = preset::preset(&cfg.preset)?;
+    config.bridgevla.translation = cfg.translation;
     let tokenizer = byte_level_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
         return Err(TrainError::Invalid(format!(
@@ -362,7 +371,7 @@ fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
         &run.join("loss.png"),
         &[
             ("total", [0, 0, 0], get(|m| m.loss)),
-            ("heatmap", [200, 30, 30], get(|m| m.heatmap)),
+            ("translation", [200, 30, 30], get(|m| m.translation)),
             ("rotation", [30, 90, 200], get(|m| m.rotation)),
             ("gripper", [30, 160, 60], get(|m| m.gripper)),
             ("collision", [200, 140, 0], get(|m| m.collision)),
@@ -507,10 +516,14 @@ pub fn train(
 
 fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
     let model = &state.model;
+    let translation_loss = |out: &Translation, pass: usize| match out {
+        Translation::Heatmaps(h) => heatmap_loss(h, &b.targets[pass]),
+        Translation::Position(p) => position_loss(p, &b.positions[pass]),
+    };
     let out1 = model.pass(&b.pixels[0], &b.prompts)?;
-    let h1 = heatmap_loss(&out1.heatmaps, &b.targets[0])?;
+    let h1 = translation_loss(&out1.translation, 0)?;
     let out2 = model.pass(&b.pixels[1], &b.prompts)?;
-    let h2 = heatmap_loss(&out2.heatmaps, &b.targets[1])?;
+    let h2 = translation_loss(&out2.translation, 1)?;
     let actions = model.actions(&out2.tokens, &b.points, Some(&b.rotation), true)?;
     let targets = ActionTargets {
         rotation: b.rotation.clone(),
@@ -538,7 +551,7 @@ fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepM
     Ok(StepMetrics {
         step: state.step,
         loss,
-        heatmap: scalar(&losses.heatmap)?,
+        translation: scalar(&losses.translation)?,
         rotation: scalar(&losses.rotation)?,
         gripper: scalar(&losses.gripper)?,
         collision: scalar(&losses.collision)?,

@@ -1,5 +1,6 @@
 //! A tiny run end to end: demos -> train -> checkpoint -> resume -> evaluate.
 
+use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::generate;
 use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
@@ -124,6 +125,38 @@ fn train_checkpoint_resume_evaluate() {
     let noop = evaluate(&Agent::Noop, &list, 2, 1, 16, None, &|| {}).unwrap();
     assert_eq!(noop.mean, 0.0);
     for dir in [data, whole, part, pictures] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
+
+/// The table-1 ablation trains, saves its head kind and acts through the same policy.
+#[test]
+fn regression_ablation_trains_and_acts() {
+    let data = temp("reg-data");
+    let list = [task_by_name("push_buttons").unwrap()];
+    generate(&list, 1, 0, 32, &data, &|_, _| {}).unwrap();
+    let mut cfg = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
+    cfg.steps = 3;
+    cfg.batch = 2;
+    cfg.warmup = 1;
+    cfg.translation = TranslationHead::Regression;
+    let run = temp("reg-run");
+    let metrics = train(&run, &cfg, false, &Device::Cpu, &mut run_on()).unwrap();
+    assert_eq!(metrics.len(), 3);
+    // Cube coordinates lie in [-1, 1]: an MSE per pass far below the heatmaps' entropy.
+    assert!(
+        metrics
+            .iter()
+            .all(|m| m.translation.is_finite() && m.translation < 10.0)
+    );
+    let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu).unwrap();
+    assert_eq!(
+        policy.model.config().bridgevla.translation,
+        TranslationHead::Regression
+    );
+    let report = evaluate(&Agent::Model(&policy), &list, 1, 1, 32, None, &|| {}).unwrap();
+    assert_eq!(report.tasks["push_buttons"].episodes, 1);
+    for dir in [data, run] {
         std::fs::remove_dir_all(dir).ok();
     }
 }

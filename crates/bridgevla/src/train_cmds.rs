@@ -2,6 +2,7 @@
 
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
+use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, evaluate};
@@ -45,6 +46,10 @@ pub struct TrainArgs {
     /// Episodes per task of each of those evaluations.
     #[arg(long, default_value_t = 10)]
     eval_episodes: usize,
+    /// `heatmap` (BridgeVLA) or `regression`: the paper's table-1 ablation, an MLP on
+    /// the pooled image tokens regressing the position (MSE loss).
+    #[arg(long, default_value = "heatmap")]
+    translation: TranslationHead,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -64,8 +69,8 @@ impl Progress for Bar {
     }
     fn step(&mut self, m: &StepMetrics) -> bool {
         self.0.set_message(format!(
-            "loss {:.3} (heatmap {:.3}) {:.1} samples/s",
-            m.loss, m.heatmap, m.samples_per_s
+            "loss {:.3} (translation {:.3}) {:.1} samples/s",
+            m.loss, m.translation, m.samples_per_s
         ));
         self.0.inc(1);
         true
@@ -108,10 +113,10 @@ fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
     progress.0.finish_and_clear();
     if let Some(last) = metrics.last() {
         println!(
-            "step {}: loss {:.4} (heatmap {:.4}, rotation {:.4}, gripper {:.4}, collision {:.4})",
+            "step {}: loss {:.4} (translation {:.4}, rotation {:.4}, gripper {:.4}, collision {:.4})",
             last.step + 1,
             last.loss,
-            last.heatmap,
+            last.translation,
             last.rotation,
             last.gripper,
             last.collision
@@ -150,6 +155,7 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.save_every = args.save_every;
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_episodes;
+    cfg.translation = args.translation;
     run_training(out, &cfg, false)
 }
 

@@ -62,7 +62,7 @@ pub fn batch(model: &BridgeVla, b: usize, device: &Device) -> Batch {
 /// One pass, the heatmap loss and the action heads: the BridgeVLA loss.
 pub fn loss(model: &BridgeVla, b: &Batch) -> Losses {
     let out = model.pass(&b.pixels, &b.prompts).unwrap();
-    let hm = heatmap_loss(&out.heatmaps, &b.targets).unwrap();
+    let hm = heatmap_loss(out.heatmaps().unwrap(), &b.targets).unwrap();
     let actions = model
         .actions(&out.tokens, &b.points, Some(&b.actions.rotation), true)
         .unwrap();
