@@ -48,14 +48,7 @@ impl Conv {
         let cols = if k == 1 {
             x.clone()
         } else {
-            let padded = x.pad_with_zeros(1, p, p)?.pad_with_zeros(2, p, p)?;
-            let mut taps = Vec::with_capacity(k * k);
-            for dy in 0..k {
-                for dx in 0..k {
-                    taps.push(padded.narrow(1, dy, h)?.narrow(2, dx, wd)?);
-                }
-            }
-            Tensor::cat(&taps, 3)?
+            crate::kernels::im2col(x, k, p)?
         };
         // Weight [out, C, k, k] -> [out, (dy, dx, C)], the order of the columns above.
         let w = self
@@ -147,14 +140,7 @@ impl HeatmapHead {
         let mask = by_subpixel.forward_nhwc(&self.mask[0].forward_nhwc(&x)?.relu()?)?;
         let mask = mask.reshape((n, g * g, f * f, 9))?;
         // The 3x3 neighbourhood of every low-resolution cell: [N, g*g, 9].
-        let padded = low.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
-        let mut shifted = Vec::with_capacity(9);
-        for dy in 0..3 {
-            for dx in 0..3 {
-                shifted.push(padded.narrow(1, dy, g)?.narrow(2, dx, g)?);
-            }
-        }
-        let neighbours = Tensor::cat(&shifted, 3)?.reshape((n, g * g, 9))?;
+        let neighbours = crate::kernels::im2col(&low, 3, 1)?.reshape((n, g * g, 9))?;
         let up =
             crate::kernels::convex_upsample(&mask, &neighbours, 0.1)?.reshape((n, g, g, f, f))?;
         Ok(up.permute((0, 1, 3, 2, 4))?.reshape((n, g * f, g * f))?)

@@ -1,6 +1,6 @@
 //! Fused, multi-threaded CPU kernels with hand-written backward passes, as candle custom
-//! ops: softmax, GELU (tanh), GeGLU, RMSNorm, LayerNorm and a blocked attention that
-//! never holds more than one block of query rows' scores.
+//! ops: softmax, GELU (tanh), GeGLU, RMSNorm, LayerNorm, convex upsampling, im2col and a
+//! blocked attention that never holds more than one block of query rows' scores.
 //!
 //! Why: candle's CPU composition of these (one pass and one new tensor per elementary
 //! op, most of them on one thread) cost more than the matmuls of the small presets. Each
@@ -401,6 +401,118 @@ pub fn convex_upsample(logits: &Tensor, neighbours: &Tensor, scale: f64) -> CRes
         )
     } else {
         reference::convex_upsample(logits, neighbours, scale)
+    }
+}
+
+/// Channels-last patch extraction for a stride-1 `k x k` convolution with `padding`.
+struct Im2Col {
+    k: usize,
+    padding: usize,
+}
+
+impl Im2Col {
+    /// For output pixel `(y, x)` and tap `(dy, dx)`: the input pixel, if inside.
+    fn source(
+        &self,
+        y: usize,
+        x: usize,
+        dy: usize,
+        dx: usize,
+        h: usize,
+        w: usize,
+    ) -> Option<usize> {
+        let (sy, sx) = (
+            (y + dy).checked_sub(self.padding)?,
+            (x + dx).checked_sub(self.padding)?,
+        );
+        (sy < h && sx < w).then_some(sy * w + sx)
+    }
+}
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "bridgevla-im2col"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = cpu_slice(storage, layout, self.name())?;
+        let (n, h, w, c) = layout.shape().dims4()?;
+        let (oh, ow) = (
+            h + 2 * self.padding + 1 - self.k,
+            w + 2 * self.padding + 1 - self.k,
+        );
+        let taps = self.k * self.k;
+        let mut out = vec![0f32; n * oh * ow * taps * c];
+        let row = taps * c;
+        // One task per output row of one image.
+        out.par_chunks_mut(ow * row)
+            .enumerate()
+            .for_each(|(ny, o)| {
+                let (img, y) = (ny / oh, ny % oh);
+                let src = &x[img * h * w * c..(img + 1) * h * w * c];
+                for (xo, o) in o.chunks_mut(row).enumerate() {
+                    for dy in 0..self.k {
+                        for dx in 0..self.k {
+                            if let Some(p) = self.source(y, xo, dy, dx, h, w) {
+                                let t = (dy * self.k + dx) * c;
+                                o[t..t + c].copy_from_slice(&src[p * c..(p + 1) * c]);
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, oh, ow, row))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        let (n, h, w, c) = arg.dims4()?;
+        let (_, oh, ow, row) = grad.dims4()?;
+        let dx = with_data(grad, self.name(), |g| {
+            let mut dx = vec![0f32; n * h * w * c];
+            // One task per image: the taps of different output pixels overlap.
+            dx.par_chunks_mut(h * w * c)
+                .enumerate()
+                .for_each(|(img, d)| {
+                    let g = &g[img * oh * ow * row..(img + 1) * oh * ow * row];
+                    for y in 0..oh {
+                        for xo in 0..ow {
+                            let gr = &g[(y * ow + xo) * row..(y * ow + xo + 1) * row];
+                            for dy in 0..self.k {
+                                for dx in 0..self.k {
+                                    if let Some(p) = self.source(y, xo, dy, dx, h, w) {
+                                        let t = (dy * self.k + dx) * c;
+                                        for (d, g) in
+                                            d[p * c..(p + 1) * c].iter_mut().zip(&gr[t..t + c])
+                                        {
+                                            *d += g;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+            Ok(dx)
+        })?;
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// The `k x k` neighbourhoods of a channels-last `x [N, H, W, C]` zero-padded by
+/// `padding`: `[N, H', W', k * k * C]` ordered (dy, dx, C), the columns of a stride-1
+/// convolution as one matmul (im2col).
+pub fn im2col(x: &Tensor, k: usize, padding: usize) -> CResult<Tensor> {
+    let (_, h, w, _) = x.dims4()?;
+    if k == 0 || h + 2 * padding < k || w + 2 * padding < k {
+        bail!(
+            "im2col: a {k}x{k} window with padding {padding} does not fit {:?}",
+            x.dims()
+        );
+    }
+    if fused(x) {
+        x.contiguous()?.apply_op1(Im2Col { k, padding })
+    } else {
+        reference::im2col(x, k, padding)
     }
 }
 
@@ -992,6 +1104,21 @@ pub mod reference {
         x.gelu()
     }
 
+    pub fn im2col(x: &Tensor, k: usize, padding: usize) -> CResult<Tensor> {
+        let (_, h, w, _) = x.dims4()?;
+        let (oh, ow) = (h + 2 * padding + 1 - k, w + 2 * padding + 1 - k);
+        let padded = x
+            .pad_with_zeros(1, padding, padding)?
+            .pad_with_zeros(2, padding, padding)?;
+        let mut taps = Vec::with_capacity(k * k);
+        for dy in 0..k {
+            for dx in 0..k {
+                taps.push(padded.narrow(1, dy, oh)?.narrow(2, dx, ow)?);
+            }
+        }
+        Tensor::cat(&taps, 3)
+    }
+
     pub fn geglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
         gate.gelu()? * up
     }
@@ -1157,6 +1284,26 @@ mod tests {
     }
 
     #[test]
+    fn im2col_matches_composition() {
+        for (seed, (shape, k, p)) in [
+            (&[1usize, 1, 1, 1][..], 1usize, 0usize),
+            (&[2, 8, 8, 5][..], 3, 1),
+            (&[3, 5, 7, 3][..], 3, 0),
+            (&[1, 6, 4, 2][..], 5, 2),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            compare(
+                &[shape],
+                seed as u64,
+                |t| im2col(&t[0], k, p),
+                |t| reference::im2col(&t[0], k, p),
+            );
+        }
+    }
+
+    #[test]
     fn norms_match_composition() {
         for (seed, (rows, d)) in [(1usize, 3usize), (3, 7), (257, 33), (2, 128)]
             .into_iter()
@@ -1226,5 +1373,8 @@ mod tests {
         let w = Tensor::zeros(3, DType::F32, &dev).unwrap();
         let e = rms_norm(&q, &w, 1e-6).unwrap_err().to_string();
         assert!(e.contains("weight"), "{e}");
+        let x = Tensor::zeros((1, 2, 2, 1), DType::F32, &dev).unwrap();
+        let e = im2col(&x, 5, 0).unwrap_err().to_string();
+        assert!(e.contains("does not fit"), "{e}");
     }
 }
