@@ -12,6 +12,19 @@ use clap::{Parser, Subcommand};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in mimalloc.h's `mi_option_e` (libmimalloc-sys names no
+/// constant for it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory mapped: a training step frees and reallocates the same large
+/// tensors, and by default mimalloc returns them to the OS after 10 ms, so that every
+/// step paid the kernel for zeroing fresh pages again (a quarter of a step's time).
+fn keep_freed_memory() {
+    // SAFETY: sets a process-wide allocator option; called once at the start of main,
+    // before any thread exists.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 /// BridgeVLA: a 3D vision-language-action policy (point cloud -> three orthographic
 /// views -> vision-language model -> heatmaps -> 6-DoF keyframe action).
 #[derive(Debug, Parser)]
@@ -46,6 +59,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
