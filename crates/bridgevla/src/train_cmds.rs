@@ -270,8 +270,9 @@ pub struct QuickstartArgs {
     /// Folder for the demos, the run and `eval.json`.
     #[arg(long, default_value = "runs/quickstart")]
     out: PathBuf,
-    /// Training steps of the small preset.
-    #[arg(long, default_value_t = 300)]
+    /// Training steps of the small preset (batch 8; ~1.2 s each on two cores, so the
+    /// default keeps the whole quickstart near 20 minutes).
+    #[arg(long, default_value_t = 800)]
     steps: usize,
 }
 
@@ -301,8 +302,10 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let names = tasks.iter().map(|t| t.name().to_string()).collect();
     let mut cfg = TrainConfig::new(data, names, "small");
     cfg.steps = args.steps;
-    cfg.batch = 4;
-    cfg.save_every = 50;
+    // What the quickstart's tasks learned fastest with on two cores (README, Results).
+    cfg.batch = 8;
+    cfg.lr = 1e-3;
+    cfg.save_every = 100;
     let resume = checkpoint_dir(&run).join("state.json").is_file();
     run_training(&run, &cfg, resume)?;
     println!("3/3 evaluating (10 episodes per task, 1 seed)");
