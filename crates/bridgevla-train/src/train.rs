@@ -126,6 +126,9 @@ pub struct StepMetrics {
     /// summed over both passes.
     #[serde(alias = "heatmap")]
     pub translation: f32,
+    /// The pass-1 (whole workspace) part of `translation`; the rest is pass 2's.
+    #[serde(default)]
+    pub translation_coarse: f32,
     pub rotation: f32,
     pub gripper: f32,
     pub collision: f32,
@@ -372,6 +375,11 @@ fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
         &[
             ("total", [0, 0, 0], get(|m| m.loss)),
             ("translation", [200, 30, 30], get(|m| m.translation)),
+            (
+                "translation, pass 1",
+                [230, 130, 130],
+                get(|m| m.translation_coarse),
+            ),
             ("rotation", [30, 90, 200], get(|m| m.rotation)),
             ("gripper", [30, 160, 60], get(|m| m.gripper)),
             ("collision", [200, 140, 0], get(|m| m.collision)),
@@ -530,6 +538,7 @@ fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepM
         gripper: b.gripper.clone(),
         collision: b.collision.clone(),
     };
+    let coarse = h1.to_scalar::<f32>()?;
     let losses = bridgevla_loss((h1 + h2)?, &actions, &targets)?;
     let loss = losses.total.to_scalar::<f32>()?;
     if !loss.is_finite() {
@@ -552,6 +561,7 @@ fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepM
         step: state.step,
         loss,
         translation: scalar(&losses.translation)?,
+        translation_coarse: coarse,
         rotation: scalar(&losses.rotation)?,
         gripper: scalar(&losses.gripper)?,
         collision: scalar(&losses.collision)?,
