@@ -1,14 +1,178 @@
-//! Small PNG pictures without a plotting dependency: loss curves, views with heatmaps.
+//! Small PNG pictures without a plotting dependency: loss curves, success curves (with
+//! numbered axes in a built-in 3x5 digit font), views with heatmaps.
 
 use crate::{Result, TrainError};
 use bridgevla_geom::{Heatmap, ViewImage};
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
-/// Curves of `series` (name, colour, values per step) on a log scale, 640x360.
+const WIDTH: u32 = 640;
+const HEIGHT: u32 = 360;
+/// Margins: left and bottom hold the tick labels.
+const LEFT: u32 = 48;
+const BOTTOM: u32 = 22;
+const TOP: u32 = 12;
+const RIGHT: u32 = 16;
+const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
+const GRID: Rgb<u8> = Rgb([215, 215, 215]);
+
+/// 3x5 glyphs, one row of three bits per line (MSB left): 0-9, '.', '-', 'e', '%', 'k'.
+const GLYPHS: [(char, [u8; 5]); 15] = [
+    ('0', [7, 5, 5, 5, 7]),
+    ('1', [2, 6, 2, 2, 7]),
+    ('2', [7, 1, 7, 4, 7]),
+    ('3', [7, 1, 7, 1, 7]),
+    ('4', [5, 5, 7, 1, 1]),
+    ('5', [7, 4, 7, 1, 7]),
+    ('6', [7, 4, 7, 5, 7]),
+    ('7', [7, 1, 1, 1, 1]),
+    ('8', [7, 5, 7, 5, 7]),
+    ('9', [7, 5, 7, 1, 7]),
+    ('.', [0, 0, 0, 0, 2]),
+    ('-', [0, 0, 7, 0, 0]),
+    ('e', [0, 7, 7, 4, 7]),
+    ('%', [5, 1, 2, 4, 5]),
+    ('k', [4, 5, 6, 5, 5]),
+];
+
+/// A white picture with a plot area and its two axes.
+struct Canvas {
+    img: RgbImage,
+}
+
+impl Canvas {
+    fn new() -> Self {
+        let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
+        for x in LEFT..WIDTH - RIGHT {
+            img.put_pixel(x, HEIGHT - BOTTOM, BLACK);
+        }
+        for y in TOP..=HEIGHT - BOTTOM {
+            img.put_pixel(LEFT, y, BLACK);
+        }
+        Self { img }
+    }
+
+    /// Plot-area pixel of fractions `(fx, fy)` in [0, 1] (fy = 0 at the bottom).
+    fn at(fx: f32, fy: f32) -> (f32, f32) {
+        (
+            LEFT as f32 + (WIDTH - LEFT - RIGHT) as f32 * fx,
+            (HEIGHT - BOTTOM) as f32 - (HEIGHT - BOTTOM - TOP) as f32 * fy,
+        )
+    }
+
+    fn put(&mut self, x: i64, y: i64, c: Rgb<u8>) {
+        if x >= 0 && y >= 0 && (x as u32) < WIDTH && (y as u32) < HEIGHT {
+            self.img.put_pixel(x as u32, y as u32, c);
+        }
+    }
+
+    fn segment(&mut self, (x0, y0): (f32, f32), (x1, y1): (f32, f32), c: Rgb<u8>) {
+        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
+        for k in 0..=n {
+            let t = k as f32 / n as f32;
+            self.put((x0 + (x1 - x0) * t) as i64, (y0 + (y1 - y0) * t) as i64, c);
+        }
+    }
+
+    /// `text` in 2x-scaled glyphs, its right end at `right` and vertical centre at `cy`.
+    fn text_right(&mut self, text: &str, right: f32, cy: f32) {
+        let w = text.chars().count() as f32 * 8.0;
+        self.text(text, right - w, cy - 5.0);
+    }
+
+    fn text_centred(&mut self, text: &str, cx: f32, top: f32) {
+        let w = text.chars().count() as f32 * 8.0;
+        self.text(text, cx - w / 2.0, top);
+    }
+
+    fn text(&mut self, text: &str, left: f32, top: f32) {
+        for (i, ch) in text.chars().enumerate() {
+            let Some((_, rows)) = GLYPHS.iter().find(|(g, _)| *g == ch) else {
+                continue;
+            };
+            for (r, bits) in rows.iter().enumerate() {
+                for col in 0..3 {
+                    if bits & (4 >> col) != 0 {
+                        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                            let x = left as i64 + i as i64 * 8 + col * 2 + dx;
+                            self.put(x, top as i64 + r as i64 * 2 + dy, BLACK);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// A horizontal grid line at `fy` labelled `label` on the left.
+    fn y_tick(&mut self, fy: f32, label: &str) {
+        let (_, y) = Self::at(0.0, fy);
+        for x in (LEFT + 1..WIDTH - RIGHT).step_by(3) {
+            self.put(x as i64, y as i64, GRID);
+        }
+        self.text_right(label, LEFT as f32 - 5.0, y);
+    }
+
+    /// A tick under the x axis at `fx` labelled `label`.
+    fn x_tick(&mut self, fx: f32, label: &str) {
+        let (x, y) = Self::at(fx, 0.0);
+        for d in 1..4 {
+            self.put(x as i64, y as i64 + d, BLACK);
+        }
+        self.text_centred(label, x, y + 6.0);
+    }
+
+    /// Ticks at up to 5 round step counts in [0, last].
+    fn step_ticks(&mut self, last: f32) {
+        let step = nice_step(last / 4.0);
+        let mut v = 0.0;
+        while v <= last * 1.0001 {
+            self.x_tick(v / last, &compact(v));
+            v += step;
+        }
+    }
+
+    fn save(self, path: &Path) -> Result<()> {
+        self.img.save(path).map_err(|e| TrainError::io(path, e))
+    }
+}
+
+/// The smallest of 1, 2, 5 x 10^k that is >= `x`.
+fn nice_step(x: f32) -> f32 {
+    let p = 10f32.powf(x.max(1e-12).log10().floor());
+    [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * p)
+        .find(|&s| s >= x)
+        .unwrap_or(10.0 * p)
+}
+
+/// A short label: `1500` -> `1.5k`, `0.02` -> `0.02`, `3e-05` for tiny values.
+fn compact(v: f32) -> String {
+    let a = v.abs();
+    let s = if a >= 1000.0 {
+        format!("{}k", trim(format!("{:.1}", v / 1000.0)))
+    } else if a >= 1.0 || a == 0.0 {
+        trim(format!("{v:.1}"))
+    } else if a >= 0.001 {
+        trim(format!("{v:.3}"))
+    } else {
+        format!("{v:.0e}")
+    };
+    s.replace("e-0", "e-")
+}
+
+fn trim(s: String) -> String {
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+/// Curves of `series` (name, colour, values per step) on a log scale with labelled
+/// decades (and 2x, 5x lines when the range is narrow), steps on the x axis.
 pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<()> {
-    let (w, h, pad) = (640u32, 360u32, 24u32);
-    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let mut canvas = Canvas::new();
     let values = series
         .iter()
         .flat_map(|s| s.2.iter().copied())
@@ -19,89 +183,66 @@ pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<
     let n = series.iter().map(|s| s.2.len()).max().unwrap_or(0);
     if n >= 2 && lo < hi {
         let (llo, lhi) = (lo.ln(), hi.ln());
-        for x in pad..w - pad {
-            img.put_pixel(x, h - pad, Rgb([0, 0, 0]));
+        let fy = |v: f32| (v.ln() - llo) / (lhi - llo);
+        let narrow = hi / lo < 1000.0;
+        let mut decade = 10f32.powf(lo.log10().floor());
+        while decade <= hi {
+            for m in [1.0, 2.0, 5.0] {
+                let v = decade * m;
+                if (m == 1.0 || narrow) && v >= lo && v <= hi {
+                    canvas.y_tick(fy(v), &compact(v));
+                }
+            }
+            decade *= 10.0;
         }
-        for y in pad..h - pad {
-            img.put_pixel(pad, y, Rgb([0, 0, 0]));
-        }
+        canvas.step_ticks((n - 1) as f32);
         for (_, colour, values) in series {
             let mut last: Option<(f32, f32)> = None;
             for (i, &v) in values.iter().enumerate() {
                 if !(v.is_finite() && v > 0.0) {
                     continue;
                 }
-                let x = pad as f32 + (w - 2 * pad) as f32 * i as f32 / (n - 1) as f32;
-                let y = (h - pad) as f32 - (h - 2 * pad) as f32 * (v.ln() - llo) / (lhi - llo);
-                if let Some((x0, y0)) = last {
-                    let steps = ((x - x0).abs().max((y - y0).abs()).ceil() as usize).max(1);
-                    for k in 0..=steps {
-                        let t = k as f32 / steps as f32;
-                        let (px, py) = (x0 + (x - x0) * t, y0 + (y - y0) * t);
-                        if px >= 0.0 && py >= 0.0 && (px as u32) < w && (py as u32) < h {
-                            img.put_pixel(px as u32, py as u32, Rgb(*colour));
-                        }
-                    }
+                let p = Canvas::at(i as f32 / (n - 1) as f32, fy(v));
+                if let Some(q) = last {
+                    canvas.segment(q, p, Rgb(*colour));
                 }
-                last = Some((x, y));
+                last = Some(p);
             }
         }
     }
-    img.save(path).map_err(|e| TrainError::io(path, e))
+    canvas.save(path)
 }
 
-/// Success rates (0..1, linear axis) against training steps, one line per series, 640x360.
+/// Success rates (0..1, linear axis in %) against training steps, one line per series.
 pub fn success_curve(
     path: &Path,
     steps: &[f32],
     series: &[(String, [u8; 3], Vec<f32>)],
 ) -> Result<()> {
-    let (w, h, pad) = (640u32, 360u32, 24u32);
-    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    for x in pad..w - pad {
-        img.put_pixel(x, h - pad, Rgb([0, 0, 0]));
-        // Grid lines at 20 % steps.
-        for k in 1..=5u32 {
-            if x % 4 == 0 {
-                img.put_pixel(x, h - pad - (h - 2 * pad) * k / 5, Rgb([200, 200, 200]));
-            }
-        }
-    }
-    for y in pad..h - pad {
-        img.put_pixel(pad, y, Rgb([0, 0, 0]));
+    let mut canvas = Canvas::new();
+    for k in 0..=5 {
+        canvas.y_tick(k as f32 / 5.0, &format!("{}%", 20 * k));
     }
     let last = steps.iter().copied().fold(0f32, f32::max).max(1.0);
-    let at = |step: f32, v: f32| {
-        (
-            pad as f32 + (w - 2 * pad) as f32 * step / last,
-            (h - pad) as f32 - (h - 2 * pad) as f32 * v.clamp(0.0, 1.0),
-        )
-    };
+    canvas.step_ticks(last);
     for (_, colour, values) in series {
-        let points: Vec<(f32, f32)> = steps.iter().zip(values).map(|(&s, &v)| at(s, v)).collect();
-        for (x, y) in &points {
-            for dx in -2i32..=2 {
-                for dy in -2i32..=2 {
-                    let (px, py) = (*x as i32 + dx, *y as i32 + dy);
-                    if px >= 0 && py >= 0 && (px as u32) < w && (py as u32) < h {
-                        img.put_pixel(px as u32, py as u32, Rgb(*colour));
-                    }
+        let points: Vec<(f32, f32)> = steps
+            .iter()
+            .zip(values)
+            .map(|(&s, &v)| Canvas::at(s / last, v.clamp(0.0, 1.0)))
+            .collect();
+        for &(x, y) in &points {
+            for dx in -2..=2 {
+                for dy in -2..=2 {
+                    canvas.put(x as i64 + dx, y as i64 + dy, Rgb(*colour));
                 }
             }
         }
         for pair in points.windows(2) {
-            let ((x0, y0), (x1, y1)) = (pair[0], pair[1]);
-            let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-            for k in 0..=n {
-                let t = k as f32 / n as f32;
-                let (px, py) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
-                if px >= 0.0 && py >= 0.0 && (px as u32) < w && (py as u32) < h {
-                    img.put_pixel(px as u32, py as u32, Rgb(*colour));
-                }
-            }
+            canvas.segment(pair[0], pair[1], Rgb(*colour));
         }
     }
-    img.save(path).map_err(|e| TrainError::io(path, e))
+    canvas.save(path)
 }
 
 /// One row per pass: each view with its predicted heatmap blended in red.
@@ -129,4 +270,59 @@ pub fn views_with_heatmaps(path: &Path, rows: &[(&[ViewImage; 3], &[Heatmap; 3])
         }
     }
     img.save(path).map_err(|e| TrainError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_ticks_and_short_labels() {
+        assert_eq!(nice_step(0.3), 0.5);
+        assert_eq!(nice_step(150.0), 200.0);
+        assert_eq!(nice_step(1.0), 1.0);
+        assert_eq!(compact(1500.0), "1.5k");
+        assert_eq!(compact(2000.0), "2k");
+        assert_eq!(compact(20.0), "20");
+        assert_eq!(compact(0.02), "0.02");
+        assert_eq!(compact(0.0), "0");
+        assert_eq!(compact(0.00003), "3e-5");
+        // Every label character has a glyph.
+        for s in ["1.5k", "3e-5", "-0.5", "100%"] {
+            assert!(
+                s.chars().all(|c| GLYPHS.iter().any(|(g, _)| *g == c)),
+                "{s}"
+            );
+        }
+    }
+
+    #[test]
+    fn curves_have_labelled_axes() {
+        let dir = std::env::temp_dir().join(format!("bridgevla-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let losses = dir.join("loss.png");
+        let falling: Vec<f32> = (0..300).map(|i| 30.0 / (1.0 + i as f32 / 20.0)).collect();
+        loss_curves(&losses, &[("total", [0, 0, 0], falling)]).unwrap();
+        let success = dir.join("success.png");
+        let s = [("mean".to_string(), [0, 0, 0], vec![0.0, 0.25, 0.5])];
+        success_curve(&success, &[100.0, 200.0, 300.0], &s).unwrap();
+        for path in [losses, success] {
+            let img = image::open(&path).unwrap().to_rgb8();
+            assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
+            // Tick labels: dark pixels left of the y axis and under the x axis.
+            let dark = |x0: u32, x1: u32, y0: u32, y1: u32| {
+                (x0..x1)
+                    .flat_map(|x| (y0..y1).map(move |y| (x, y)))
+                    .filter(|&(x, y)| img.get_pixel(x, y).0 == [0, 0, 0])
+                    .count()
+            };
+            assert!(dark(0, LEFT - 4, 0, HEIGHT) > 20, "{}", path.display());
+            assert!(
+                dark(LEFT + 8, WIDTH, HEIGHT - BOTTOM + 5, HEIGHT) > 20,
+                "{}",
+                path.display()
+            );
+        }
+        std::fs::remove_dir_all(dir).ok();
+    }
 }
