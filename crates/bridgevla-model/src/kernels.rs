@@ -411,21 +411,27 @@ struct Im2Col {
 }
 
 impl Im2Col {
-    /// For output pixel `(y, x)` and tap `(dy, dx)`: the input pixel, if inside.
-    fn source(
+    /// Output height and width for an `h x w` input (`im2col` checks that the window fits).
+    fn output(&self, h: usize, w: usize) -> (usize, usize) {
+        let span = |n: usize| n + 2 * self.padding + 1 - self.k;
+        (span(h), span(w))
+    }
+
+    /// For output pixel `(y, x)` of an `h x w` input: each tap's column offset (in
+    /// channels) and the input pixel it reads, for the taps that fall inside.
+    fn taps(
         &self,
         y: usize,
         x: usize,
-        dy: usize,
-        dx: usize,
         h: usize,
         w: usize,
-    ) -> Option<usize> {
-        let (sy, sx) = (
-            (y + dy).checked_sub(self.padding)?,
-            (x + dx).checked_sub(self.padding)?,
-        );
-        (sy < h && sx < w).then_some(sy * w + sx)
+        c: usize,
+    ) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..self.k * self.k).filter_map(move |t| {
+            let sy = (y + t / self.k).checked_sub(self.padding)?;
+            let sx = (x + t % self.k).checked_sub(self.padding)?;
+            (sy < h && sx < w).then_some((t * c, sy * w + sx))
+        })
     }
 }
 
@@ -437,13 +443,9 @@ impl CustomOp1 for Im2Col {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
         let x = cpu_slice(storage, layout, self.name())?;
         let (n, h, w, c) = layout.shape().dims4()?;
-        let (oh, ow) = (
-            h + 2 * self.padding + 1 - self.k,
-            w + 2 * self.padding + 1 - self.k,
-        );
-        let taps = self.k * self.k;
-        let mut out = vec![0f32; n * oh * ow * taps * c];
-        let row = taps * c;
+        let (oh, ow) = self.output(h, w);
+        let row = self.k * self.k * c;
+        let mut out = vec![0f32; n * oh * ow * row];
         // One task per output row of one image.
         out.par_chunks_mut(ow * row)
             .enumerate()
@@ -451,13 +453,8 @@ impl CustomOp1 for Im2Col {
                 let (img, y) = (ny / oh, ny % oh);
                 let src = &x[img * h * w * c..(img + 1) * h * w * c];
                 for (xo, o) in o.chunks_mut(row).enumerate() {
-                    for dy in 0..self.k {
-                        for dx in 0..self.k {
-                            if let Some(p) = self.source(y, xo, dy, dx, h, w) {
-                                let t = (dy * self.k + dx) * c;
-                                o[t..t + c].copy_from_slice(&src[p * c..(p + 1) * c]);
-                            }
-                        }
+                    for (t, p) in self.taps(y, xo, h, w, c) {
+                        o[t..t + c].copy_from_slice(&src[p * c..(p + 1) * c]);
                     }
                 }
             });
@@ -474,20 +471,10 @@ impl CustomOp1 for Im2Col {
                 .enumerate()
                 .for_each(|(img, d)| {
                     let g = &g[img * oh * ow * row..(img + 1) * oh * ow * row];
-                    for y in 0..oh {
-                        for xo in 0..ow {
-                            let gr = &g[(y * ow + xo) * row..(y * ow + xo + 1) * row];
-                            for dy in 0..self.k {
-                                for dx in 0..self.k {
-                                    if let Some(p) = self.source(y, xo, dy, dx, h, w) {
-                                        let t = (dy * self.k + dx) * c;
-                                        for (d, g) in
-                                            d[p * c..(p + 1) * c].iter_mut().zip(&gr[t..t + c])
-                                        {
-                                            *d += g;
-                                        }
-                                    }
-                                }
+                    for (pixel, gr) in g.chunks(row).enumerate() {
+                        for (t, p) in self.taps(pixel / ow, pixel % ow, h, w, c) {
+                            for (d, g) in d[p * c..(p + 1) * c].iter_mut().zip(&gr[t..t + c]) {
+                                *d += g;
                             }
                         }
                     }
@@ -1106,7 +1093,7 @@ pub mod reference {
 
     pub fn im2col(x: &Tensor, k: usize, padding: usize) -> CResult<Tensor> {
         let (_, h, w, _) = x.dims4()?;
-        let (oh, ow) = (h + 2 * padding + 1 - k, w + 2 * padding + 1 - k);
+        let (oh, ow) = super::Im2Col { k, padding }.output(h, w);
         let padded = x
             .pad_with_zeros(1, padding, padding)?
             .pad_with_zeros(2, padding, padding)?;
