@@ -147,18 +147,14 @@ fn checkpoints_round_trip() {
     model.save(&params, &dir).unwrap();
     let (back, _) = BridgeVla::from_dir(&dir, &device, false, 0).unwrap();
     let b = batch(&model, 2, &device);
-    let a = model
-        .pass(&b.pixels, &b.prompts)
-        .unwrap()
-        .heatmaps()
-        .unwrap()
-        .clone();
-    let c = back
-        .pass(&b.pixels, &b.prompts)
-        .unwrap()
-        .heatmaps()
-        .unwrap()
-        .clone();
+    let heatmaps = |m: &BridgeVla| {
+        m.pass(&b.pixels, &b.prompts)
+            .unwrap()
+            .heatmaps()
+            .unwrap()
+            .clone()
+    };
+    let (a, c) = (heatmaps(&model), heatmaps(&back));
     let diff: f32 = (a - c)
         .unwrap()
         .abs()

@@ -5,8 +5,8 @@
 //! training recipe). The cloud and target are first moved together by one random
 //! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees).
 
+use crate::Result;
 use crate::samples::Sample;
-use crate::{Result, TrainError};
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
     Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Renderer, RigidAugmentation,
@@ -141,24 +141,22 @@ impl Batch {
             let parts: Vec<&Tensor> = items.iter().map(f).collect();
             Ok(Tensor::stack(&parts, 0)?)
         };
-        let device = match items.first() {
-            Some(i) => i.pixels[0].device().clone(),
-            None => {
-                return Err(TrainError::Invalid(
-                    "a batch needs at least one sample".into(),
-                ));
-            }
-        };
+        // Stacking fails on an empty batch, so the pixels also give the device.
+        let pixels = [stack(&|i| &i.pixels[0])?, stack(&|i| &i.pixels[1])?];
         let positions = |pass: usize| -> Result<Tensor> {
             let values: Vec<f32> = items
                 .iter()
                 .flat_map(|i| i.positions[pass].0.to_array())
                 .collect();
-            Ok(Tensor::from_vec(values, (items.len(), 3), &device)?)
+            Ok(Tensor::from_vec(
+                values,
+                (items.len(), 3),
+                pixels[0].device(),
+            )?)
         };
         Ok(Self {
-            pixels: [stack(&|i| &i.pixels[0])?, stack(&|i| &i.pixels[1])?],
             positions: [positions(0)?, positions(1)?],
+            pixels,
             targets: [stack(&|i| &i.targets[0])?, stack(&|i| &i.targets[1])?],
             points: items.iter().map(|i| i.points.clone()).collect(),
             rotation: items.iter().map(|i| i.rotation).collect(),
