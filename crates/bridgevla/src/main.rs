@@ -17,8 +17,9 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Keeps freed memory mapped: a training step frees and reallocates the same large
-/// tensors, and by default mimalloc returns them to the OS after 10 ms, so that every
-/// step paid the kernel for zeroing fresh pages again (a quarter of a step's time).
+/// tensors, and mimalloc by default returns freed memory to the OS after its purge delay
+/// (1000 ms in this build), so steps kept paying the kernel to zero fresh pages again.
+/// Measured: the small preset's training step ~10 % faster (README, Benchmarks).
 fn keep_freed_memory() {
     // SAFETY: sets a process-wide allocator option; called once at the start of main,
     // before any thread exists.

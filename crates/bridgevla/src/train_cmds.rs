@@ -302,7 +302,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let names = tasks.iter().map(|t| t.name().to_string()).collect();
     let mut cfg = TrainConfig::new(data, names, "small");
     cfg.steps = args.steps;
-    // What the quickstart's tasks learned fastest with on two cores (README, Results).
+    // The recipe of the README's Results runs (batch 4 and lr 3e-4 were not compared).
     cfg.batch = 8;
     cfg.lr = 1e-3;
     cfg.save_every = 100;
