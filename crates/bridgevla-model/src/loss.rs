@@ -6,16 +6,22 @@ use crate::bridgevla::ActionOutputs;
 use crate::{ModelError, Result};
 use candle_core::{D, Tensor};
 
+/// An error naming both shapes unless `output` (called `what`) and `targets` agree.
+fn same_shape(what: &str, output: &Tensor, targets: &Tensor) -> Result<()> {
+    if output.dims() == targets.dims() {
+        return Ok(());
+    }
+    Err(ModelError::Input(format!(
+        "{what} {:?} and targets {:?} differ in shape",
+        output.dims(),
+        targets.dims()
+    )))
+}
+
 /// Mean over maps of `-sum(target * log_softmax(logits))`; `logits` and `targets`
 /// `[B, V, H, W]` (targets sum to 1 per map).
 pub fn heatmap_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    if logits.dims() != targets.dims() {
-        return Err(ModelError::Input(format!(
-            "heatmap logits {:?} and targets {:?} differ in shape",
-            logits.dims(),
-            targets.dims()
-        )));
-    }
+    same_shape("heatmap logits", logits, targets)?;
     let (b, v, h, w) = logits.dims4()?;
     let flat = logits.reshape((b * v, h * w))?;
     let logp = candle_nn::ops::log_softmax(&flat, D::Minus1)?;
@@ -27,13 +33,7 @@ pub fn heatmap_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
 
 /// Mean squared error of regressed positions `[B, 3]` against `targets [B, 3]`.
 pub fn position_loss(predicted: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    if predicted.dims() != targets.dims() {
-        return Err(ModelError::Input(format!(
-            "predicted positions {:?} and targets {:?} differ in shape",
-            predicted.dims(),
-            targets.dims()
-        )));
-    }
+    same_shape("predicted positions", predicted, targets)?;
     Ok((predicted - targets)?.sqr()?.mean_all()?)
 }
 
