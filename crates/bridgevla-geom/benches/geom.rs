@@ -8,13 +8,20 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
 
-/// The example scene resampled to exactly 65,536 points, in cube coordinates.
-fn cloud_65k() -> PointCloud<bridgevla_geom::Cube> {
+/// The example scene resampled to exactly 65,536 points, in cube coordinates: in
+/// random order (the worst case for the z-buffer's memory accesses) or in the scene's
+/// own surface-by-surface order (like cameras' clouds, which come row by row).
+fn cloud_65k(shuffled: bool) -> PointCloud<bridgevla_geom::Cube> {
     let scene = example::tabletop(0.003).to_cube(&Bounds::RLBENCH);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut out = PointCloud::with_capacity(65_536);
-    for _ in 0..65_536 {
-        let i = rng.random_range(0..scene.len());
+    let mut picks: Vec<usize> = (0..65_536)
+        .map(|_| rng.random_range(0..scene.len()))
+        .collect();
+    if !shuffled {
+        picks.sort_unstable();
+    }
+    let mut out = PointCloud::with_capacity(picks.len());
+    for i in picks {
         out.push(scene.points()[i], scene.colors()[i]);
     }
     out
@@ -40,7 +47,7 @@ fn predicted_maps() -> [Heatmap; 3] {
 }
 
 fn bench(c: &mut Criterion) {
-    let cloud = cloud_65k();
+    let cloud = cloud_65k(true);
     let renderer = Renderer::new(224);
     c.bench_function("render_3x224_65k_points", |b| {
         b.iter(|| renderer.render(black_box(&cloud)))
@@ -48,6 +55,10 @@ fn bench(c: &mut Criterion) {
     let mut images = renderer.render(&cloud);
     c.bench_function("render_into_3x224_65k_points", |b| {
         b.iter(|| renderer.render_into(black_box(&cloud), &mut images))
+    });
+    let ordered = cloud_65k(false);
+    c.bench_function("render_into_3x224_65k_points_scene_order", |b| {
+        b.iter(|| renderer.render_into(black_box(&ordered), &mut images))
     });
     let maps = predicted_maps();
     c.bench_function("decode_224_separable", |b| {

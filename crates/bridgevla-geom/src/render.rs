@@ -131,18 +131,24 @@ impl Renderer {
     /// The reference's splat radius in cube units (a 5 px kernel at 224 px).
     pub const SPLAT_RADIUS: f32 = 0.012;
 
-    /// Views of `size` x `size` pixels (at least 1) with the reference's splat radius.
+    /// The largest view size (pixel indices stay exact in `f32` and the padded
+    /// buffers' indices in `u32`).
+    pub const MAX_SIZE: usize = 8192;
+
+    /// Views of `size` x `size` pixels (clamped into `1..=MAX_SIZE`) with the
+    /// reference's splat radius.
     pub fn new(size: usize) -> Self {
         Self {
-            size: size.max(1),
+            size: size.clamp(1, Self::MAX_SIZE),
             splat_radius: Self::SPLAT_RADIUS,
         }
     }
 
-    /// Sets the splat radius in cube units; 0 draws bare points.
+    /// Sets the splat radius in cube units, clamped into `[0, 2]` (0 draws bare
+    /// points; 2, the cube's width, already covers every view from any point).
     pub fn with_splat_radius(mut self, radius: f32) -> Self {
         self.splat_radius = if radius.is_finite() {
-            radius.max(0.0)
+            radius.clamp(0.0, 2.0)
         } else {
             0.0
         };
@@ -193,6 +199,61 @@ impl Renderer {
 
     /// Renders a single view into an existing image (resized as needed).
     pub fn render_view_into(&self, cloud: &PointCloud<Cube>, view: View, image: &mut ViewImage) {
+        SCRATCH.with_borrow_mut(|scratch| {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+            {
+                // SAFETY: the CPU has the features the function is compiled for (just checked).
+                return unsafe { self.render_view_avx512(cloud, view, image, scratch) };
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: as above.
+                return unsafe { self.render_view_avx2(cloud, view, image, scratch) };
+            }
+            self.render_view_portable(cloud, view, image, scratch)
+        })
+    }
+
+    /// The renderer compiled for AVX-512 (64-bit lanes compare and `min` natively: the
+    /// splat's key comparisons are 8 per instruction).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn render_view_avx512(
+        &self,
+        cloud: &PointCloud<Cube>,
+        view: View,
+        image: &mut ViewImage,
+        scratch: &mut Scratch,
+    ) {
+        self.render_view_portable(cloud, view, image, scratch)
+    }
+
+    /// The renderer compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn render_view_avx2(
+        &self,
+        cloud: &PointCloud<Cube>,
+        view: View,
+        image: &mut ViewImage,
+        scratch: &mut Scratch,
+    ) {
+        self.render_view_portable(cloud, view, image, scratch)
+    }
+
+    /// The renderer itself; inlined (with everything it calls) into each of the
+    /// instruction-set variants above.
+    #[inline(always)]
+    fn render_view_portable(
+        &self,
+        cloud: &PointCloud<Cube>,
+        view: View,
+        image: &mut ViewImage,
+        scratch: &mut Scratch,
+    ) {
         let n = self.size;
         let radius_px = self.splat_radius * n as f32 * 0.5;
         // Buffers are padded by the splat's reach so that the splat needs no border checks.
@@ -201,23 +262,16 @@ impl Renderer {
         } else {
             0
         };
-        SCRATCH.with_borrow_mut(|scratch| {
-            let grid = Grid { n, pad };
-            // One monomorphised z-buffer loop per view keeps the projection branch-free.
-            let points = cloud.points();
-            match view {
-                View::Top => zbuffer(points, grid, scratch, |p| View::Top.axes(p)),
-                View::Front => zbuffer(points, grid, scratch, |p| View::Front.axes(p)),
-                View::Right => zbuffer(points, grid, scratch, |p| View::Right.axes(p)),
-            }
-            let keys = if radius_px > 0.0 {
-                splat(grid, scratch, radius_px);
-                &scratch.splatted
-            } else {
-                &scratch.zbuf
-            };
-            image.fill(view, grid, keys, cloud.colors());
-        });
+        let grid = Grid { n, pad };
+        // One monomorphised loop per view keeps the projection branch-free.
+        let points = cloud.points();
+        match view {
+            View::Top => scratch.zbuffer(points, grid, |p| View::Top.axes(p)),
+            View::Front => scratch.zbuffer(points, grid, |p| View::Front.axes(p)),
+            View::Right => scratch.zbuffer(points, grid, |p| View::Right.axes(p)),
+        }
+        image.resize(view, n);
+        scratch.splat(grid, radius_px, image, cloud.colors());
     }
 }
 
@@ -232,41 +286,62 @@ impl ViewImage {
         }
     }
 
-    /// Overwrites the image from the packed key of each pixel (padded layout).
-    fn fill(&mut self, view: View, grid: Grid, keys: &[u64], colors: &[[u8; 3]]) {
-        let n = grid.n;
+    /// Makes this an `n` x `n` image of `view` (contents left to [`ViewImage::fill_row`]).
+    fn resize(&mut self, view: View, n: usize) {
         self.view = view;
         self.size = n;
         self.rgb.resize(n * n, [0; 3]);
         self.depth.resize(n * n, -1.0);
         self.mask.resize(n * n, false);
-        for row in 0..n {
-            let start = grid.padded(0, row);
-            let line = &keys[start..start + n];
-            let out = row * n..(row + 1) * n;
-            let rgb = &mut self.rgb[out.clone()];
-            let depth = &mut self.depth[out.clone()];
-            let mask = &mut self.mask[out];
-            for (col, &key) in line.iter().enumerate() {
-                let hit = key != u64::MAX;
-                let (d, i) = unpack(key);
-                mask[col] = hit;
-                depth[col] = if hit { d } else { -1.0 };
-                rgb[col] = if hit { colors[i] } else { [0; 3] };
-            }
+    }
+
+    /// Overwrites row `row` from the packed key of each of its pixels (`None`: all empty).
+    #[inline(always)]
+    fn fill_row(&mut self, row: usize, keys: Option<&[u64]>, colors: &[[u8; 3]]) {
+        let out = row * self.size..(row + 1) * self.size;
+        let Some(keys) = keys else {
+            self.rgb[out.clone()].fill([0; 3]);
+            self.depth[out.clone()].fill(-1.0);
+            self.mask[out].fill(false);
+            return;
+        };
+        let pixels = keys
+            .iter()
+            .zip(&mut self.rgb[out.clone()])
+            .zip(&mut self.depth[out.clone()])
+            .zip(&mut self.mask[out]);
+        // Branch-free (hits and misses alternate along object edges): an empty pixel
+        // reads some colour and discards it. A non-empty key implies a non-empty cloud.
+        let last = colors.len().saturating_sub(1);
+        for (((&key, rgb), depth), mask) in pixels {
+            let hit = key != EMPTY;
+            let (d, i) = unpack(key);
+            *mask = hit;
+            *depth = if hit { d } else { -1.0 };
+            let color = colors.get(i.min(last)).copied().unwrap_or_default();
+            *rgb = if hit { color } else { [0; 3] };
         }
     }
 }
 
+/// The key of a pixel no point covers: above every [`pack`]ed key.
+const EMPTY: u64 = u64::MAX;
+
 /// Per-thread working memory of the renderer, kept between calls.
 #[derive(Default)]
 struct Scratch {
-    /// Packed key (see [`pack`]) of each pixel's nearest point, padded layout.
+    /// Packed key (see [`pack`]) of each pixel's nearest point, padded layout, plus one
+    /// last slot that collects the points outside the view.
     zbuf: Vec<u64>,
-    /// Sub-pixel position of each pixel's nearest point, padded layout.
-    frac: Vec<(f32, f32)>,
-    /// Keys after splatting, padded layout.
+    /// Offset in pixels of each pixel's nearest point from the pixel's centre, along
+    /// columns and rows (0 where empty), padded layout.
+    offset_u: Vec<f32>,
+    offset_v: Vec<f32>,
+    /// One row of keys after splatting.
     splatted: Vec<u64>,
+    /// Whether each padded row has any z-buffer winner (scenes leave many rows of the
+    /// side views empty: the space above the table).
+    row_hit: Vec<bool>,
 }
 
 thread_local! {
@@ -291,43 +366,152 @@ impl Grid {
     }
 }
 
-/// Fills `scratch.zbuf` and `scratch.frac`: the nearest point of each pixel and its
-/// sub-pixel position. `axes` maps a cube point to `(u, v, depth)` in cube units, as
-/// in [`View::project`].
-fn zbuffer(
-    points: &[Vec3],
-    grid: Grid,
-    scratch: &mut Scratch,
-    axes: impl Fn(Vec3) -> (f32, f32, f32),
-) {
-    let n = grid.n;
-    let w = grid.width();
-    scratch.zbuf.clear();
-    scratch.zbuf.resize(w * w, u64::MAX);
-    scratch.frac.resize(w * w, (0.0, 0.0));
-    let (zbuf, frac) = (&mut scratch.zbuf, &mut scratch.frac);
-    let f = n as f32 * 0.5;
-    for (i, &p) in points.iter().enumerate() {
-        if !in_cube(p) {
-            continue;
-        }
-        let (a, b, depth) = axes(p);
-        let (u, v) = (a * f + f, b * f + f);
-        // In the cube, u and v lie in [0, n]: truncation is floor. (Casting through
-        // i32 is a single instruction; a float-to-usize cast is not.)
-        let (col, row) = (u as i32 as usize, v as i32 as usize);
-        if col < n && row < n {
-            let key = pack(depth, i);
-            let px = grid.padded(col, row);
-            if key < zbuf[px] {
-                zbuf[px] = key;
-                frac[px] = (u - col as f32, v - row as f32);
+impl Scratch {
+    /// Fills `zbuf` with the nearest point of each pixel and `offset_*` with where it
+    /// lies in its pixel. `axes` maps a cube point to `(u, v, depth)` in cube units, as
+    /// in [`View::project`].
+    #[inline(always)]
+    fn zbuffer(&mut self, points: &[Vec3], grid: Grid, axes: impl Fn(Vec3) -> (f32, f32, f32)) {
+        let n = grid.n;
+        let len = grid.width() * grid.width();
+        self.zbuf.clear();
+        self.zbuf.resize(len + 1, EMPTY);
+        // Padding offsets are never written: zero from the first resize on.
+        self.offset_u.resize(len, 0.0);
+        self.offset_v.resize(len, 0.0);
+        let f = n as f32 * 0.5;
+        let project = |p: Vec3| {
+            let (a, b, depth) = axes(p);
+            (a * f + f, b * f + f, depth)
+        };
+        // Branch-free: a point outside the view lands in the last slot, and the nearer key
+        // wins by `min`. In chunks: first project a chunk (vectorised), then scatter it
+        // (the scattered read-modify-write is the cost that remains).
+        const CHUNK: usize = 256;
+        let (mut slots, mut keys) = ([0u32; CHUNK], [0u64; CHUNK]);
+        let (nf, w) = (n as f32, grid.width());
+        let zbuf = &mut self.zbuf[..];
+        for (c, chunk) in points.chunks(CHUNK).enumerate() {
+            let first = c * CHUNK;
+            for (k, ((&p, slot), key)) in chunk.iter().zip(&mut slots).zip(&mut keys).enumerate() {
+                let (u, v, depth) = project(p);
+                // In the cube, u and v lie in [0, n], so `u < n` is all that is left to test
+                // and truncation is floor.
+                let inside = in_cube(p) & (u < nf) & (v < nf);
+                let (col, row) = (to_index(u, nf), to_index(v, nf));
+                *slot = if inside {
+                    ((row + grid.pad) * w + col + grid.pad) as u32
+                } else {
+                    len as u32
+                };
+                *key = pack(depth, first + k);
             }
+            // Neighbouring points of a scanned cloud often share a pixel, and each
+            // read-modify-write would wait for the one before: interleave four streams
+            // of the chunk so that consecutive updates are independent (`min` does not
+            // care about order).
+            const STREAMS: usize = 4;
+            let lanes = chunk.len() / STREAMS;
+            for i in 0..lanes {
+                for s in 0..STREAMS {
+                    let k = s * lanes + i;
+                    let px = slots[k] as usize;
+                    zbuf[px] = zbuf[px].min(keys[k]);
+                }
+            }
+            for k in lanes * STREAMS..chunk.len() {
+                let px = slots[k] as usize;
+                zbuf[px] = zbuf[px].min(keys[k]);
+            }
+        }
+        // The winners' positions, gathered once per pixel rather than stored per point.
+        self.row_hit.clear();
+        self.row_hit.resize(n + 2 * grid.pad, false);
+        if points.is_empty() {
+            return;
+        }
+        for row in 0..n {
+            let start = grid.padded(0, row);
+            let keys = &zbuf[start..start + n];
+            // All keys empty exactly when their AND is (vectorised, no early exit).
+            let hit = keys.iter().fold(EMPTY, |all, &key| all & key) != EMPTY;
+            self.row_hit[row + grid.pad] = hit;
+            if !hit {
+                // Offsets of empty pixels are never used (but stay finite).
+                continue;
+            }
+            let us = &mut self.offset_u[start..start + n];
+            let vs = &mut self.offset_v[start..start + n];
+            for (col, ((&key, ou), ov)) in keys.iter().zip(us).zip(vs).enumerate() {
+                let hit = key != EMPTY;
+                let i = if hit { unpack(key).1 } else { 0 };
+                let (u, v, _) = project(points[i]);
+                *ou = if hit { u - col as f32 - 0.5 } else { 0.0 };
+                *ov = if hit { v - row as f32 - 0.5 } else { 0.0 };
+            }
+        }
+    }
+
+    /// Screen-space splatting into `image`, each row filled while its keys are still in
+    /// cache (a row with no point in reach skips the work): every z-buffer winner covers the pixels
+    /// whose centres lie within `radius` pixels of its exact projection (its own pixel
+    /// keeps it anyway); each pixel keeps the smallest key among the discs covering it.
+    ///
+    /// Gathered rather than scattered: each pixel tests the winners of its neighbours,
+    /// one whole row per neighbour offset, which vectorises. A neighbour at `(dc, dr)`
+    /// holds its point at `(dc + ou, dr + ov)` from this pixel's centre with `ou, ov` in
+    /// `[-0.5, 0.5)`, so only `|dc|, |dr| <= floor(radius + 0.5)` (the padding) can
+    /// cover it: 1 at the reference's 1.34 px, a 3x3 window.
+    #[inline(always)]
+    fn splat(&mut self, grid: Grid, radius: f32, image: &mut ViewImage, colors: &[[u8; 3]]) {
+        let (n, reach, w) = (grid.n, grid.pad as isize, grid.width() as isize);
+        let r2 = radius * radius;
+        self.splatted.resize(n, EMPTY);
+        let offsets = (-reach..=reach)
+            .flat_map(|dr| (-reach..=reach).map(move |dc| (dc, dr)))
+            .filter(|&(dc, dr)| {
+                // Skip offsets whose nearest possible point is out of reach anyway.
+                let near = |d: isize| (d.abs() as f32 - 0.5).max(0.0);
+                (dc, dr) != (0, 0) && near(dc).powi(2) + near(dr).powi(2) <= r2
+            })
+            .collect::<Vec<_>>();
+        let out = &mut self.splatted[..n];
+        for row in 0..n {
+            // Padded rows `row ..= row + 2 pad` are in reach.
+            if !self.row_hit[row..=row + 2 * grid.pad].contains(&true) {
+                image.fill_row(row, None, colors);
+                continue;
+            }
+            let centre = grid.padded(0, row);
+            out.copy_from_slice(&self.zbuf[centre..centre + n]);
+            for &(dc, dr) in &offsets {
+                let start = (centre as isize + dr * w + dc) as usize;
+                let keys = &self.zbuf[start..start + n];
+                let us = &self.offset_u[start..start + n];
+                let vs = &self.offset_v[start..start + n];
+                let (dc, dr) = (dc as f32, dr as f32);
+                for (((slot, &key), &ou), &ov) in out.iter_mut().zip(keys).zip(us).zip(vs) {
+                    let (x, y) = (dc + ou, dr + ov);
+                    let candidate = if x * x + y * y <= r2 { key } else { EMPTY };
+                    *slot = (*slot).min(candidate);
+                }
+            }
+            image.fill_row(row, Some(out), colors);
         }
     }
 }
 
-#[inline]
+/// `floor(x)` for `x` in `[0, limit)`, clamped into that range otherwise (NaN gives 0).
+/// Unlike `as`, whose saturating NaN-safe conversion stays scalar, this vectorises.
+#[inline(always)]
+fn to_index(x: f32, limit: f32) -> usize {
+    let clamped = x.max(0.0).min(limit - 1.0);
+    // SAFETY: `clamped` is finite (`max` drops NaN) and in `[0, limit - 1]`, with the
+    // limit a view size (at most `Renderer::MAX_SIZE`), so it fits an i32.
+    (unsafe { clamped.to_int_unchecked::<i32>() }) as usize
+}
+
+#[inline(always)]
 fn in_cube(p: Vec3) -> bool {
     // False for NaN, so non-finite points are never drawn.
     p.abs().cmple(Vec3::ONE).all()
@@ -335,63 +519,17 @@ fn in_cube(p: Vec3) -> bool {
 
 /// A key packs (depth bits, point index): depth >= 0 so its f32 bits order like the
 /// value, and the smallest key is the nearest point, lowest index on ties.
-#[inline]
+#[inline(always)]
 fn pack(depth: f32, index: usize) -> u64 {
     ((depth.max(0.0).to_bits() as u64) << 32) | index as u64
 }
 
-#[inline]
+#[inline(always)]
 fn unpack(key: u64) -> (f32, usize) {
     (
         f32::from_bits((key >> 32) as u32),
         (key & 0xffff_ffff) as usize,
     )
-}
-
-/// Screen-space splatting into `scratch.splatted`: every z-buffer winner covers the
-/// pixels whose centres lie within `radius` pixels of its exact projection (its own
-/// pixel keeps it anyway); each pixel keeps the smallest key among the discs covering it.
-///
-/// A neighbour at offset `(dc, dr)` has its centre at `(dc + 0.5 - fu, dr + 0.5 - fv)`
-/// from a point at sub-pixel `(fu, fv)`, so only `|dc|, |dr| <= floor(radius + 0.5)` (the
-/// padding) can be covered: 1 at the reference's 1.34 px, a 3x3 window. The window is
-/// tested without branches; the padding means borders need no checks.
-fn splat(grid: Grid, scratch: &mut Scratch, radius: f32) {
-    let r2 = radius * radius;
-    let (n, reach, w) = (grid.n, grid.pad, grid.width());
-    let Scratch {
-        zbuf,
-        frac,
-        splatted,
-    } = scratch;
-    splatted.clear();
-    splatted.extend_from_slice(zbuf);
-    let offsets: Vec<f32> = (0..=2 * reach)
-        .map(|d| d as f32 - reach as f32 + 0.5)
-        .collect();
-    for row in 0..n {
-        for col in 0..n {
-            let px = grid.padded(col, row);
-            let key = zbuf[px];
-            if key == u64::MAX {
-                continue;
-            }
-            let (fu, fv) = frac[px];
-            // Top-left corner of the window.
-            let corner = row * w + col;
-            for (dr, &oy) in offsets.iter().enumerate() {
-                let dy = oy - fv;
-                let start = corner + dr * w;
-                let line = &mut splatted[start..start + offsets.len()];
-                for (slot, &ox) in line.iter_mut().zip(&offsets) {
-                    let dx = ox - fu;
-                    // Branch-free: the candidate is `key` where covered, the empty key elsewhere.
-                    let covered = (dx * dx + dy * dy <= r2) as u64;
-                    *slot = (*slot).min(key | covered.wrapping_sub(1));
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -527,38 +665,67 @@ mod tests {
     #[test]
     fn matches_brute_force_renderer() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // Points all over (and beyond) the cube, and a thin slab (most rows of the front
+        // and right views empty, as above a table) with many points per pixel.
+        let spreads = [(1.1, 1.1), (0.9, 0.06)];
         for radius in [0.0, 0.012, 0.05, 0.2] {
-            let n = 24;
-            let mut c = PointCloud::default();
-            for i in 0..300 {
-                let p = Vec3::new(
-                    rng.random_range(-1.1..1.1),
-                    rng.random_range(-1.1..1.1),
-                    rng.random_range(-1.1..1.1),
-                );
-                c.push(p, [(i % 256) as u8, (i / 256) as u8, 0]);
-            }
-            // A few exact duplicates.
-            for i in 0..5 {
-                let p = c.points()[i];
-                c.push(p, [0, 0, 200 + i as u8]);
-            }
-            let r = Renderer::new(n).with_splat_radius(radius);
-            for view in View::ALL {
-                let expect = brute_force(&c, view, n, radius * n as f32 * 0.5);
-                let img = r.render_view(&c, view);
-                for (px, &key) in expect.iter().enumerate() {
-                    if key == u64::MAX {
-                        assert!(!img.mask[px], "{view:?} r={radius} px {px}");
-                    } else {
-                        let (d, i) = unpack(key);
-                        assert!(img.mask[px], "{view:?} r={radius} px {px}");
-                        assert_eq!(img.rgb[px], c.colors()[i]);
-                        assert_eq!(img.depth[px], d);
+            for (xy, z) in spreads {
+                let n = 24;
+                let mut c = PointCloud::default();
+                for i in 0..300 {
+                    let p = Vec3::new(
+                        rng.random_range(-xy..xy),
+                        rng.random_range(-xy..xy),
+                        rng.random_range(-z..z) + if z < 1.0 { 0.3 } else { 0.0 },
+                    );
+                    c.push(p, [(i % 256) as u8, (i / 256) as u8, 0]);
+                }
+                // A few exact duplicates.
+                for i in 0..5 {
+                    let p = c.points()[i];
+                    c.push(p, [0, 0, 200 + i as u8]);
+                }
+                let r = Renderer::new(n).with_splat_radius(radius);
+                let all = r.render(&c);
+                for view in View::ALL {
+                    let expect = brute_force(&c, view, n, radius * n as f32 * 0.5);
+                    for img in [&r.render_view(&c, view), &all[view.index()]] {
+                        for (px, &key) in expect.iter().enumerate() {
+                            if key == u64::MAX {
+                                assert!(!img.mask[px], "{view:?} r={radius} px {px}");
+                                assert_eq!(img.depth[px], -1.0);
+                            } else {
+                                let (d, i) = unpack(key);
+                                assert!(img.mask[px], "{view:?} r={radius} px {px}");
+                                assert_eq!(img.rgb[px], c.colors()[i]);
+                                assert_eq!(img.depth[px], d);
+                            }
+                        }
                     }
                 }
             }
         }
+    }
+
+    #[test]
+    fn reused_buffers_forget_the_previous_cloud() {
+        // The scratch buffers and images are reused between calls: a sparse cloud after
+        // a dense one (and an empty one after that) must not show any of the old points.
+        let r = Renderer::new(32);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut dense = PointCloud::default();
+        for _ in 0..5000 {
+            let p = Vec3::from_array([(); 3].map(|_| rng.random_range(-1.0..1.0)));
+            dense.push(p, [200; 3]);
+        }
+        let sparse = cloud(&[(Vec3::new(0.2, -0.3, 0.4), [1, 2, 3])]);
+        let mut images = r.render(&dense);
+        r.render_into(&sparse, &mut images);
+        assert_eq!(images, r.render(&sparse));
+        // At 32 px the reference radius is 0.19 px: the point's own pixel only.
+        assert!(images.iter().all(|img| img.coverage() == 1));
+        r.render_into(&PointCloud::default(), &mut images);
+        assert!(images.iter().all(|img| img.coverage() == 0));
     }
 
     proptest! {
