@@ -127,6 +127,25 @@ impl Default for Renderer {
     }
 }
 
+/// A method running [`Renderer::render_view_portable`] compiled with extra target
+/// features (callers check that the CPU has them).
+macro_rules! simd_variant {
+    ($(#[$doc:meta])* $name:ident, $features:literal) => {
+        $(#[$doc])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        fn $name(
+            &self,
+            cloud: &PointCloud<Cube>,
+            view: View,
+            image: &mut ViewImage,
+            scratch: &mut Scratch,
+        ) {
+            self.render_view_portable(cloud, view, image, scratch)
+        }
+    };
+}
+
 impl Renderer {
     /// The reference's splat radius in cube units (a 5 px kernel at 224 px).
     pub const SPLAT_RADIUS: f32 = 0.012;
@@ -217,32 +236,17 @@ impl Renderer {
         })
     }
 
-    /// The renderer compiled for AVX-512 (64-bit lanes compare and `min` natively: the
-    /// splat's key comparisons are 8 per instruction).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn render_view_avx512(
-        &self,
-        cloud: &PointCloud<Cube>,
-        view: View,
-        image: &mut ViewImage,
-        scratch: &mut Scratch,
-    ) {
-        self.render_view_portable(cloud, view, image, scratch)
-    }
-
-    /// The renderer compiled for AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn render_view_avx2(
-        &self,
-        cloud: &PointCloud<Cube>,
-        view: View,
-        image: &mut ViewImage,
-        scratch: &mut Scratch,
-    ) {
-        self.render_view_portable(cloud, view, image, scratch)
-    }
+    simd_variant!(
+        /// The renderer compiled for AVX-512 (64-bit lanes compare and `min` natively:
+        /// the splat's key comparisons are 8 per instruction).
+        render_view_avx512,
+        "avx512f,avx512vl,avx512dq,avx2,fma"
+    );
+    simd_variant!(
+        /// The renderer compiled for AVX2.
+        render_view_avx2,
+        "avx2,fma"
+    );
 
     /// The renderer itself; inlined (with everything it calls) into each of the
     /// instruction-set variants above.
