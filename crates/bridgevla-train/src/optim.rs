@@ -11,8 +11,7 @@ use std::path::Path;
 /// Decoupled-weight-decay Adam over named parameters.
 pub struct AdamW {
     params: Vec<(String, Var)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    moments: Vec<Moments>,
     pub step: usize,
     pub beta1: f64,
     pub beta2: f64,
@@ -20,21 +19,118 @@ pub struct AdamW {
     pub weight_decay: f64,
 }
 
+/// Adam's first and second moments of one parameter. For `f32` parameters on the CPU
+/// they are plain vectors and an update is one fused loop (a dozen tensor operations
+/// per parameter, each a pass over memory and a thread-pool dispatch, cost ~5 % of a
+/// training step); elsewhere they are tensors on the parameter's device.
+enum Moments {
+    Host { m: Vec<f32>, v: Vec<f32> },
+    Tensors { m: Tensor, v: Tensor },
+}
+
+/// The constants of one update.
+#[derive(Clone, Copy)]
+struct Step {
+    lr: f64,
+    scale: f64,
+    b1: f64,
+    b2: f64,
+    c1: f64,
+    c2: f64,
+    eps: f64,
+    weight_decay: f64,
+}
+
+impl Moments {
+    fn zeros(var: &Var) -> Result<Self> {
+        Ok(if on_host(var) {
+            let n = var.elem_count();
+            Moments::Host {
+                m: vec![0.0; n],
+                v: vec![0.0; n],
+            }
+        } else {
+            let t = var.as_tensor();
+            Moments::Tensors {
+                m: t.zeros_like()?,
+                v: t.zeros_like()?,
+            }
+        })
+    }
+
+    /// `(m, v)` as tensors shaped like `var`.
+    fn tensors(&self, var: &Var) -> Result<(Tensor, Tensor)> {
+        Ok(match self {
+            Moments::Host { m, v } => (
+                Tensor::from_slice(m, var.shape(), var.device())?,
+                Tensor::from_slice(v, var.shape(), var.device())?,
+            ),
+            Moments::Tensors { m, v } => (m.clone(), v.clone()),
+        })
+    }
+
+    fn set(&mut self, m: &Tensor, v: &Tensor) -> Result<()> {
+        match self {
+            Moments::Host { m: hm, v: hv } => {
+                *hm = m.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+                *hv = v.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+            }
+            Moments::Tensors { m: tm, v: tv } => {
+                *tm = m.clone();
+                *tv = v.clone();
+            }
+        }
+        Ok(())
+    }
+
+    /// Updates the moments with gradient `g` and `var` with the step.
+    fn update(&mut self, var: &Var, g: &Tensor, k: Step) -> Result<()> {
+        match self {
+            Moments::Host { m, v } => {
+                let g = g.flatten_all()?.to_vec1::<f32>()?;
+                let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                let f = |x: f64| x as f32;
+                let (scale, b1, b2, c1, c2) = (f(k.scale), f(k.b1), f(k.b2), f(k.c1), f(k.c2));
+                let (lr, eps, decay) = (f(k.lr), f(k.eps), f(1.0 - k.lr * k.weight_decay));
+                let all = p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut());
+                for (((p, &g), m), v) in all {
+                    let g = g * scale;
+                    *m = *m * b1 + g * (1.0 - b1);
+                    *v = *v * b2 + g * g * (1.0 - b2);
+                    let update = (*m / c1) / ((*v / c2).sqrt() + eps);
+                    *p = *p * decay - update * lr;
+                }
+                var.set(&Tensor::from_vec(p, var.shape(), var.device())?)?;
+            }
+            Moments::Tensors { m, v } => {
+                let g = (g * k.scale)?;
+                let new_m = ((&*m * k.b1)? + (&g * (1.0 - k.b1))?)?;
+                let new_v = ((&*v * k.b2)? + (g.sqr()? * (1.0 - k.b2))?)?;
+                let update = ((&new_m / k.c1)? / ((&new_v / k.c2)?.sqrt()? + k.eps)?)?;
+                let decayed = (var.as_tensor().detach() * (1.0 - k.lr * k.weight_decay))?;
+                var.set(&(decayed - (update * k.lr)?)?)?;
+                *m = new_m.detach();
+                *v = new_v.detach();
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Whether a parameter's moments live in host vectors (see [`Moments`]).
+fn on_host(var: &Var) -> bool {
+    var.device().is_cpu() && var.dtype() == DType::F32
+}
+
 impl AdamW {
     pub fn new(params: Vec<(String, Var)>, weight_decay: f64) -> Result<Self> {
-        let zeros = |v: &Var| v.as_tensor().zeros_like();
-        let m = params
+        let moments = params
             .iter()
-            .map(|(_, v)| zeros(v))
-            .collect::<std::result::Result<_, _>>()?;
-        let v = params
-            .iter()
-            .map(|(_, v)| zeros(v))
-            .collect::<std::result::Result<_, _>>()?;
+            .map(|(_, var)| Moments::zeros(var))
+            .collect::<Result<_>>()?;
         Ok(Self {
             params,
-            m,
-            v,
+            moments,
             step: 0,
             beta1: 0.9,
             beta2: 0.999,
@@ -48,11 +144,16 @@ impl AdamW {
         let mut total = 0f32;
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
-                total += g
-                    .sqr()?
-                    .sum_all()?
-                    .to_dtype(DType::F32)?
-                    .to_scalar::<f32>()?;
+                total += if on_host(var) {
+                    // One copy and a loop, not three tensor operations.
+                    let g = g.flatten_all()?.to_vec1::<f32>()?;
+                    g.iter().map(|x| x * x).sum::<f32>()
+                } else {
+                    g.sqr()?
+                        .sum_all()?
+                        .to_dtype(DType::F32)?
+                        .to_scalar::<f32>()?
+                };
             }
         }
         Ok(total.sqrt())
@@ -63,22 +164,23 @@ impl AdamW {
         self.step += 1;
         let t = self.step as i32;
         let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(t);
-        let c2 = 1.0 - b2.powi(t);
-        for (i, (_, var)) in self.params.iter().enumerate() {
+        let k = Step {
+            lr,
+            scale,
+            b1,
+            b2,
+            c1: 1.0 - b1.powi(t),
+            c2: 1.0 - b2.powi(t),
+            eps: self.eps,
+            weight_decay: self.weight_decay,
+        };
+        for ((_, var), moments) in self.params.iter().zip(&mut self.moments) {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
             // Detached: a gradient may carry its graph, and moments built on it would keep
             // every step's graph alive (24 GB after 40 steps of the small preset).
-            let g = (g.detach() * scale)?;
-            let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
-            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
-            let decayed = (var.as_tensor().detach() * (1.0 - lr * self.weight_decay))?;
-            var.set(&(decayed - (update * lr)?)?)?;
-            self.m[i] = m.detach();
-            self.v[i] = v.detach();
+            moments.update(var, &g.detach(), k)?;
         }
         Ok(())
     }
@@ -86,9 +188,10 @@ impl AdamW {
     /// Writes the moments (`m.<name>`, `v.<name>`) as safetensors.
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut map = HashMap::new();
-        for (i, (name, _)) in self.params.iter().enumerate() {
-            map.insert(format!("m.{name}"), self.m[i].clone());
-            map.insert(format!("v.{name}"), self.v[i].clone());
+        for ((name, var), moments) in self.params.iter().zip(&self.moments) {
+            let (m, v) = moments.tensors(var)?;
+            map.insert(format!("m.{name}"), m);
+            map.insert(format!("v.{name}"), v);
         }
         candle_core::safetensors::save(&map, path).map_err(|e| TrainError::io(path, e))
     }
@@ -96,14 +199,14 @@ impl AdamW {
     /// Restores moments written by [`AdamW::save`] for the same parameters.
     pub fn load(&mut self, path: &Path, step: usize) -> Result<()> {
         let device = self
-            .m
+            .params
             .first()
-            .map(|t| t.device().clone())
+            .map(|(_, var)| var.device().clone())
             .unwrap_or(candle_core::Device::Cpu);
         let map =
             candle_core::safetensors::load(path, &device).map_err(|e| TrainError::io(path, e))?;
-        for (i, (name, var)) in self.params.iter().enumerate() {
-            for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+        for ((name, var), moments) in self.params.iter().zip(&mut self.moments) {
+            let get = |prefix: &str| {
                 let key = format!("{prefix}.{name}");
                 let t = map.get(&key).ok_or_else(|| {
                     TrainError::Invalid(format!("{}: optimiser state lacks {key}", path.display()))
@@ -116,8 +219,9 @@ impl AdamW {
                         var.dims()
                     )));
                 }
-                *slot = t.clone();
-            }
+                Ok(t)
+            };
+            moments.set(get("m")?, get("v")?)?;
         }
         self.step = step;
         Ok(())
@@ -146,6 +250,57 @@ mod tests {
         assert!((learning_rate(9, 100, 10, 1.0) - 1.0).abs() < 1e-9);
         assert!(learning_rate(50, 100, 10, 1.0) < 1.0);
         assert!((learning_rate(100, 100, 10, 1.0) - 0.1).abs() < 1e-9);
+    }
+
+    /// The fused host loop against the tensor operations (the path of other devices),
+    /// over several steps with weight decay and clipping.
+    #[test]
+    fn fused_host_update_matches_the_tensor_ops() {
+        let dev = Device::Cpu;
+        let init = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+        let a = Var::from_tensor(&init.copy().unwrap()).unwrap();
+        let b = Var::from_tensor(&init.copy().unwrap()).unwrap();
+        let mut host = AdamW::new(vec![("w".into(), a.clone())], 0.01).unwrap();
+        let mut reference = AdamW::new(vec![("w".into(), b.clone())], 0.01).unwrap();
+        assert!(matches!(host.moments[0], Moments::Host { .. }));
+        reference.moments[0] = Moments::Tensors {
+            m: init.zeros_like().unwrap(),
+            v: init.zeros_like().unwrap(),
+        };
+        let max_diff = |x: &Tensor, y: &Tensor| {
+            (x - y)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        for _ in 0..5 {
+            let target = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+            let loss = |x: &Var| {
+                let d = (x.as_tensor() - &target).unwrap();
+                (&d * &d).unwrap().sum_all().unwrap()
+            };
+            let (ga, gb) = (loss(&a).backward().unwrap(), loss(&b).backward().unwrap());
+            let (na, nb) = (
+                host.grad_norm(&ga).unwrap(),
+                reference.grad_norm(&gb).unwrap(),
+            );
+            assert!((na - nb).abs() <= 1e-5 * nb, "{na} vs {nb}");
+            host.update(&ga, 0.05, 0.7).unwrap();
+            reference.update(&gb, 0.05, 0.7).unwrap();
+            // A few f32 ulps at these magnitudes (|w| < 5): the tensor ops round
+            // differently (candle divides by a scalar as a multiply by its reciprocal).
+            let d = max_diff(a.as_tensor(), b.as_tensor());
+            assert!(d < 1e-5, "{d}");
+        }
+        let (hm, hv) = host.moments[0].tensors(&a).unwrap();
+        let (rm, rv) = reference.moments[0].tensors(&b).unwrap();
+        assert!(max_diff(&hm, &rm) < 1e-5 && max_diff(&hv, &rv) < 1e-5);
+        // The parameters moved: the comparison is not between two untouched copies.
+        assert!(max_diff(a.as_tensor(), &init) > 0.1);
     }
 
     /// Minimises (x - 3)^2 and matches a hand-written Adam step.
@@ -180,10 +335,11 @@ mod tests {
         let y = Var::new(&[0f32], &Device::Cpu).unwrap();
         let mut back = AdamW::new(vec![("x".into(), y)], 0.0).unwrap();
         back.load(&path, opt.step).unwrap();
-        assert_eq!(
-            back.m[0].to_vec1::<f32>().unwrap(),
-            opt.m[0].to_vec1::<f32>().unwrap()
-        );
+        let first_moment = |o: &AdamW| {
+            let (m, _) = o.moments[0].tensors(&o.params[0].1).unwrap();
+            m.to_vec1::<f32>().unwrap()
+        };
+        assert_eq!(first_moment(&back), first_moment(&opt));
         let wrong = Var::new(&[0f32, 1.0], &Device::Cpu).unwrap();
         let mut bad = AdamW::new(vec![("x".into(), wrong)], 0.0).unwrap();
         assert!(

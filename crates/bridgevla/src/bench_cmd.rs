@@ -9,7 +9,7 @@ use bridgevla_train::inputs::{Batch, Preparer};
 use bridgevla_train::optim::AdamW;
 use bridgevla_train::samples::{Sample, Target};
 use bridgevla_train::train::{Learner, TrainConfig, checkpoint_dir};
-use candle_core::Device;
+use candle_core::{DType, Device, Tensor};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -110,6 +110,20 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
         learner.step_on(&cfg, &batch)?;
         Ok(())
     })?;
+    // The optimiser alone: gradient norm and AdamW over every trainable parameter, on
+    // gradients of a cheap loss (their values do not change the cost).
+    let trainable = learner.params.trainable.clone();
+    let mut total = Tensor::zeros((), DType::F32, &device)?;
+    for (_, var) in &trainable {
+        total = (total + var.as_tensor().sqr()?.sum_all()?)?;
+    }
+    let grads = total.backward()?;
+    let mut opt = AdamW::new(trainable, cfg.weight_decay)?;
+    let optimizer_update_ms = median_ms(calls, || {
+        let norm = opt.grad_norm(&grads)?;
+        opt.update(&grads, cfg.lr, 1.0 / norm.max(1.0) as f64)?;
+        Ok(())
+    })?;
     println!(
         "training, preset {}, batch {} (two-pass samples), median of {calls}:",
         args.preset, args.batch
@@ -117,6 +131,7 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
     println!("  backbone forward          {backbone_forward_ms:9.1} ms");
     println!("  backbone train step       {backbone_train_step_ms:9.1} ms");
     println!("  full two-pass train step  {full_train_step_ms:9.1} ms");
+    println!("  of which AdamW + norm     {optimizer_update_ms:9.1} ms");
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "preset": args.preset,
@@ -124,6 +139,7 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
             "backbone_forward_ms": backbone_forward_ms,
             "backbone_train_step_ms": backbone_train_step_ms,
             "full_train_step_ms": full_train_step_ms,
+            "optimizer_update_ms": optimizer_update_ms,
             "calls": calls,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
         });
