@@ -314,16 +314,12 @@ impl ViewImage {
             .zip(&mut self.rgb[out.clone()])
             .zip(&mut self.depth[out.clone()])
             .zip(&mut self.mask[out]);
-        // Branch-free (hits and misses alternate along object edges): an empty pixel
-        // reads some colour and discards it. A non-empty key implies a non-empty cloud.
-        let last = colors.len().saturating_sub(1);
         for (((&key, rgb), depth), mask) in pixels {
             let hit = key != EMPTY;
             let (d, i) = unpack(key);
             *mask = hit;
             *depth = if hit { d } else { -1.0 };
-            let color = colors.get(i.min(last)).copied().unwrap_or_default();
-            *rgb = if hit { color } else { [0; 3] };
+            *rgb = if hit { colors[i] } else { [0; 3] };
         }
     }
 }
@@ -371,8 +367,8 @@ impl Grid {
 }
 
 impl Scratch {
-    /// Fills `zbuf` with the nearest point of each pixel and `offset_*` with where it
-    /// lies in its pixel. `axes` maps a cube point to `(u, v, depth)` in cube units, as
+    /// Fills `zbuf` with the nearest point of each pixel, `offset_*` with where it lies
+    /// in its pixel and `row_hit` with the rows that have any. `axes` maps a cube point to `(u, v, depth)` in cube units, as
     /// in [`View::project`].
     #[inline(always)]
     fn zbuffer(&mut self, points: &[Vec3], grid: Grid, axes: impl Fn(Vec3) -> (f32, f32, f32)) {

@@ -20,9 +20,10 @@ pub struct AdamW {
 }
 
 /// Adam's first and second moments of one parameter. For `f32` parameters on the CPU
-/// they are plain vectors and an update is one fused loop (a dozen tensor operations
-/// per parameter, each a pass over memory and a thread-pool dispatch, cost ~5 % of a
-/// training step); elsewhere they are tensors on the parameter's device.
+/// they are plain vectors and an update is one fused loop (the dozen tensor operations
+/// per parameter, each a pass over memory and a thread-pool dispatch, took 27 ms per
+/// step of the small preset against 12 ms: `bridgevla bench --training`); elsewhere
+/// they are tensors on the parameter's device.
 enum Moments {
     Host { m: Vec<f32>, v: Vec<f32> },
     Tensors { m: Tensor, v: Tensor },

@@ -131,7 +131,7 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
     println!("  backbone forward          {backbone_forward_ms:9.1} ms");
     println!("  backbone train step       {backbone_train_step_ms:9.1} ms");
     println!("  full two-pass train step  {full_train_step_ms:9.1} ms");
-    println!("  of which AdamW + norm     {optimizer_update_ms:9.1} ms");
+    println!("  AdamW + norm alone        {optimizer_update_ms:9.1} ms");
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "preset": args.preset,
