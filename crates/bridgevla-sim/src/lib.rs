@@ -4,13 +4,15 @@
 //! executor that plans collision-free paths for keyframe actions ([`motion`]), RGB-D
 //! cameras ray cast against the physics scene ([`camera`]), tasks with randomised
 //! placement, language variations, scripted experts and physical success checks
-//! ([`tasks`]), and the RLBench-like environment and demo recorder ([`env`], [`demos`]).
+//! ([`tasks`]), the RLBench-like environment and demo recorder ([`env`], [`demos`]),
+//! and labelled scenes for grounding pre-training ([`grounding`]).
 
 pub mod camera;
 pub mod demos;
 pub mod env;
 mod error;
 pub mod gripper;
+pub mod grounding;
 pub mod motion;
 pub mod scene;
 pub mod tasks;

@@ -10,7 +10,7 @@ use crate::samples::Sample;
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
     Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Renderer, RigidAugmentation,
-    RotationBins, ViewImage, WorldPoint, Zoom,
+    RotationBins, ViewImage, World, WorldPoint, Zoom,
 };
 use bridgevla_model::{PaliGemma, PaliGemmaConfig, PromptTokenizer};
 use candle_core::{Device, Tensor};
@@ -118,6 +118,65 @@ impl Preparer {
             gripper: u32::from(sample.target.gripper_open),
             collision: u32::from(sample.target.ignore_collisions),
             prompt: self.tokenizer.encode(&sample.instruction)?,
+        })
+    }
+}
+
+/// Stage-1 (grounding) inputs: the pass-1 views of a labelled scene and the target
+/// maps of the named object.
+#[derive(Debug, Clone)]
+pub struct GroundingInputs {
+    /// `[V, 3, S, S]`.
+    pub pixels: Tensor,
+    /// `[V, S, S]`.
+    pub targets: Tensor,
+    pub prompt: Vec<u32>,
+}
+
+impl Preparer {
+    /// A grounding example: `cloud` and the named object's `centre` moved by one random
+    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
+    pub fn grounding(
+        &self,
+        cloud: &PointCloud<World>,
+        centre: WorldPoint,
+        phrase: &str,
+        seed: u64,
+    ) -> Result<GroundingInputs> {
+        let (mut cloud, pose) = self.augmentation.apply(
+            cloud,
+            &bridgevla_geom::Pose::from_translation(centre.0),
+            &self.bounds,
+            seed,
+        );
+        cloud.crop(&self.bounds);
+        let (pixels, _) = self.views(&cloud.to_cube(&self.bounds))?;
+        let target = self.bounds.to_cube(WorldPoint(pose.translation));
+        Ok(GroundingInputs {
+            pixels,
+            targets: self.targets(target)?,
+            prompt: self.tokenizer.encode(phrase)?,
+        })
+    }
+}
+
+/// A batch of [`GroundingInputs`].
+pub struct GroundingBatch {
+    /// `[B, V, 3, S, S]`.
+    pub pixels: Tensor,
+    /// `[B, V, S, S]`.
+    pub targets: Tensor,
+    pub prompts: Vec<Vec<u32>>,
+}
+
+impl GroundingBatch {
+    pub fn stack(items: &[GroundingInputs]) -> Result<Self> {
+        let pixels: Vec<&Tensor> = items.iter().map(|i| &i.pixels).collect();
+        let targets: Vec<&Tensor> = items.iter().map(|i| &i.targets).collect();
+        Ok(Self {
+            pixels: Tensor::stack(&pixels, 0)?,
+            targets: Tensor::stack(&targets, 0)?,
+            prompts: items.iter().map(|i| i.prompt.clone()).collect(),
         })
     }
 }

@@ -8,6 +8,7 @@
 //! - [`train`]: the training loop, run folders, checkpoints and resume.
 //! - [`policy`]: coarse-to-fine inference, observation -> action.
 //! - [`eval`]: the evaluation protocol against `bridgevla-sim`.
+//! - [`validate`]: per-keyframe errors on held-out demos, without the simulator.
 
 mod error;
 pub mod eval;
@@ -17,6 +18,7 @@ pub mod plot;
 pub mod policy;
 pub mod samples;
 pub mod train;
+pub mod validate;
 
 pub use error::TrainError;
 pub use policy::Policy;

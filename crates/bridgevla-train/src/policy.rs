@@ -6,7 +6,9 @@ use crate::inputs::{Preparer, SIGMA};
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
 use bridgevla_geom::heatmap::{decode, target_heatmaps};
-use bridgevla_geom::{CubePoint, Heatmap, Pose, Quat, Vec3, ViewImage, Zoom};
+use bridgevla_geom::{
+    CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewImage, World, WorldPoint, Zoom,
+};
 use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
 use bridgevla_sim::{Action, Observation};
 use candle_core::{D, Device, Tensor};
@@ -25,6 +27,8 @@ pub struct Prediction {
     pub views: [[ViewImage; 3]; 2],
     /// The predicted probability maps of both passes.
     pub heatmaps: [[Heatmap; 3]; 2],
+    /// Pass 1's position (the zoom centre), world frame.
+    pub coarse: WorldPoint,
 }
 
 impl Policy {
@@ -75,10 +79,33 @@ impl Policy {
         }
     }
 
+    /// Pass 1 alone: where in the workspace the model puts `phrase` (world frame), as
+    /// grounding pre-training teaches it ("the red block").
+    pub fn locate(&self, mut cloud: PointCloud<World>, phrase: &str) -> Result<WorldPoint> {
+        let p = &self.preparer;
+        cloud.crop(&p.bounds);
+        if cloud.is_empty() {
+            return Err(TrainError::Invalid(
+                "the cloud has no point inside the workspace".into(),
+            ));
+        }
+        let (pixels, _) = p.views(&cloud.to_cube(&p.bounds))?;
+        let (_, _, point) = self.pass(&pixels, &p.tokenizer.encode(phrase)?)?;
+        Ok(p.bounds.to_world(point))
+    }
+
     /// The action for `observation` under `instruction`.
     pub fn act(&self, observation: &Observation, instruction: &str) -> Result<Prediction> {
+        self.act_on_cloud(fused_cloud(&observation.cameras)?, instruction)
+    }
+
+    /// The action for a fused world-frame cloud (cropped to the workspace here).
+    pub fn act_on_cloud(
+        &self,
+        mut cloud: PointCloud<World>,
+        instruction: &str,
+    ) -> Result<Prediction> {
         let p = &self.preparer;
-        let mut cloud = fused_cloud(&observation.cameras)?;
         cloud.crop(&p.bounds);
         if cloud.is_empty() {
             return Err(TrainError::Invalid(
@@ -112,6 +139,7 @@ impl Policy {
             ),
             views: [views1, views2],
             heatmaps: [maps1, maps2],
+            coarse: p.bounds.to_world(coarse),
         })
     }
 }

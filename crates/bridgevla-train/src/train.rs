@@ -12,22 +12,43 @@
 //! The batch of step `s` depends only on the run seed and `s`, so a resumed run sees
 //! exactly the data the uninterrupted run would have.
 
-use crate::inputs::{Batch, Inputs, Preparer};
+use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer};
 use crate::optim::{AdamW, learning_rate};
 use crate::samples::Dataset;
+use crate::validate::{GROUNDING_SERIES, grounding_accuracy};
 use crate::{Result, TrainError};
+use bridgevla_data::fused_cloud;
+use bridgevla_geom::WorldPoint;
 use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
 use bridgevla_model::tokenizer::byte_level_tokenizer;
 use bridgevla_model::weights::LoadedParams;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
 use bridgevla_model::{Translation, TranslationHead};
+use bridgevla_sim::grounding::grounding_scene;
 use candle_core::Device;
+use candle_core::Tensor;
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// What a run learns.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Stage 1 of the paper: heatmaps of named objects in labelled random scenes
+    /// ([`bridgevla_sim::grounding`]); pass 1 only, the translation loss alone.
+    Grounding,
+    /// Stage 2: keyframe actions from demos (both passes, every head).
+    #[default]
+    Actions,
+}
+
+/// Camera size of the generated grounding scenes (the benchmark's).
+pub const GROUNDING_CAMERA_SIZE: usize = 128;
 
 /// Everything that defines a run.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -57,6 +78,12 @@ pub struct TrainConfig {
     /// Heatmaps (BridgeVLA) or the position-regression ablation.
     #[serde(default)]
     pub translation: TranslationHead,
+    #[serde(default)]
+    pub stage: Stage,
+    /// Start from this run's (or checkpoint folder's) weights instead of random ones:
+    /// stage 2 from stage 1. The optimiser starts fresh.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 fn default_eval_episodes() -> usize {
@@ -93,13 +120,28 @@ impl TrainConfig {
             eval_every: None,
             eval_episodes: default_eval_episodes(),
             translation: TranslationHead::Heatmap,
+            stage: Stage::Actions,
+            init: None,
+        }
+    }
+
+    /// Defaults for a stage-1 (grounding) run of `preset`.
+    pub fn grounding(preset: &str) -> Self {
+        Self {
+            stage: Stage::Grounding,
+            ..Self::new(PathBuf::new(), Vec::new(), preset)
         }
     }
 
     fn check(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Invalid(m));
-        if self.tasks.is_empty() {
+        if self.tasks.is_empty() && self.stage == Stage::Actions {
             return bad("no tasks to train on".into());
+        }
+        if self.stage == Stage::Grounding && self.translation != TranslationHead::Heatmap {
+            return bad(
+                "grounding pre-training trains the heatmap head; use --translation heatmap".into(),
+            );
         }
         if self.eval_every == Some(0) || self.eval_episodes == 0 {
             return bad("eval_every and eval_episodes must be at least 1".into());
@@ -172,11 +214,65 @@ fn make_item(
     prep.training(&sample, rng.random())
 }
 
-fn make_batch(data: &Dataset, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Batch> {
-    let items = (0..cfg.batch)
-        .map(|i| make_item(data, prep, cfg.seed, step, i))
-        .collect::<Result<Vec<_>>>()?;
-    Batch::stack(&items)
+/// Objects asked about per grounding scene in one batch: the same views with different
+/// phrases and targets make the words matter (and a scene costs more to make than a
+/// sample).
+const OBJECTS_PER_SCENE: usize = 4;
+
+/// The grounding items of step `step`: fresh labelled scenes, up to
+/// [`OBJECTS_PER_SCENE`] of each one's objects, each with its own augmentation.
+fn grounding_items(
+    prep: &Preparer,
+    cfg: &TrainConfig,
+    step: usize,
+) -> Result<Vec<GroundingInputs>> {
+    let mut items = Vec::with_capacity(cfg.batch);
+    let mut scene_index = 0;
+    while items.len() < cfg.batch {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, scene_index));
+        scene_index += 1;
+        let scene = grounding_scene(rng.random(), GROUNDING_CAMERA_SIZE)?;
+        let cloud = fused_cloud(&scene.cameras)?;
+        let mut objects: Vec<_> = scene.objects.iter().collect();
+        objects.shuffle(&mut rng);
+        let take = OBJECTS_PER_SCENE.min(cfg.batch - items.len());
+        for object in objects.into_iter().take(take) {
+            items.push(prep.grounding(
+                &cloud,
+                WorldPoint(object.centre),
+                &object.phrase,
+                rng.random(),
+            )?);
+        }
+    }
+    Ok(items)
+}
+
+/// Where a run's samples come from.
+enum Source {
+    Demos(Dataset),
+    Scenes,
+}
+
+/// One step's batch.
+enum Work {
+    Actions(Batch),
+    Grounding(GroundingBatch),
+}
+
+fn make_batch(source: &Source, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Work> {
+    match source {
+        Source::Demos(data) => {
+            let items = (0..cfg.batch)
+                .map(|i| make_item(data, prep, cfg.seed, step, i))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Work::Actions(Batch::stack(&items)?))
+        }
+        Source::Scenes => {
+            let items = grounding_items(prep, cfg, step)?;
+            Ok(Work::Grounding(GroundingBatch::stack(&items)?))
+        }
+    }
 }
 
 /// A model, its parameters and optimiser, at some step: what a training step updates.
@@ -198,13 +294,43 @@ impl Learner {
     /// One training step on `batch` (both passes, all losses, backward, clipping,
     /// AdamW at the schedule's rate for this step); counts the step.
     pub fn step_on(&mut self, cfg: &TrainConfig, batch: &Batch) -> Result<StepMetrics> {
-        let m = train_step(self, cfg, batch)?;
+        let m = actions_step(self, cfg, batch)?;
         self.step += 1;
         Ok(m)
     }
 }
 
+/// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
+fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
+    let dir = if checkpoint_dir(init).is_dir() {
+        checkpoint_dir(init)
+    } else {
+        init.to_path_buf()
+    };
+    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    if model.config().bridgevla.translation != cfg.translation {
+        return Err(TrainError::Invalid(format!(
+            "{} has a {:?} translation head, the run asks for {:?}",
+            dir.display(),
+            model.config().bridgevla.translation,
+            cfg.translation
+        )));
+    }
+    let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
+    let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    Ok(Learner {
+        model,
+        params,
+        opt,
+        tokenizer,
+        step: 0,
+    })
+}
+
 fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
+    if let Some(init) = &cfg.init {
+        return initialised(init, cfg, device);
+    }
     let mut config = preset::preset(&cfg.preset)?;
     config.bridgevla.translation = cfg.translation;
     let tokenizer = byte_level_tokenizer()?;
@@ -329,16 +455,29 @@ fn evaluate_now(
     successes: &mut Vec<SuccessPoint>,
 ) -> Result<SuccessPoint> {
     let policy = crate::Policy::new(state.model.clone(), state.tokenizer.clone(), device)?;
-    let agent = crate::eval::Agent::Model(&policy);
-    let report = crate::eval::evaluate(&agent, tasks, cfg.eval_episodes, 1, 128, None, &|| {})?;
-    let point = SuccessPoint {
-        step: state.step,
-        tasks: report
-            .tasks
-            .iter()
-            .map(|(name, r)| (name.clone(), r.success_mean))
-            .collect(),
-        mean: report.mean,
+    let point = match cfg.stage {
+        Stage::Actions => {
+            let agent = crate::eval::Agent::Model(&policy);
+            let report =
+                crate::eval::evaluate(&agent, tasks, cfg.eval_episodes, 1, 128, None, &|| {})?;
+            SuccessPoint {
+                step: state.step,
+                tasks: report
+                    .tasks
+                    .iter()
+                    .map(|(name, r)| (name.clone(), r.success_mean))
+                    .collect(),
+                mean: report.mean,
+            }
+        }
+        Stage::Grounding => {
+            let hits = grounding_accuracy(&policy, cfg.eval_episodes, GROUNDING_CAMERA_SIZE)?;
+            SuccessPoint {
+                step: state.step,
+                tasks: BTreeMap::from([(GROUNDING_SERIES.to_string(), hits)]),
+                mean: hits,
+            }
+        }
     };
     successes.retain(|p| p.step != point.step);
     successes.push(point.clone());
@@ -357,7 +496,11 @@ fn evaluate_now(
         [140, 40, 160],
         [0, 150, 150],
     ];
-    for (i, task) in cfg.tasks.iter().enumerate() {
+    let names = match cfg.stage {
+        Stage::Actions => cfg.tasks.clone(),
+        Stage::Grounding => vec![GROUNDING_SERIES.to_string()],
+    };
+    for (i, task) in names.iter().enumerate() {
         let values = successes
             .iter()
             .map(|p| p.tasks.get(task).copied().unwrap_or(0.0) as f32)
@@ -425,7 +568,10 @@ pub fn train(
         serde_json::to_string_pretty(cfg).unwrap_or_default(),
     )
     .map_err(|e| TrainError::io(&cfg_path, e))?;
-    let data = Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?;
+    let source = match cfg.stage {
+        Stage::Actions => Source::Demos(Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?),
+        Stage::Grounding => Source::Scenes,
+    };
     let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;
     let mut metrics = read_metrics(run, state.step)?;
     write_metrics(run, &metrics)?;
@@ -442,20 +588,23 @@ pub fn train(
     let workers = cfg.workers.max(1);
     let mut result = Ok(());
     std::thread::scope(|scope| {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Batch>)>(2 * workers);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Work>)>(2 * workers);
         for w in 0..workers {
             let tx = tx.clone();
-            let (data, prep) = (&data, &prep);
+            let (source, prep) = (&source, &prep);
             scope.spawn(move || {
                 for step in (first + w..cfg.steps).step_by(workers) {
-                    if tx.send((step, make_batch(data, prep, cfg, step))).is_err() {
+                    if tx
+                        .send((step, make_batch(source, prep, cfg, step)))
+                        .is_err()
+                    {
                         break;
                     }
                 }
             });
         }
         drop(tx);
-        let mut waiting: BTreeMap<usize, Result<Batch>> = BTreeMap::new();
+        let mut waiting: BTreeMap<usize, Result<Work>> = BTreeMap::new();
         let mut keep_going = true;
         while keep_going && state.step < cfg.steps {
             let batch = loop {
@@ -474,7 +623,10 @@ pub fn train(
                 break;
             };
             let started = Instant::now();
-            let outcome = batch.and_then(|b| train_step(&mut state, cfg, &b));
+            let outcome = batch.and_then(|work| match work {
+                Work::Actions(b) => actions_step(&mut state, cfg, &b),
+                Work::Grounding(b) => grounding_step(&mut state, cfg, &b),
+            });
             match outcome {
                 Ok(mut m) => {
                     m.samples_per_s = cfg.batch as f32 / started.elapsed().as_secs_f32().max(1e-6);
@@ -522,7 +674,62 @@ pub fn train(
     Ok(metrics)
 }
 
-fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
+/// Backward from `total` (already checked finite), clipping, AdamW: (gradient norm, lr).
+fn apply_gradients(state: &mut Learner, cfg: &TrainConfig, total: &Tensor) -> Result<(f32, f64)> {
+    let grads = total.backward()?;
+    let norm = state.opt.grad_norm(&grads)?;
+    let scale = if norm > cfg.clip as f32 {
+        cfg.clip / norm as f64
+    } else {
+        1.0
+    };
+    let lr = learning_rate(state.step, cfg.steps, cfg.warmup, cfg.lr);
+    state.opt.update(&grads, lr, scale)?;
+    Ok((norm, lr))
+}
+
+fn check_finite(loss: f32, step: usize) -> Result<()> {
+    if loss.is_finite() {
+        Ok(())
+    } else {
+        Err(TrainError::Invalid(format!(
+            "the loss became {loss} at step {step}; lower the learning rate"
+        )))
+    }
+}
+
+/// A stage-1 step: pass 1 on labelled scenes, the heatmap loss alone.
+fn grounding_step(
+    state: &mut Learner,
+    cfg: &TrainConfig,
+    b: &GroundingBatch,
+) -> Result<StepMetrics> {
+    let out = state.model.pass(&b.pixels, &b.prompts)?;
+    let Translation::Heatmaps(h) = &out.translation else {
+        return Err(TrainError::Invalid(
+            "grounding pre-training needs the heatmap translation head".into(),
+        ));
+    };
+    let total = heatmap_loss(h, &b.targets)?;
+    let loss = total.to_scalar::<f32>()?;
+    check_finite(loss, state.step)?;
+    let (grad_norm, lr) = apply_gradients(state, cfg, &total)?;
+    Ok(StepMetrics {
+        step: state.step,
+        loss,
+        translation: loss,
+        translation_coarse: loss,
+        rotation: 0.0,
+        gripper: 0.0,
+        collision: 0.0,
+        lr,
+        grad_norm,
+        samples_per_s: 0.0,
+    })
+}
+
+/// A stage-2 step: both passes, every loss.
+fn actions_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepMetrics> {
     let model = &state.model;
     let translation_loss = |out: &Translation, pass: usize| match out {
         Translation::Heatmaps(h) => heatmap_loss(h, &b.targets[pass]),
@@ -541,21 +748,8 @@ fn train_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<StepM
     let coarse = h1.to_scalar::<f32>()?;
     let losses = bridgevla_loss((h1 + h2)?, &actions, &targets)?;
     let loss = losses.total.to_scalar::<f32>()?;
-    if !loss.is_finite() {
-        return Err(TrainError::Invalid(format!(
-            "the loss became {loss} at step {}; lower the learning rate",
-            state.step
-        )));
-    }
-    let grads = losses.total.backward()?;
-    let norm = state.opt.grad_norm(&grads)?;
-    let scale = if norm > cfg.clip as f32 {
-        cfg.clip / norm as f64
-    } else {
-        1.0
-    };
-    let lr = learning_rate(state.step, cfg.steps, cfg.warmup, cfg.lr);
-    state.opt.update(&grads, lr, scale)?;
+    check_finite(loss, state.step)?;
+    let (norm, lr) = apply_gradients(state, cfg, &losses.total)?;
     let scalar = |t: &candle_core::Tensor| t.to_scalar::<f32>();
     Ok(StepMetrics {
         step: state.step,

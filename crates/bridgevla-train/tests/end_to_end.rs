@@ -1,14 +1,16 @@
 //! A tiny run end to end: demos -> train -> checkpoint -> resume -> evaluate.
 
+use bridgevla_model::BridgeVla;
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::generate;
 use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, evaluate};
 use bridgevla_train::train::{
-    Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes, train,
+    Learner, Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes,
+    train,
 };
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use std::path::PathBuf;
 
 /// Stops the run after step `stop_after` (an interruption).
@@ -157,6 +159,78 @@ fn regression_ablation_trains_and_acts() {
     let report = evaluate(&Agent::Model(&policy), &list, 1, 1, 32, None, &|| {}).unwrap();
     assert_eq!(report.tasks["push_buttons"].episodes, 1);
     for dir in [data, run] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
+
+/// Stage 1 (grounding on labelled scenes) trains, is measured, and stage 2 starts from
+/// its weights.
+#[test]
+fn grounding_pretraining_then_fine_tuning_from_it() {
+    let mut stage1 = TrainConfig::grounding("tiny");
+    stage1.steps = 3;
+    stage1.batch = 6;
+    stage1.warmup = 1;
+    stage1.save_every = 3;
+    stage1.eval_every = Some(3);
+    stage1.eval_episodes = 2;
+    let pre = temp("grounding");
+    let metrics = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
+    assert_eq!(metrics.len(), 3);
+    assert!(metrics.iter().all(|m| m.translation.is_finite()
+        && m.translation > 0.0
+        && m.rotation == 0.0
+        && m.loss == m.translation));
+    let curve = read_successes(&pre, usize::MAX).unwrap();
+    assert_eq!(curve.len(), 1);
+    assert!((0.0..=1.0).contains(&curve[0].tasks["grounding"]));
+
+    let data = temp("grounded-data");
+    let list = [task_by_name("push_buttons").unwrap()];
+    generate(&list, 1, 0, 32, &data, &|_, _| {}).unwrap();
+    let mut stage2 = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
+    stage2.init = Some(pre.clone());
+    let start = Learner::new(&stage2, &Device::Cpu).unwrap();
+    let (model, saved) =
+        BridgeVla::from_dir(&checkpoint_dir(&pre), &Device::Cpu, false, 0).unwrap();
+    let (_, random) = BridgeVla::random(model.config(), 0, &Device::Cpu, false).unwrap();
+    let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    };
+    let saved: std::collections::HashMap<_, _> = saved.all.into_iter().collect();
+    assert_eq!(start.params.all.len(), saved.len());
+    for (name, tensor) in &start.params.all {
+        assert_eq!(
+            max_diff(tensor, &saved[name]),
+            0.0,
+            "{name} is not the pre-trained weight"
+        );
+    }
+    // And the pre-trained weights are not what a fresh start would have.
+    assert!(
+        random
+            .all
+            .iter()
+            .any(|(name, t)| max_diff(t, &saved[name]) > 0.0)
+    );
+    stage2.steps = 2;
+    stage2.batch = 2;
+    stage2.warmup = 1;
+    let run = temp("grounded-run");
+    assert_eq!(
+        train(&run, &stage2, false, &Device::Cpu, &mut run_on())
+            .unwrap()
+            .len(),
+        2
+    );
+    for dir in [pre, data, run] {
         std::fs::remove_dir_all(dir).ok();
     }
 }

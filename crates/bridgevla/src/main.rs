@@ -47,10 +47,14 @@ enum Command {
     Gen(sim_cmds::GenArgs),
     /// Draw a contact sheet of an episode's cameras at every keyframe.
     Show(sim_cmds::ShowArgs),
+    /// Stage 1: pre-train the heatmap grounding on generated labelled scenes ("the red block").
+    Pretrain(train_cmds::PretrainArgs),
     /// Train BridgeVLA on recorded demos (resumable run folder).
     Train(train_cmds::TrainArgs),
     /// Evaluate a checkpoint (or a reference policy) in the benchmark.
     Eval(train_cmds::EvalArgs),
+    /// Score a checkpoint's action at every keyframe of held-out demos (position, rotation, flags).
+    Validate(train_cmds::ValidateArgs),
     /// Record demos, train the small preset, evaluate: the whole pipeline on a laptop CPU.
     Quickstart(train_cmds::QuickstartArgs),
     /// Measure end-to-end inference latency (observation -> action, both passes).
@@ -68,8 +72,10 @@ fn main() -> std::process::ExitCode {
         Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
         Command::Tasks(args) => sim_cmds::run_tasks(&args),
         Command::Bench(args) => bench_cmd::run_bench(&args),
+        Command::Pretrain(args) => train_cmds::run_pretrain(&args),
         Command::Train(args) => train_cmds::run_train(&args),
         Command::Eval(args) => train_cmds::run_eval(&args),
+        Command::Validate(args) => train_cmds::run_validate(&args),
         Command::Quickstart(args) => train_cmds::run_quickstart(&args),
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),

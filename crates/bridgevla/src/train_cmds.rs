@@ -2,13 +2,16 @@
 
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
+use bridgevla_data::keyframes;
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, evaluate};
+use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{
     Progress, StepMetrics, SuccessPoint, TrainConfig, checkpoint_dir, train,
 };
+use bridgevla_train::validate::validate;
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -50,6 +53,9 @@ pub struct TrainArgs {
     /// the pooled image tokens regressing the position (MSE loss).
     #[arg(long, default_value = "heatmap")]
     translation: TranslationHead,
+    /// Start from the weights of this run (e.g. a `bridgevla pretrain` run) instead of random ones.
+    #[arg(long, value_name = "RUN")]
+    init: Option<PathBuf>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -130,14 +136,19 @@ fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
     Ok(())
 }
 
+/// Continues the run in `run` with the config it was started with.
+fn resume_run(run: &Path) -> Result<()> {
+    let path = run.join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{} is not a run folder (no config.json)", run.display()))?;
+    let cfg: TrainConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
+    run_training(run, &cfg, true)
+}
+
 pub fn run_train(args: &TrainArgs) -> Result<()> {
     if let Some(run) = &args.resume {
-        let path = run.join("config.json");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("{} is not a run folder (no config.json)", run.display()))?;
-        let cfg: TrainConfig = serde_json::from_str(&text)
-            .with_context(|| format!("{} is malformed", path.display()))?;
-        return run_training(run, &cfg, true);
+        return resume_run(run);
     }
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
         bail!("--data and --out are required for a new run");
@@ -156,6 +167,57 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_episodes;
     cfg.translation = args.translation;
+    cfg.init = args.init.clone();
+    run_training(out, &cfg, false)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PretrainArgs {
+    /// Model preset (`bridgevla preset --help` lists them).
+    #[arg(long, default_value = "small")]
+    preset: String,
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Peak learning rate (linear warmup, then cosine decay to 10 %).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 100)]
+    save_every: usize,
+    /// Measure grounding accuracy on held-out scenes at every checkpoint that is a
+    /// multiple of this many steps (and at the end): success.jsonl / success.png.
+    #[arg(long)]
+    eval_every: Option<usize>,
+    /// Held-out scenes per measurement.
+    #[arg(long, default_value_t = 100)]
+    eval_scenes: usize,
+    /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the interrupted run in this folder from its last checkpoint.
+    #[arg(long, value_name = "RUN", conflicts_with = "out")]
+    resume: Option<PathBuf>,
+}
+
+pub fn run_pretrain(args: &PretrainArgs) -> Result<()> {
+    if let Some(run) = &args.resume {
+        return resume_run(run);
+    }
+    let Some(out) = &args.out else {
+        bail!("--out is required for a new run");
+    };
+    let mut cfg = TrainConfig::grounding(&args.preset);
+    cfg.steps = args.steps;
+    cfg.batch = args.batch;
+    cfg.lr = args.lr;
+    cfg.seed = args.seed;
+    cfg.save_every = args.save_every;
+    cfg.eval_every = args.eval_every;
+    cfg.eval_episodes = args.eval_scenes;
     run_training(out, &cfg, false)
 }
 
@@ -235,18 +297,23 @@ fn run_evaluation(
     Ok(report)
 }
 
+/// Loads the policy of a run folder (its checkpoint/) or of a checkpoint folder.
+fn load_policy(dir: &Path) -> Result<Policy> {
+    let dir = if dir.join("checkpoint").is_dir() {
+        checkpoint_dir(dir)
+    } else {
+        dir.to_path_buf()
+    };
+    Policy::from_checkpoint(&dir, &Device::Cpu)
+        .with_context(|| format!("cannot load the checkpoint {}", dir.display()))
+}
+
 pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
     let policy;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
-            let dir = if dir.join("checkpoint").is_dir() {
-                checkpoint_dir(dir)
-            } else {
-                dir.clone()
-            };
-            policy = Policy::from_checkpoint(&dir, &Device::Cpu)
-                .with_context(|| format!("cannot load the checkpoint {}", dir.display()))?;
+            policy = load_policy(dir)?;
             Agent::Model(&policy)
         }
         (None, Some("expert")) => Agent::Expert,
@@ -262,6 +329,67 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         args.image_size,
         args.json.as_deref(),
     )?;
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ValidateArgs {
+    /// A run folder (its checkpoint/) or a checkpoint folder.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Held-out demos (`bridgevla gen --seed` other than the training demos').
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Episodes per task to score (default: all on disk).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Write the results as JSON: `{"tasks": {"<task>": [{"keyframe", "coarse_mm", ...}]}}`.
+    #[arg(long, value_name = "FILE.json")]
+    json: Option<PathBuf>,
+}
+
+pub fn run_validate(args: &ValidateArgs) -> Result<()> {
+    let tasks: Vec<String> = parse_tasks(&args.tasks)?
+        .iter()
+        .map(|t| t.name().to_string())
+        .collect();
+    let policy = load_policy(&args.checkpoint)?;
+    let data = Dataset::open(&args.data, &tasks, args.episodes)?;
+    let pb = bar("{spinner} validating [{bar:30}] {pos}/{len} keyframes ETA {eta}")?;
+    pb.set_length(
+        data.episodes
+            .iter()
+            .map(|e| keyframes(&e.episode.motion()).len() as u64)
+            .sum(),
+    );
+    let report = validate(&policy, &data, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    println!(
+        "{:<30} {:>3} {:>4} {:>10} {:>9} {:>6} {:>8} {:>8} {:>9}",
+        "task", "key", "n", "coarse mm", "final mm", "<=1cm", "rot deg", "gripper", "collision"
+    );
+    for (task, rows) in &report.tasks {
+        for r in rows {
+            println!(
+                "{task:<30} {:>3} {:>4} {:>10.1} {:>9.1} {:>5.0}% {:>8.1} {:>7.0}% {:>8.0}%",
+                r.keyframe,
+                r.samples,
+                r.coarse_mm,
+                r.fine_mm,
+                100.0 * r.within_1cm,
+                r.rotation_deg,
+                100.0 * r.gripper_accuracy,
+                100.0 * r.collision_accuracy
+            );
+        }
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        println!("results -> {}", path.display());
+    }
     Ok(())
 }
 

@@ -1,0 +1,157 @@
+//! Labelled tabletop scenes for stage 1, the 2D grounding pre-training of BridgeVLA's
+//! paper: random primitives in random colours, each named by a short phrase ("the red
+//! block"), seen by the benchmark's cameras. The labels play the part of the paper's
+//! detection data: object names and where the objects are, nothing about any task,
+//! its expert or its success.
+
+use crate::Result;
+use crate::camera::CameraRig;
+use crate::gripper::{Gripper, top_down};
+use crate::scene::{BodyKind, COLOURS, Part, Scene, Shape, TABLE_TOP};
+use crate::tasks::spread_positions;
+use bridgevla_data::CameraFrame;
+use bridgevla_geom::Pose;
+use glam::{Quat, Vec3};
+use rand::seq::IndexedRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// The shapes of grounding scenes and the nouns that name them.
+const NOUNS: [&str; 5] = ["block", "cylinder", "ball", "square", "disc"];
+/// How a phrase is worded (`{c}` colour, `{n}` noun).
+const TEMPLATES: [&str; 3] = ["the {c} {n}", "{c} {n}", "the {n} that is {c}"];
+
+/// One named object and its centre (world frame, metres).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundedObject {
+    pub phrase: String,
+    pub centre: Vec3,
+}
+
+/// A rendered scene and its named objects (the gripper among them, as "the gripper").
+#[derive(Debug, Clone)]
+pub struct GroundingScene {
+    pub cameras: Vec<CameraFrame>,
+    pub objects: Vec<GroundedObject>,
+}
+
+/// The parts of a `noun` in object frame, and its centre's height above the table.
+fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32) {
+    match noun {
+        "block" => {
+            let h = rng.random_range(0.018..0.03);
+            (vec![Part::cuboid(Vec3::splat(h), Vec3::ZERO, colour)], h)
+        }
+        "cylinder" => {
+            let (hh, r) = (rng.random_range(0.025..0.06), rng.random_range(0.02..0.035));
+            (vec![Part::cylinder(hh, r, Vec3::ZERO, colour)], hh)
+        }
+        "ball" => {
+            let r = rng.random_range(0.02..0.032);
+            let ball = Part {
+                shape: Shape::Ball { radius: r },
+                pose: Pose::from_translation(Vec3::ZERO),
+                colour,
+                marker: false,
+            };
+            (vec![ball], r)
+        }
+        "square" => (
+            vec![Part::marker(
+                rng.random_range(0.035..0.06),
+                Vec3::ZERO,
+                colour,
+            )],
+            0.0005,
+        ),
+        _ => (
+            vec![Part::cylinder(
+                0.004,
+                rng.random_range(0.04..0.065),
+                Vec3::ZERO,
+                colour,
+            )],
+            0.004,
+        ),
+    }
+}
+
+/// The scene of `seed`: 3 to 6 objects with distinct phrases (colours may repeat
+/// across nouns, so that both words matter), the gripper at a random pose above the
+/// table, rendered by the benchmark's four cameras at `camera_size` pixels.
+pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let rig = CameraRig::rlbench(camera_size)?;
+    let mut scene = Scene::new();
+    let n = rng.random_range(3..=6);
+    let spots = spread_positions(&mut rng, n, [-0.02, 0.52], [-0.33, 0.33], 0.11)?;
+    let mut objects = Vec::with_capacity(n + 1);
+    let mut used: Vec<(usize, &str)> = Vec::with_capacity(n);
+    for at in spots {
+        let (colour, noun) = loop {
+            let c = rng.random_range(0..COLOURS.len());
+            let noun = *NOUNS.choose(&mut rng).unwrap_or(&NOUNS[0]);
+            if !used.contains(&(c, noun)) {
+                break (c, noun);
+            }
+        };
+        used.push((colour, noun));
+        let (parts, height) = shape(noun, COLOURS[colour].1, &mut rng);
+        let centre = at.with_z(TABLE_TOP + height);
+        let yaw = rng.random_range(0.0..std::f32::consts::TAU);
+        let name = format!("{}_{noun}", COLOURS[colour].0);
+        scene.add_object(
+            &name,
+            BodyKind::Fixed,
+            Pose::new(Quat::from_rotation_z(yaw), centre),
+            &parts,
+        );
+        let template = TEMPLATES.choose(&mut rng).unwrap_or(&TEMPLATES[0]);
+        objects.push(GroundedObject {
+            phrase: template
+                .replace("{c}", COLOURS[colour].0)
+                .replace("{n}", noun),
+            centre,
+        });
+    }
+    let gripper_at = Vec3::new(
+        rng.random_range(0.0..0.5),
+        rng.random_range(-0.3..0.3),
+        TABLE_TOP + rng.random_range(0.12..0.45),
+    );
+    let pose = top_down(gripper_at, rng.random_range(-1.5..1.5));
+    let gripper = Gripper::spawn(&mut scene, pose);
+    objects.push(GroundedObject {
+        phrase: "the gripper".to_string(),
+        centre: gripper.pose(&scene).translation,
+    });
+    Ok(GroundingScene {
+        cameras: rig.render(&scene, &pose),
+        objects,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bridgevla_data::fused_cloud;
+
+    #[test]
+    fn scenes_are_deterministic_and_their_objects_are_seen_where_labelled() {
+        let a = grounding_scene(7, 64).unwrap();
+        let b = grounding_scene(7, 64).unwrap();
+        assert_eq!(a.objects, b.objects);
+        assert!((4..=7).contains(&a.objects.len()));
+        let mut phrases: Vec<&str> = a.objects.iter().map(|o| o.phrase.as_str()).collect();
+        phrases.sort_unstable();
+        phrases.dedup();
+        assert_eq!(phrases.len(), a.objects.len(), "phrases must be distinct");
+        // Every labelled centre has rendered points nearby (the object is in view).
+        let cloud = fused_cloud(&a.cameras).unwrap();
+        for o in &a.objects {
+            let near = cloud.points().iter().any(|p| p.distance(o.centre) < 0.07);
+            assert!(near, "nothing rendered near {} at {:?}", o.phrase, o.centre);
+        }
+        assert_ne!(grounding_scene(8, 64).unwrap().objects, a.objects);
+    }
+}

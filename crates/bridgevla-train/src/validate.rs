@@ -1,0 +1,210 @@
+//! Offline validation: the policy's action at each keyframe of held-out demos against
+//! the expert's, without the simulator. Where `eval` says *whether* an episode
+//! succeeds, this says *which* step goes wrong and how: pass 1's and pass 2's position
+//! error, the rotation error, the gripper and collision flags.
+//!
+//! [`grounding_accuracy`] does the same for stage 1: how often pass 1 finds the named
+//! object of held-out labelled scenes.
+//!
+//! Each episode is replayed along its keyframe chain as the policy meets it at test
+//! time: the first frame -> keyframe 1 -> keyframe 2 -> ..., each observation scored
+//! against the next keyframe.
+
+use crate::policy::Policy;
+use crate::samples::Dataset;
+use crate::{Result, TrainError};
+use bridgevla_data::{fused_cloud, keyframes, training_pairs};
+use bridgevla_sim::grounding::grounding_scene;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// One scored observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Scored {
+    coarse_m: f32,
+    fine_m: f32,
+    rotation_deg: f32,
+    gripper_ok: bool,
+    collision_ok: bool,
+}
+
+/// Errors at one keyframe of a task, over the validation episodes.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct KeyframeStats {
+    /// 1 for the first keyframe after the episode's start.
+    pub keyframe: usize,
+    pub samples: usize,
+    /// Mean distance of pass 1's position (the zoom centre) to the target (mm).
+    pub coarse_mm: f64,
+    /// Mean distance of the final position to the target (mm).
+    pub fine_mm: f64,
+    /// Fraction of final positions within 1 cm of the target.
+    pub within_1cm: f64,
+    /// Mean angle between the predicted and the target rotation (degrees).
+    pub rotation_deg: f64,
+    pub gripper_accuracy: f64,
+    pub collision_accuracy: f64,
+}
+
+/// `{"tasks": {"<task>": [KeyframeStats, ...]}}`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ValidationReport {
+    pub tasks: BTreeMap<String, Vec<KeyframeStats>>,
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    if n == 0 { 0.0 } else { sum / n as f64 }
+}
+
+fn stats(keyframe: usize, scored: &[Scored]) -> KeyframeStats {
+    let frac = |f: &dyn Fn(&Scored) -> bool| mean(scored.iter().map(|s| f64::from(u8::from(f(s)))));
+    KeyframeStats {
+        keyframe,
+        samples: scored.len(),
+        coarse_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.coarse_m))),
+        fine_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.fine_m))),
+        within_1cm: frac(&|s| s.fine_m <= 0.01),
+        rotation_deg: mean(scored.iter().map(|s| f64::from(s.rotation_deg))),
+        gripper_accuracy: frac(&|s| s.gripper_ok),
+        collision_accuracy: frac(&|s| s.collision_ok),
+    }
+}
+
+/// Scores `policy` on every keyframe of every episode in `data` (instruction phrasing
+/// 0). `done` is called after each observation.
+pub fn validate(
+    policy: &Policy,
+    data: &Dataset,
+    done: &(dyn Fn() + Sync),
+) -> Result<ValidationReport> {
+    // (task, keyframe number, episode, observation frame, keyframe frame)
+    let mut jobs = Vec::new();
+    for (e, lazy) in data.episodes.iter().enumerate() {
+        let keys = keyframes(&lazy.episode.motion());
+        // One chain from the first frame: what the policy sees when it acts.
+        let chain = training_pairs(&keys, lazy.len(), usize::MAX);
+        for (k, (observation, keyframe)) in chain.into_iter().enumerate() {
+            jobs.push((lazy.episode.task.clone(), k + 1, e, observation, keyframe));
+        }
+    }
+    if jobs.is_empty() {
+        return Err(TrainError::Invalid(
+            "the validation episodes have no keyframes".into(),
+        ));
+    }
+    let bounds = policy.preparer.bounds;
+    let scored = jobs
+        .par_iter()
+        .map(|(task, k, e, observation, keyframe)| {
+            let pair = data
+                .pairs
+                .iter()
+                .position(|p| {
+                    p.episode == *e && p.observation == *observation && p.keyframe == *keyframe
+                })
+                .ok_or_else(|| {
+                    TrainError::Invalid(format!(
+                        "episode {e}: no training pair {observation} -> {keyframe}"
+                    ))
+                })?;
+            let sample = data.sample(pair, 0, &bounds)?;
+            let prediction = policy.act_on_cloud(sample.cloud, &sample.instruction)?;
+            let target = sample.target;
+            let action = prediction.action;
+            done();
+            Ok((
+                task.clone(),
+                *k,
+                Scored {
+                    coarse_m: prediction.coarse.0.distance(target.pose.translation),
+                    fine_m: action.pose.translation.distance(target.pose.translation),
+                    rotation_deg: action
+                        .pose
+                        .rotation
+                        .angle_between(target.pose.rotation)
+                        .to_degrees(),
+                    gripper_ok: action.gripper_open == target.gripper_open,
+                    collision_ok: action.ignore_collisions == target.ignore_collisions,
+                },
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut grouped: BTreeMap<String, BTreeMap<usize, Vec<Scored>>> = BTreeMap::new();
+    for (task, k, s) in scored {
+        grouped
+            .entry(task)
+            .or_default()
+            .entry(k)
+            .or_default()
+            .push(s);
+    }
+    Ok(ValidationReport {
+        tasks: grouped
+            .into_iter()
+            .map(|(task, by_key)| {
+                let rows = by_key.iter().map(|(k, s)| stats(*k, s)).collect();
+                (task, rows)
+            })
+            .collect(),
+    })
+}
+
+/// The name of the grounding accuracy in a run's `success.jsonl`.
+pub const GROUNDING_SERIES: &str = "grounding";
+/// A grounding guess counts when it is this close to the named object's centre (m).
+pub const GROUNDING_HIT_M: f32 = 0.03;
+
+/// The simulator seed of held-out grounding scene `i` (training scenes draw 64-bit
+/// seeds at random, so these are as good as unseen).
+fn held_out_scene_seed(i: usize) -> u64 {
+    0x6e0d_0000_0000_0000 | i as u64
+}
+
+/// Fraction of `scenes` held-out labelled scenes (one object each, in turn) where
+/// pass 1 puts the named object within [`GROUNDING_HIT_M`] of its centre.
+pub fn grounding_accuracy(policy: &Policy, scenes: usize, camera_size: usize) -> Result<f64> {
+    if scenes == 0 {
+        return Err(TrainError::Invalid(
+            "grounding accuracy needs at least one scene".into(),
+        ));
+    }
+    let hits = (0..scenes)
+        .into_par_iter()
+        .map(|i| {
+            let scene = grounding_scene(held_out_scene_seed(i), camera_size)?;
+            let object = &scene.objects[i % scene.objects.len()];
+            let found = policy.locate(fused_cloud(&scene.cameras)?, &object.phrase)?;
+            Ok(usize::from(
+                found.0.distance(object.centre) <= GROUNDING_HIT_M,
+            ))
+        })
+        .collect::<Result<Vec<usize>>>()?;
+    Ok(hits.iter().sum::<usize>() as f64 / scenes as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_average_errors_and_count_hits() {
+        let s = |fine_m: f32, gripper_ok: bool| Scored {
+            coarse_m: 0.05,
+            fine_m,
+            rotation_deg: 10.0,
+            gripper_ok,
+            collision_ok: true,
+        };
+        let row = stats(2, &[s(0.005, true), s(0.02, false)]);
+        assert_eq!(row.keyframe, 2);
+        assert_eq!(row.samples, 2);
+        assert!((row.coarse_mm - 50.0).abs() < 1e-6);
+        assert!((row.fine_mm - 12.5).abs() < 1e-4);
+        assert_eq!(row.within_1cm, 0.5);
+        assert_eq!(row.gripper_accuracy, 0.5);
+        assert_eq!(row.collision_accuracy, 1.0);
+        assert!((row.rotation_deg - 10.0).abs() < 1e-9);
+    }
+}
