@@ -6,7 +6,7 @@
 
 use crate::Result;
 use crate::camera::CameraRig;
-use crate::gripper::{Gripper, top_down};
+use crate::gripper::{FINGER_Z, Gripper, top_down};
 use crate::scene::{BodyKind, COLOURS, Part, Scene, Shape, TABLE_TOP};
 use crate::tasks::spread_positions;
 use bridgevla_data::CameraFrame;
@@ -76,9 +76,17 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
     }
 }
 
+/// Nouns of the objects the gripper may hold (they fit between its fingers).
+const HELD_NOUNS: [&str; 3] = ["block", "cylinder", "ball"];
+/// Share of scenes where the gripper holds an object.
+const HELD_SHARE: f64 = 0.35;
+
 /// The scene of `seed`: 3 to 6 objects with distinct phrases (colours may repeat
 /// across nouns, so that both words matter), the gripper at a random pose above the
-/// table, rendered by the benchmark's four cameras at `camera_size` pixels.
+/// table, in about a third of the scenes holding one more object (so that a named
+/// object is sometimes found in the gripper rather than on the table: what tells a
+/// pick-and-place policy which step it is at), rendered by the benchmark's four
+/// cameras at `camera_size` pixels.
 pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let rig = CameraRig::rlbench(camera_size)?;
@@ -120,7 +128,35 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         TABLE_TOP + rng.random_range(0.12..0.45),
     );
     let pose = top_down(gripper_at, rng.random_range(-1.5..1.5));
-    let gripper = Gripper::spawn(&mut scene, pose);
+    let mut gripper = Gripper::spawn(&mut scene, pose);
+    if rng.random_bool(HELD_SHARE) {
+        let (colour, noun) = loop {
+            let c = rng.random_range(0..COLOURS.len());
+            let noun = *HELD_NOUNS.choose(&mut rng).unwrap_or(&HELD_NOUNS[0]);
+            if !used.contains(&(c, noun)) {
+                break (c, noun);
+            }
+        };
+        let (parts, _) = shape(noun, COLOURS[colour].1, &mut rng);
+        let centre = pose.transform_point(Vec3::new(0.0, 0.0, FINGER_Z));
+        scene.add_object(
+            &format!("held_{}_{noun}", COLOURS[colour].0),
+            BodyKind::Dynamic,
+            Pose::new(pose.rotation, centre),
+            &parts,
+        );
+        // One physics step brings the new body into the scene queries, so that
+        // closing finds it between the fingers and stops the fingers on it.
+        scene.step(1);
+        gripper.close(&mut scene);
+        let template = TEMPLATES.choose(&mut rng).unwrap_or(&TEMPLATES[0]);
+        objects.push(GroundedObject {
+            phrase: template
+                .replace("{c}", COLOURS[colour].0)
+                .replace("{n}", noun),
+            centre,
+        });
+    }
     objects.push(GroundedObject {
         phrase: "the gripper".to_string(),
         centre: gripper.pose(&scene).translation,
@@ -153,5 +189,27 @@ mod tests {
             assert!(near, "nothing rendered near {} at {:?}", o.phrase, o.centre);
         }
         assert_ne!(grounding_scene(8, 64).unwrap().objects, a.objects);
+        // Some scenes have an object in the gripper, named like any other and seen there.
+        let held = (0..40)
+            .filter_map(|seed| {
+                let s = grounding_scene(seed, 64).unwrap();
+                let gripper = s.objects.last().unwrap().centre;
+                let o = s.objects.iter().rev().nth(1).unwrap().clone();
+                (o.centre.distance(gripper) < 0.05).then_some((s, o))
+            })
+            .collect::<Vec<_>>();
+        assert!(
+            (5..=25).contains(&held.len()),
+            "{} of 40 scenes hold an object",
+            held.len()
+        );
+        for (s, o) in &held {
+            let cloud = fused_cloud(&s.cameras).unwrap();
+            assert!(
+                cloud.points().iter().any(|p| p.distance(o.centre) < 0.04),
+                "{}",
+                o.phrase
+            );
+        }
     }
 }

@@ -471,11 +471,12 @@ fn evaluate_now(
             }
         }
         Stage::Grounding => {
-            let hits = grounding_accuracy(&policy, cfg.eval_episodes, GROUNDING_CAMERA_SIZE)?;
+            let r = grounding_accuracy(&policy, cfg.eval_episodes, GROUNDING_CAMERA_SIZE)?;
+            let [hits, object] = GROUNDING_SERIES.map(String::from);
             SuccessPoint {
                 step: state.step,
-                tasks: BTreeMap::from([(GROUNDING_SERIES.to_string(), hits)]),
-                mean: hits,
+                tasks: BTreeMap::from([(hits, r.hits), (object, r.right_object)]),
+                mean: r.hits,
             }
         }
     };
@@ -498,7 +499,7 @@ fn evaluate_now(
     ];
     let names = match cfg.stage {
         Stage::Actions => cfg.tasks.clone(),
-        Stage::Grounding => vec![GROUNDING_SERIES.to_string()],
+        Stage::Grounding => GROUNDING_SERIES.map(String::from).to_vec(),
     };
     for (i, task) in names.iter().enumerate() {
         let values = successes

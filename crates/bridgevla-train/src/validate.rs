@@ -27,6 +27,8 @@ struct Scored {
     rotation_deg: f32,
     gripper_ok: bool,
     collision_ok: bool,
+    /// The final position is nearer another keyframe of the episode than the target.
+    wrong_step: bool,
 }
 
 /// Errors at one keyframe of a task, over the validation episodes.
@@ -45,6 +47,9 @@ pub struct KeyframeStats {
     pub rotation_deg: f64,
     pub gripper_accuracy: f64,
     pub collision_accuracy: f64,
+    /// Fraction of final positions nearer another keyframe of the episode (or its start)
+    /// than the target: the policy did some other step of the task.
+    pub wrong_step: f64,
 }
 
 /// `{"tasks": {"<task>": [KeyframeStats, ...]}}`.
@@ -69,6 +74,7 @@ fn stats(keyframe: usize, scored: &[Scored]) -> KeyframeStats {
         rotation_deg: mean(scored.iter().map(|s| f64::from(s.rotation_deg))),
         gripper_accuracy: frac(&|s| s.gripper_ok),
         collision_accuracy: frac(&|s| s.collision_ok),
+        wrong_step: frac(&|s| s.wrong_step),
     }
 }
 
@@ -85,8 +91,14 @@ pub fn validate(
         let keys = keyframes(&lazy.episode.motion());
         // One chain from the first frame: what the policy sees when it acts.
         let chain = training_pairs(&keys, lazy.len(), usize::MAX);
+        let frames = &lazy.episode.frames;
+        let stops: Vec<glam::Vec3> = std::iter::once(0)
+            .chain(keys.iter().copied())
+            .filter_map(|f| frames.get(f).map(|fr| fr.gripper_pose.translation))
+            .collect();
         for (k, (observation, keyframe)) in chain.into_iter().enumerate() {
-            jobs.push((lazy.episode.task.clone(), k + 1, e, observation, keyframe));
+            let task = lazy.episode.task.clone();
+            jobs.push((task, k + 1, e, observation, keyframe, stops.clone()));
         }
     }
     if jobs.is_empty() {
@@ -97,7 +109,7 @@ pub fn validate(
     let bounds = policy.preparer.bounds;
     let scored = jobs
         .par_iter()
-        .map(|(task, k, e, observation, keyframe)| {
+        .map(|(task, k, e, observation, keyframe, stops)| {
             let pair = data
                 .pairs
                 .iter()
@@ -113,13 +125,17 @@ pub fn validate(
             let prediction = policy.act_on_cloud(sample.cloud, &sample.instruction)?;
             let target = sample.target;
             let action = prediction.action;
+            let fine_m = action.pose.translation.distance(target.pose.translation);
+            let wrong_step = stops
+                .iter()
+                .any(|p| action.pose.translation.distance(*p) < fine_m);
             done();
             Ok((
                 task.clone(),
                 *k,
                 Scored {
                     coarse_m: prediction.coarse.0.distance(target.pose.translation),
-                    fine_m: action.pose.translation.distance(target.pose.translation),
+                    fine_m,
                     rotation_deg: action
                         .pose
                         .rotation
@@ -127,6 +143,7 @@ pub fn validate(
                         .to_degrees(),
                     gripper_ok: action.gripper_open == target.gripper_open,
                     collision_ok: action.ignore_collisions == target.ignore_collisions,
+                    wrong_step,
                 },
             ))
         })
@@ -151,8 +168,9 @@ pub fn validate(
     })
 }
 
-/// The name of the grounding accuracy in a run's `success.jsonl`.
-pub const GROUNDING_SERIES: &str = "grounding";
+/// The names of the grounding accuracies in a run's `success.jsonl`: within 3 cm, and
+/// nearest to the right object.
+pub const GROUNDING_SERIES: [&str; 2] = ["grounding", "grounding_object"];
 /// A grounding guess counts when it is this close to the named object's centre (m).
 pub const GROUNDING_HIT_M: f32 = 0.03;
 
@@ -162,26 +180,61 @@ fn held_out_scene_seed(i: usize) -> u64 {
     0x6e0d_0000_0000_0000 | i as u64
 }
 
-/// Fraction of `scenes` held-out labelled scenes (one object each, in turn) where
-/// pass 1 puts the named object within [`GROUNDING_HIT_M`] of its centre.
-pub fn grounding_accuracy(policy: &Policy, scenes: usize, camera_size: usize) -> Result<f64> {
+/// How well pass 1 finds named objects in held-out labelled scenes.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct GroundingReport {
+    pub scenes: usize,
+    /// Found within [`GROUNDING_HIT_M`] of the named object's centre.
+    pub hits: f64,
+    /// The object nearest the guess is the named one (right object, however imprecise).
+    pub right_object: f64,
+    /// Mean distance of the guess to the named object's centre (mm).
+    pub error_mm: f64,
+}
+
+/// Asks about one object (in turn) in each of `scenes` held-out labelled scenes.
+pub fn grounding_accuracy(
+    policy: &Policy,
+    scenes: usize,
+    camera_size: usize,
+) -> Result<GroundingReport> {
     if scenes == 0 {
         return Err(TrainError::Invalid(
             "grounding accuracy needs at least one scene".into(),
         ));
     }
-    let hits = (0..scenes)
+    let scored = (0..scenes)
         .into_par_iter()
         .map(|i| {
             let scene = grounding_scene(held_out_scene_seed(i), camera_size)?;
-            let object = &scene.objects[i % scene.objects.len()];
-            let found = policy.locate(fused_cloud(&scene.cameras)?, &object.phrase)?;
-            Ok(usize::from(
-                found.0.distance(object.centre) <= GROUNDING_HIT_M,
-            ))
+            let asked = i % scene.objects.len();
+            let centre = scene.objects[asked].centre;
+            let found = policy
+                .locate(fused_cloud(&scene.cameras)?, &scene.objects[asked].phrase)?
+                .0;
+            let nearest = scene
+                .objects
+                .iter()
+                .enumerate()
+                .min_by(|a, b| {
+                    found
+                        .distance(a.1.centre)
+                        .total_cmp(&found.distance(b.1.centre))
+                })
+                .map_or(asked, |(k, _)| k);
+            Ok((found.distance(centre), nearest == asked))
         })
-        .collect::<Result<Vec<usize>>>()?;
-    Ok(hits.iter().sum::<usize>() as f64 / scenes as f64)
+        .collect::<Result<Vec<(f32, bool)>>>()?;
+    Ok(GroundingReport {
+        scenes,
+        hits: mean(
+            scored
+                .iter()
+                .map(|s| f64::from(u8::from(s.0 <= GROUNDING_HIT_M))),
+        ),
+        right_object: mean(scored.iter().map(|s| f64::from(u8::from(s.1)))),
+        error_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.0))),
+    })
 }
 
 #[cfg(test)]
@@ -196,6 +249,7 @@ mod tests {
             rotation_deg: 10.0,
             gripper_ok,
             collision_ok: true,
+            wrong_step: !gripper_ok,
         };
         let row = stats(2, &[s(0.005, true), s(0.02, false)]);
         assert_eq!(row.keyframe, 2);
@@ -205,6 +259,7 @@ mod tests {
         assert_eq!(row.within_1cm, 0.5);
         assert_eq!(row.gripper_accuracy, 0.5);
         assert_eq!(row.collision_accuracy, 1.0);
+        assert_eq!(row.wrong_step, 0.5);
         assert!((row.rotation_deg - 10.0).abs() < 1e-9);
     }
 }

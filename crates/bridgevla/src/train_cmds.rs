@@ -8,10 +8,11 @@ use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, evaluate};
 use bridgevla_train::samples::Dataset;
+use bridgevla_train::train::GROUNDING_CAMERA_SIZE;
 use bridgevla_train::train::{
     Progress, StepMetrics, SuccessPoint, TrainConfig, checkpoint_dir, train,
 };
-use bridgevla_train::validate::validate;
+use bridgevla_train::validate::{grounding_accuracy, validate};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -338,8 +339,11 @@ pub struct ValidateArgs {
     #[arg(long)]
     checkpoint: PathBuf,
     /// Held-out demos (`bridgevla gen --seed` other than the training demos').
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "grounding_scenes")]
+    data: Option<PathBuf>,
+    /// Instead of demos: measure stage-1 grounding on this many held-out labelled scenes.
+    #[arg(long, conflicts_with = "data")]
+    grounding_scenes: Option<usize>,
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Episodes per task to score (default: all on disk).
@@ -356,7 +360,25 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         .map(|t| t.name().to_string())
         .collect();
     let policy = load_policy(&args.checkpoint)?;
-    let data = Dataset::open(&args.data, &tasks, args.episodes)?;
+    if let Some(scenes) = args.grounding_scenes {
+        let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
+        println!(
+            "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object, mean error {:.1} mm",
+            r.scenes,
+            100.0 * r.hits,
+            100.0 * r.right_object,
+            r.error_mm
+        );
+        if let Some(path) = &args.json {
+            std::fs::write(path, serde_json::to_string_pretty(&r)? + "\n")
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        return Ok(());
+    }
+    let Some(data) = &args.data else {
+        bail!("pass --data DIR (held-out demos) or --grounding-scenes N");
+    };
+    let data = Dataset::open(data, &tasks, args.episodes)?;
     let pb = bar("{spinner} validating [{bar:30}] {pos}/{len} keyframes ETA {eta}")?;
     pb.set_length(
         data.episodes
@@ -367,18 +389,28 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
     let report = validate(&policy, &data, &|| pb.inc(1))?;
     pb.finish_and_clear();
     println!(
-        "{:<30} {:>3} {:>4} {:>10} {:>9} {:>6} {:>8} {:>8} {:>9}",
-        "task", "key", "n", "coarse mm", "final mm", "<=1cm", "rot deg", "gripper", "collision"
+        "{:<30} {:>3} {:>4} {:>10} {:>9} {:>6} {:>11} {:>8} {:>8} {:>9}",
+        "task",
+        "key",
+        "n",
+        "coarse mm",
+        "final mm",
+        "<=1cm",
+        "other step",
+        "rot deg",
+        "gripper",
+        "collision"
     );
     for (task, rows) in &report.tasks {
         for r in rows {
             println!(
-                "{task:<30} {:>3} {:>4} {:>10.1} {:>9.1} {:>5.0}% {:>8.1} {:>7.0}% {:>8.0}%",
+                "{task:<30} {:>3} {:>4} {:>10.1} {:>9.1} {:>5.0}% {:>10.0}% {:>8.1} {:>7.0}% {:>8.0}%",
                 r.keyframe,
                 r.samples,
                 r.coarse_mm,
                 r.fine_mm,
                 100.0 * r.within_1cm,
+                100.0 * r.wrong_step,
                 r.rotation_deg,
                 100.0 * r.gripper_accuracy,
                 100.0 * r.collision_accuracy
