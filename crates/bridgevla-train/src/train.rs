@@ -84,6 +84,11 @@ pub struct TrainConfig {
     /// stage 2 from stage 1. The optimiser starts fresh.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// In stage 2, make every `k`-th step a grounding step (as in stage 1), so that
+    /// fine-tuning keeps the grounding (without it, 800 steps at lr 1e-3 took the
+    /// grounding accuracy of a stage-1 model from 52 % to chance).
+    #[serde(default)]
+    pub grounding_every: Option<usize>,
 }
 
 fn default_eval_episodes() -> usize {
@@ -122,6 +127,7 @@ impl TrainConfig {
             translation: TranslationHead::Heatmap,
             stage: Stage::Actions,
             init: None,
+            grounding_every: None,
         }
     }
 
@@ -141,6 +147,12 @@ impl TrainConfig {
         if self.stage == Stage::Grounding && self.translation != TranslationHead::Heatmap {
             return bad(
                 "grounding pre-training trains the heatmap head; use --translation heatmap".into(),
+            );
+        }
+        if self.grounding_every.is_some_and(|k| k < 2) {
+            return bad(
+                "grounding_every must be at least 2 (every step would be grounding: use pretrain)"
+                    .into(),
             );
         }
         if self.eval_every == Some(0) || self.eval_episodes == 0 {
@@ -177,6 +189,10 @@ pub struct StepMetrics {
     pub lr: f64,
     pub grad_norm: f32,
     pub samples_per_s: f32,
+    /// A grounding step (stage 1, or interleaved by `grounding_every`): only the
+    /// translation term is trained, the other terms read 0.
+    #[serde(default)]
+    pub grounding: bool,
 }
 
 /// The checkpoint folder of a run.
@@ -262,6 +278,9 @@ enum Work {
 
 fn make_batch(source: &Source, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Work> {
     match source {
+        Source::Demos(_) if cfg.grounding_every.is_some_and(|k| (step + 1) % k == 0) => Ok(
+            Work::Grounding(GroundingBatch::stack(&grounding_items(prep, cfg, step)?)?),
+        ),
         Source::Demos(data) => {
             let items = (0..cfg.batch)
                 .map(|i| make_item(data, prep, cfg.seed, step, i))
@@ -513,22 +532,35 @@ fn evaluate_now(
 }
 
 fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
-    let get = |f: fn(&StepMetrics) -> f32| metrics.iter().map(f).collect::<Vec<_>>();
-    crate::plot::loss_curves(
-        &run.join("loss.png"),
-        &[
-            ("total", [0, 0, 0], get(|m| m.loss)),
-            ("translation", [200, 30, 30], get(|m| m.translation)),
-            (
-                "translation, pass 1",
-                [230, 130, 130],
-                get(|m| m.translation_coarse),
-            ),
-            ("rotation", [30, 90, 200], get(|m| m.rotation)),
-            ("gripper", [30, 160, 60], get(|m| m.gripper)),
-            ("collision", [200, 140, 0], get(|m| m.collision)),
-        ],
-    )
+    // Grounding steps are drawn as their own curve (gaps elsewhere: the plot skips NaN).
+    let get = |grounding: bool, f: fn(&StepMetrics) -> f32| {
+        metrics
+            .iter()
+            .map(|m| {
+                if m.grounding == grounding {
+                    f(m)
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect::<Vec<_>>()
+    };
+    let mut series = vec![
+        ("total", [0, 0, 0], get(false, |m| m.loss)),
+        ("translation", [200, 30, 30], get(false, |m| m.translation)),
+        (
+            "translation, pass 1",
+            [230, 130, 130],
+            get(false, |m| m.translation_coarse),
+        ),
+        ("rotation", [30, 90, 200], get(false, |m| m.rotation)),
+        ("gripper", [30, 160, 60], get(false, |m| m.gripper)),
+        ("collision", [200, 140, 0], get(false, |m| m.collision)),
+    ];
+    if metrics.iter().any(|m| m.grounding) {
+        series.push(("grounding", [140, 40, 160], get(true, |m| m.translation)));
+    }
+    crate::plot::loss_curves(&run.join("loss.png"), &series)
 }
 
 /// What a caller sees of the run as it goes.
@@ -726,6 +758,7 @@ fn grounding_step(
         lr,
         grad_norm,
         samples_per_s: 0.0,
+        grounding: true,
     })
 }
 
@@ -763,6 +796,7 @@ fn actions_step(state: &mut Learner, cfg: &TrainConfig, b: &Batch) -> Result<Ste
         lr,
         grad_norm: norm,
         samples_per_s: 0.0,
+        grounding: false,
     })
 }
 

@@ -220,15 +220,27 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
             .iter()
             .any(|(name, t)| max_diff(t, &saved[name]) > 0.0)
     );
-    stage2.steps = 2;
+    // Fine-tuning with every second step a grounding step.
+    stage2.steps = 4;
     stage2.batch = 2;
     stage2.warmup = 1;
+    stage2.grounding_every = Some(2);
     let run = temp("grounded-run");
-    assert_eq!(
-        train(&run, &stage2, false, &Device::Cpu, &mut run_on())
-            .unwrap()
-            .len(),
-        2
+    let steps = train(&run, &stage2, false, &Device::Cpu, &mut run_on()).unwrap();
+    let kinds: Vec<bool> = steps.iter().map(|m| m.grounding).collect();
+    assert_eq!(kinds, [false, true, false, true]);
+    assert!(steps.iter().all(|m| m.loss.is_finite()));
+    assert!(steps[0].rotation > 0.0 && steps[1].rotation == 0.0);
+    stage2.grounding_every = Some(1);
+    assert!(
+        train(
+            &temp("grounding-every-1"),
+            &stage2,
+            false,
+            &Device::Cpu,
+            &mut run_on()
+        )
+        .is_err()
     );
     for dir in [pre, data, run] {
         std::fs::remove_dir_all(dir).ok();

@@ -57,6 +57,10 @@ pub struct TrainArgs {
     /// Start from the weights of this run (e.g. a `bridgevla pretrain` run) instead of random ones.
     #[arg(long, value_name = "RUN")]
     init: Option<PathBuf>,
+    /// Make every K-th step a grounding step (as `pretrain`), so that fine-tuning keeps
+    /// what stage 1 taught.
+    #[arg(long, value_name = "K")]
+    grounding_every: Option<usize>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -169,6 +173,7 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.eval_episodes = args.eval_episodes;
     cfg.translation = args.translation;
     cfg.init = args.init.clone();
+    cfg.grounding_every = args.grounding_every;
     run_training(out, &cfg, false)
 }
 
