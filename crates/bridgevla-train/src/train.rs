@@ -278,9 +278,15 @@ enum Work {
 
 fn make_batch(source: &Source, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Work> {
     match source {
-        Source::Demos(_) if cfg.grounding_every.is_some_and(|k| (step + 1) % k == 0) => Ok(
-            Work::Grounding(GroundingBatch::stack(&grounding_items(prep, cfg, step)?)?),
-        ),
+        Source::Demos(_)
+            if cfg
+                .grounding_every
+                .is_some_and(|k| (step + 1).is_multiple_of(k)) =>
+        {
+            Ok(Work::Grounding(GroundingBatch::stack(&grounding_items(
+                prep, cfg, step,
+            )?)?))
+        }
         Source::Demos(data) => {
             let items = (0..cfg.batch)
                 .map(|i| make_item(data, prep, cfg.seed, step, i))
