@@ -81,6 +81,30 @@ const HELD_NOUNS: [&str; 3] = ["block", "cylinder", "ball"];
 /// Share of scenes where the gripper holds an object.
 const HELD_SHARE: f64 = 0.35;
 
+/// A (colour index, noun) pair not in `used` (there are far more pairs than objects).
+fn new_label(
+    rng: &mut ChaCha8Rng,
+    nouns: &[&'static str],
+    used: &[(usize, &str)],
+) -> (usize, &'static str) {
+    loop {
+        let c = rng.random_range(0..COLOURS.len());
+        let noun = nouns.choose(rng).copied().unwrap_or("block");
+        if !used.contains(&(c, noun)) {
+            return (c, noun);
+        }
+    }
+}
+
+/// A phrase naming colour `colour` and `noun` in a random template.
+fn phrase(rng: &mut ChaCha8Rng, colour: usize, noun: &str) -> String {
+    TEMPLATES
+        .choose(rng)
+        .unwrap_or(&TEMPLATES[0])
+        .replace("{c}", COLOURS[colour].0)
+        .replace("{n}", noun)
+}
+
 /// The scene of `seed`: 3 to 6 objects with distinct phrases (colours may repeat
 /// across nouns, so that both words matter), the gripper at a random pose above the
 /// table, in about a third of the scenes holding one more object (so that a named
@@ -96,13 +120,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     let mut objects = Vec::with_capacity(n + 1);
     let mut used: Vec<(usize, &str)> = Vec::with_capacity(n);
     for at in spots {
-        let (colour, noun) = loop {
-            let c = rng.random_range(0..COLOURS.len());
-            let noun = *NOUNS.choose(&mut rng).unwrap_or(&NOUNS[0]);
-            if !used.contains(&(c, noun)) {
-                break (c, noun);
-            }
-        };
+        let (colour, noun) = new_label(&mut rng, &NOUNS, &used);
         used.push((colour, noun));
         let (parts, height) = shape(noun, COLOURS[colour].1, &mut rng);
         let centre = at.with_z(TABLE_TOP + height);
@@ -114,11 +132,8 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
             Pose::new(Quat::from_rotation_z(yaw), centre),
             &parts,
         );
-        let template = TEMPLATES.choose(&mut rng).unwrap_or(&TEMPLATES[0]);
         objects.push(GroundedObject {
-            phrase: template
-                .replace("{c}", COLOURS[colour].0)
-                .replace("{n}", noun),
+            phrase: phrase(&mut rng, colour, noun),
             centre,
         });
     }
@@ -130,13 +145,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     let pose = top_down(gripper_at, rng.random_range(-1.5..1.5));
     let mut gripper = Gripper::spawn(&mut scene, pose);
     if rng.random_bool(HELD_SHARE) {
-        let (colour, noun) = loop {
-            let c = rng.random_range(0..COLOURS.len());
-            let noun = *HELD_NOUNS.choose(&mut rng).unwrap_or(&HELD_NOUNS[0]);
-            if !used.contains(&(c, noun)) {
-                break (c, noun);
-            }
-        };
+        let (colour, noun) = new_label(&mut rng, &HELD_NOUNS, &used);
         let (parts, _) = shape(noun, COLOURS[colour].1, &mut rng);
         let centre = pose.transform_point(Vec3::new(0.0, 0.0, FINGER_Z));
         scene.add_object(
@@ -149,11 +158,8 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         // closing finds it between the fingers and stops the fingers on it.
         scene.step(1);
         gripper.close(&mut scene);
-        let template = TEMPLATES.choose(&mut rng).unwrap_or(&TEMPLATES[0]);
         objects.push(GroundedObject {
-            phrase: template
-                .replace("{c}", COLOURS[colour].0)
-                .replace("{n}", noun),
+            phrase: phrase(&mut rng, colour, noun),
             centre,
         });
     }

@@ -114,8 +114,10 @@ impl TrainConfig {
             demos: None,
             preset: preset.to_string(),
             steps: 1000,
+            // The recipe of the README's Results runs (other batch sizes and rates
+            // were not compared).
             batch: 8,
-            lr: 3e-4,
+            lr: 1e-3,
             warmup: 50,
             weight_decay: 1e-4,
             clip: 1.0,

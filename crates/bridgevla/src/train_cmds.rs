@@ -17,14 +17,9 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
+/// The schedule every training run takes (`train` and `pretrain`).
 #[derive(Debug, clap::Args)]
-pub struct TrainArgs {
-    /// Episode root written by `bridgevla gen`.
-    #[arg(long, required_unless_present = "resume")]
-    data: Option<PathBuf>,
-    /// Tasks to train on: comma-separated names or `all`.
-    #[arg(long, default_value = "all")]
-    tasks: String,
+pub struct ScheduleArgs {
     /// Model preset (`bridgevla preset --help` lists them).
     #[arg(long, default_value = "small")]
     preset: String,
@@ -33,16 +28,39 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Peak learning rate (linear warmup, then cosine decay to 10 %).
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    /// Demos per task to use (default: all on disk).
-    #[arg(long)]
-    demos: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 100)]
     save_every: usize,
+}
+
+impl ScheduleArgs {
+    fn apply(&self, cfg: &mut TrainConfig) {
+        cfg.preset = self.preset.clone();
+        cfg.steps = self.steps;
+        cfg.batch = self.batch;
+        cfg.lr = self.lr;
+        cfg.seed = self.seed;
+        cfg.save_every = self.save_every;
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Episode root written by `bridgevla gen`.
+    #[arg(long, required_unless_present = "resume")]
+    data: Option<PathBuf>,
+    /// Tasks to train on: comma-separated names or `all`.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    #[command(flatten)]
+    schedule: ScheduleArgs,
+    /// Demos per task to use (default: all on disk).
+    #[arg(long)]
+    demos: Option<usize>,
     /// Evaluate on the training tasks at every checkpoint that is a multiple of this
     /// many steps (and at the end): the success curve in success.jsonl / success.png.
     #[arg(long)]
@@ -162,13 +180,9 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
         .iter()
         .map(|t| t.name().to_string())
         .collect();
-    let mut cfg = TrainConfig::new(data.clone(), tasks, &args.preset);
-    cfg.steps = args.steps;
-    cfg.batch = args.batch;
-    cfg.lr = args.lr;
+    let mut cfg = TrainConfig::new(data.clone(), tasks, &args.schedule.preset);
+    args.schedule.apply(&mut cfg);
     cfg.demos = args.demos;
-    cfg.seed = args.seed;
-    cfg.save_every = args.save_every;
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_episodes;
     cfg.translation = args.translation;
@@ -179,21 +193,8 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct PretrainArgs {
-    /// Model preset (`bridgevla preset --help` lists them).
-    #[arg(long, default_value = "small")]
-    preset: String,
-    #[arg(long, default_value_t = 1000)]
-    steps: usize,
-    #[arg(long, default_value_t = 8)]
-    batch: usize,
-    /// Peak learning rate (linear warmup, then cosine decay to 10 %).
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Steps between checkpoints.
-    #[arg(long, default_value_t = 100)]
-    save_every: usize,
+    #[command(flatten)]
+    schedule: ScheduleArgs,
     /// Measure grounding accuracy on held-out scenes at every checkpoint that is a
     /// multiple of this many steps (and at the end): success.jsonl / success.png.
     #[arg(long)]
@@ -216,12 +217,8 @@ pub fn run_pretrain(args: &PretrainArgs) -> Result<()> {
     let Some(out) = &args.out else {
         bail!("--out is required for a new run");
     };
-    let mut cfg = TrainConfig::grounding(&args.preset);
-    cfg.steps = args.steps;
-    cfg.batch = args.batch;
-    cfg.lr = args.lr;
-    cfg.seed = args.seed;
-    cfg.save_every = args.save_every;
+    let mut cfg = TrainConfig::grounding(&args.schedule.preset);
+    args.schedule.apply(&mut cfg);
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_scenes;
     run_training(out, &cfg, false)
@@ -467,10 +464,6 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let names = tasks.iter().map(|t| t.name().to_string()).collect();
     let mut cfg = TrainConfig::new(data, names, "small");
     cfg.steps = args.steps;
-    // The recipe of the README's Results runs (batch 4 and lr 3e-4 were not compared).
-    cfg.batch = 8;
-    cfg.lr = 1e-3;
-    cfg.save_every = 100;
     let resume = checkpoint_dir(&run).join("state.json").is_file();
     run_training(&run, &cfg, resume)?;
     println!("3/3 evaluating (10 episodes per task, 1 seed)");
