@@ -140,7 +140,15 @@ fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
     )?);
     let metrics = train(run, cfg, resume, &Device::Cpu, &mut progress)?;
     progress.0.finish_and_clear();
-    if let Some(last) = metrics.last() {
+    // The last fine-tuning step (not an interleaved grounding step, whose other terms read 0).
+    let last = metrics
+        .iter()
+        .rev()
+        .find(|m| !m.grounding)
+        .or(metrics.last());
+    if let Some(last) = last.filter(|m| m.grounding) {
+        println!("step {}: grounding loss {:.4}", last.step + 1, last.loss);
+    } else if let Some(last) = last {
         println!(
             "step {}: loss {:.4} (translation {:.4}, rotation {:.4}, gripper {:.4}, collision {:.4})",
             last.step + 1,
