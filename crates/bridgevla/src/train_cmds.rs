@@ -188,13 +188,17 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
         .iter()
         .map(|t| t.name().to_string())
         .collect();
-    let mut cfg = TrainConfig::new(data.clone(), tasks, &args.schedule.preset);
+    // Absolute, so that `--resume` works from any directory.
+    let absolute = |p: &Path| {
+        std::path::absolute(p).with_context(|| format!("cannot resolve {}", p.display()))
+    };
+    let mut cfg = TrainConfig::new(absolute(data)?, tasks, &args.schedule.preset);
     args.schedule.apply(&mut cfg);
     cfg.demos = args.demos;
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_episodes;
     cfg.translation = args.translation;
-    cfg.init = args.init.clone();
+    cfg.init = args.init.as_deref().map(absolute).transpose()?;
     cfg.grounding_every = args.grounding_every;
     run_training(out, &cfg, false)
 }
