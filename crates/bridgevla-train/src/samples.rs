@@ -51,6 +51,8 @@ pub struct Sample {
 pub struct Dataset {
     pub tasks: Vec<String>,
     pub episodes: Vec<LazyEpisode>,
+    /// Keyframe indices of each episode (same order as `episodes`).
+    pub keyframes: Vec<Vec<usize>>,
     pub pairs: Vec<Pair>,
     /// Pair indices per task (same order as `tasks`), for task-uniform sampling.
     pub by_task: Vec<Vec<usize>>,
@@ -62,6 +64,7 @@ impl Dataset {
     /// (`<root>/<task>/all_variations/episodes/episode<N>`).
     pub fn open(root: &Path, tasks: &[String], max_episodes: Option<usize>) -> Result<Self> {
         let mut episodes = Vec::new();
+        let mut episode_keyframes = Vec::new();
         let mut pairs = Vec::new();
         let mut by_task = Vec::new();
         for task in tasks {
@@ -93,6 +96,7 @@ impl Dataset {
                     });
                 }
                 episodes.push(lazy);
+                episode_keyframes.push(keys);
                 found += 1;
                 index += 1;
             }
@@ -108,6 +112,7 @@ impl Dataset {
         Ok(Self {
             tasks: tasks.to_vec(),
             episodes,
+            keyframes: episode_keyframes,
             pairs,
             by_task,
             cache: Mutex::default(),
@@ -146,10 +151,31 @@ impl Dataset {
         Ok(cloud)
     }
 
-    /// Loads pair `index`: the cropped fused cloud of its observation frame, the first
-    /// instruction phrasing chosen by `phrasing`, and the keyframe's target.
+    /// The chain of episode `episode` from its first frame (first frame -> keyframe 1
+    /// -> keyframe 2 -> ...): what a policy meets when it acts from the start.
+    pub fn first_chain(&self, episode: usize) -> Vec<Pair> {
+        training_pairs(
+            &self.keyframes[episode],
+            self.episodes[episode].len(),
+            usize::MAX,
+        )
+        .into_iter()
+        .map(|(observation, keyframe)| Pair {
+            episode,
+            observation,
+            keyframe,
+        })
+        .collect()
+    }
+
+    /// Loads pair `index` of [`Dataset::pairs`] (see [`Dataset::sample_pair`]).
     pub fn sample(&self, index: usize, phrasing: usize, bounds: &Bounds) -> Result<Sample> {
-        let pair = self.pairs[index];
+        self.sample_pair(self.pairs[index], phrasing, bounds)
+    }
+
+    /// Loads `pair`: the cropped fused cloud of its observation frame, the instruction
+    /// phrasing chosen by `phrasing`, and the keyframe's target.
+    pub fn sample_pair(&self, pair: Pair, phrasing: usize, bounds: &Bounds) -> Result<Sample> {
         let lazy = &self.episodes[pair.episode];
         let frames = &lazy.episode.frames;
         let key = &frames[pair.keyframe];

@@ -202,6 +202,16 @@ pub fn checkpoint_dir(run: &Path) -> PathBuf {
     run.join("checkpoint")
 }
 
+/// `path`'s checkpoint folder when `path` is a run folder, else `path` itself (the
+/// commands take either).
+pub fn resolve_checkpoint(path: &Path) -> PathBuf {
+    if checkpoint_dir(path).is_dir() {
+        checkpoint_dir(path)
+    } else {
+        path.to_path_buf()
+    }
+}
+
 #[derive(Serialize, Deserialize)]
 struct CheckpointState {
     step: usize,
@@ -329,11 +339,7 @@ impl Learner {
 
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
-    let dir = if checkpoint_dir(init).is_dir() {
-        checkpoint_dir(init)
-    } else {
-        init.to_path_buf()
-    };
+    let dir = resolve_checkpoint(init);
     let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
     if model.config().bridgevla.translation != cfg.translation {
         return Err(TrainError::Invalid(format!(

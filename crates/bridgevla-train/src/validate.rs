@@ -11,9 +11,9 @@
 //! against the next keyframe.
 
 use crate::policy::Policy;
-use crate::samples::Dataset;
+use crate::samples::{Dataset, Pair};
 use crate::{Result, TrainError};
-use bridgevla_data::{fused_cloud, keyframes, training_pairs};
+use bridgevla_data::fused_cloud;
 use bridgevla_sim::grounding::grounding_scene;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -85,22 +85,24 @@ pub fn validate(
     data: &Dataset,
     done: &(dyn Fn() + Sync),
 ) -> Result<ValidationReport> {
-    // (task, keyframe number, episode, observation frame, keyframe frame)
-    let mut jobs = Vec::new();
-    for (e, lazy) in data.episodes.iter().enumerate() {
-        let keys = keyframes(&lazy.episode.motion());
-        // One chain from the first frame: what the policy sees when it acts.
-        let chain = training_pairs(&keys, lazy.len(), usize::MAX);
-        let frames = &lazy.episode.frames;
-        let stops: Vec<glam::Vec3> = std::iter::once(0)
-            .chain(keys.iter().copied())
-            .filter_map(|f| frames.get(f).map(|fr| fr.gripper_pose.translation))
-            .collect();
-        for (k, (observation, keyframe)) in chain.into_iter().enumerate() {
-            let task = lazy.episode.task.clone();
-            jobs.push((task, k + 1, e, observation, keyframe, stops.clone()));
-        }
-    }
+    // Per episode, where the gripper is at the start and at each keyframe.
+    let stops: Vec<Vec<glam::Vec3>> = data
+        .episodes
+        .iter()
+        .zip(&data.keyframes)
+        .map(|(lazy, keys)| {
+            std::iter::once(0)
+                .chain(keys.iter().copied())
+                .filter_map(|f| lazy.episode.frames.get(f))
+                .map(|frame| frame.gripper_pose.translation)
+                .collect()
+        })
+        .collect();
+    // (keyframe number, pair) along each episode's chain from its first frame.
+    let jobs: Vec<(usize, Pair)> = (0..data.episodes.len())
+        .flat_map(|e| data.first_chain(e).into_iter().enumerate())
+        .map(|(k, pair)| (k + 1, pair))
+        .collect();
     if jobs.is_empty() {
         return Err(TrainError::Invalid(
             "the validation episodes have no keyframes".into(),
@@ -109,30 +111,19 @@ pub fn validate(
     let bounds = policy.preparer.bounds;
     let scored = jobs
         .par_iter()
-        .map(|(task, k, e, observation, keyframe, stops)| {
-            let pair = data
-                .pairs
-                .iter()
-                .position(|p| {
-                    p.episode == *e && p.observation == *observation && p.keyframe == *keyframe
-                })
-                .ok_or_else(|| {
-                    TrainError::Invalid(format!(
-                        "episode {e}: no training pair {observation} -> {keyframe}"
-                    ))
-                })?;
-            let sample = data.sample(pair, 0, &bounds)?;
+        .map(|&(k, pair)| {
+            let sample = data.sample_pair(pair, 0, &bounds)?;
             let prediction = policy.act_on_cloud(sample.cloud, &sample.instruction)?;
             let target = sample.target;
             let action = prediction.action;
             let fine_m = action.pose.translation.distance(target.pose.translation);
-            let wrong_step = stops
+            let wrong_step = stops[pair.episode]
                 .iter()
                 .any(|p| action.pose.translation.distance(*p) < fine_m);
             done();
             Ok((
-                task.clone(),
-                *k,
+                data.episodes[pair.episode].episode.task.clone(),
+                k,
                 Scored {
                     coarse_m: prediction.coarse.0.distance(target.pose.translation),
                     fine_m,

@@ -8,7 +8,7 @@ use bridgevla_train::Policy;
 use bridgevla_train::inputs::{Batch, Preparer};
 use bridgevla_train::optim::AdamW;
 use bridgevla_train::samples::{Sample, Target};
-use bridgevla_train::train::{Learner, TrainConfig, checkpoint_dir};
+use bridgevla_train::train::{Learner, TrainConfig};
 use candle_core::{DType, Device, Tensor};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -157,15 +157,7 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
     }
     let device = Device::Cpu;
     let policy = match &args.checkpoint {
-        Some(dir) => {
-            let dir = if dir.join("checkpoint").is_dir() {
-                checkpoint_dir(dir)
-            } else {
-                dir.clone()
-            };
-            Policy::from_checkpoint(&dir, &device)
-                .with_context(|| format!("cannot load {}", dir.display()))?
-        }
+        Some(dir) => crate::train_cmds::load_policy(dir)?,
         None => {
             let config = preset::preset(&args.preset)?;
             let (model, _) = BridgeVla::random(&config, 0, &device, false)?;

@@ -2,13 +2,12 @@
 
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
-use bridgevla_data::keyframes;
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, evaluate};
 use bridgevla_train::samples::Dataset;
-use bridgevla_train::train::GROUNDING_CAMERA_SIZE;
+use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
 use bridgevla_train::train::{
     Progress, StepMetrics, SuccessPoint, TrainConfig, checkpoint_dir, train,
 };
@@ -313,12 +312,8 @@ fn run_evaluation(
 }
 
 /// Loads the policy of a run folder (its checkpoint/) or of a checkpoint folder.
-fn load_policy(dir: &Path) -> Result<Policy> {
-    let dir = if dir.join("checkpoint").is_dir() {
-        checkpoint_dir(dir)
-    } else {
-        dir.to_path_buf()
-    };
+pub fn load_policy(dir: &Path) -> Result<Policy> {
+    let dir = resolve_checkpoint(dir);
     Policy::from_checkpoint(&dir, &Device::Cpu)
         .with_context(|| format!("cannot load the checkpoint {}", dir.display()))
 }
@@ -394,12 +389,8 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
     };
     let data = Dataset::open(data, &tasks, args.episodes)?;
     let pb = bar("{spinner} validating [{bar:30}] {pos}/{len} keyframes ETA {eta}")?;
-    pb.set_length(
-        data.episodes
-            .iter()
-            .map(|e| keyframes(&e.episode.motion()).len() as u64)
-            .sum(),
-    );
+    let observations = (0..data.episodes.len()).map(|e| data.first_chain(e).len());
+    pb.set_length(observations.sum::<usize>() as u64);
     let report = validate(&policy, &data, &|| pb.inc(1))?;
     pb.finish_and_clear();
     println!(
