@@ -7,7 +7,7 @@
 use crate::Result;
 use crate::camera::CameraRig;
 use crate::gripper::{FINGER_Z, Gripper, top_down};
-use crate::scene::{BodyKind, COLOURS, Part, Scene, Shape, TABLE_TOP};
+use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use crate::tasks::spread_positions;
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::Pose;
@@ -48,13 +48,7 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
         }
         "ball" => {
             let r = rng.random_range(0.02..0.032);
-            let ball = Part {
-                shape: Shape::Ball { radius: r },
-                pose: Pose::from_translation(Vec3::ZERO),
-                colour,
-                marker: false,
-            };
-            (vec![ball], r)
+            (vec![Part::ball(r, Vec3::ZERO, colour)], r)
         }
         "square" => (
             vec![Part::marker(
@@ -165,7 +159,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     }
     objects.push(GroundedObject {
         phrase: "the gripper".to_string(),
-        centre: gripper.pose(&scene).translation,
+        centre: pose.translation,
     });
     Ok(GroundingScene {
         cameras: rig.render(&scene, &pose),

@@ -89,6 +89,15 @@ impl Part {
         }
     }
 
+    pub fn ball(radius: f32, at: Vec3, colour: Rgb) -> Self {
+        Self {
+            shape: Shape::Ball { radius },
+            pose: Pose::from_translation(at),
+            colour,
+            marker: false,
+        }
+    }
+
     pub fn cylinder(half_height: f32, radius: f32, at: Vec3, colour: Rgb) -> Self {
         Self {
             shape: Shape::Cylinder {

@@ -9,7 +9,7 @@ use crate::Result;
 use crate::samples::Sample;
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
-    Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Renderer, RigidAugmentation,
+    Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, Renderer, RigidAugmentation,
     RotationBins, ViewImage, World, WorldPoint, Zoom,
 };
 use bridgevla_model::{PaliGemma, PaliGemmaConfig, PromptTokenizer};
@@ -84,18 +84,23 @@ impl Preparer {
         Ok(Tensor::from_vec(values, (3, size, size), &self.device)?)
     }
 
+    /// `cloud` and `pose` moved by the random rigid transform of `seed`, the cloud
+    /// cropped to the workspace and in cube coordinates.
+    fn augmented(
+        &self,
+        cloud: &PointCloud<World>,
+        pose: &Pose,
+        seed: u64,
+    ) -> (PointCloud<Cube>, Pose) {
+        let (mut cloud, pose) = self.augmentation.apply(cloud, pose, &self.bounds, seed);
+        cloud.crop(&self.bounds);
+        (cloud.to_cube(&self.bounds), pose)
+    }
+
     /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
     pub fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (cloud, pose) = self.augmentation.apply(
-            &sample.cloud,
-            &sample.target.pose,
-            &self.bounds,
-            rng.random(),
-        );
-        let mut cloud = cloud;
-        cloud.crop(&self.bounds);
-        let cube = cloud.to_cube(&self.bounds);
+        let (cube, pose) = self.augmented(&sample.cloud, &sample.target.pose, rng.random());
         let target = self.bounds.to_cube(WorldPoint(pose.translation));
         let (pixels1, _) = self.views(&cube)?;
         let targets1 = self.targets(target)?;
@@ -143,14 +148,8 @@ impl Preparer {
         phrase: &str,
         seed: u64,
     ) -> Result<GroundingInputs> {
-        let (mut cloud, pose) = self.augmentation.apply(
-            cloud,
-            &bridgevla_geom::Pose::from_translation(centre.0),
-            &self.bounds,
-            seed,
-        );
-        cloud.crop(&self.bounds);
-        let (pixels, _) = self.views(&cloud.to_cube(&self.bounds))?;
+        let (cube, pose) = self.augmented(cloud, &Pose::from_translation(centre.0), seed);
+        let (pixels, _) = self.views(&cube)?;
         let target = self.bounds.to_cube(WorldPoint(pose.translation));
         Ok(GroundingInputs {
             pixels,

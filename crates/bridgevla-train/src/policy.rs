@@ -7,7 +7,7 @@ use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
 use bridgevla_geom::heatmap::{decode, target_heatmaps};
 use bridgevla_geom::{
-    CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewImage, World, WorldPoint, Zoom,
+    Cube, CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewImage, World, WorldPoint, Zoom,
 };
 use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
 use bridgevla_sim::{Action, Observation};
@@ -79,17 +79,23 @@ impl Policy {
         }
     }
 
-    /// Pass 1 alone: where in the workspace the model puts `phrase` (world frame), as
-    /// grounding pre-training teaches it ("the red block").
-    pub fn locate(&self, mut cloud: PointCloud<World>, phrase: &str) -> Result<WorldPoint> {
-        let p = &self.preparer;
-        cloud.crop(&p.bounds);
+    /// `cloud` cropped to the workspace, in cube coordinates; an error when nothing is left.
+    fn workspace_cloud(&self, mut cloud: PointCloud<World>) -> Result<PointCloud<Cube>> {
+        let bounds = &self.preparer.bounds;
+        cloud.crop(bounds);
         if cloud.is_empty() {
             return Err(TrainError::Invalid(
-                "the cloud has no point inside the workspace".into(),
+                "the observation has no point inside the workspace".into(),
             ));
         }
-        let (pixels, _) = p.views(&cloud.to_cube(&p.bounds))?;
+        Ok(cloud.to_cube(bounds))
+    }
+
+    /// Pass 1 alone: where in the workspace the model puts `phrase` (world frame), as
+    /// grounding pre-training teaches it ("the red block").
+    pub fn locate(&self, cloud: PointCloud<World>, phrase: &str) -> Result<WorldPoint> {
+        let p = &self.preparer;
+        let (pixels, _) = p.views(&self.workspace_cloud(cloud)?)?;
         let (_, _, point) = self.pass(&pixels, &p.tokenizer.encode(phrase)?)?;
         Ok(p.bounds.to_world(point))
     }
@@ -100,19 +106,9 @@ impl Policy {
     }
 
     /// The action for a fused world-frame cloud (cropped to the workspace here).
-    pub fn act_on_cloud(
-        &self,
-        mut cloud: PointCloud<World>,
-        instruction: &str,
-    ) -> Result<Prediction> {
+    pub fn act_on_cloud(&self, cloud: PointCloud<World>, instruction: &str) -> Result<Prediction> {
         let p = &self.preparer;
-        cloud.crop(&p.bounds);
-        if cloud.is_empty() {
-            return Err(TrainError::Invalid(
-                "the observation has no point inside the workspace".into(),
-            ));
-        }
-        let cube = cloud.to_cube(&p.bounds);
+        let cube = self.workspace_cloud(cloud)?;
         let prompt = p.tokenizer.encode(instruction)?;
         let (pixels1, views1) = p.views(&cube)?;
         let (_, maps1, coarse) = self.pass(&pixels1, &prompt)?;

@@ -141,6 +141,15 @@ impl TrainConfig {
         }
     }
 
+    /// Whether step `step` trains grounding (every step of stage 1; every
+    /// `grounding_every`-th of stage 2).
+    fn is_grounding_step(&self, step: usize) -> bool {
+        self.stage == Stage::Grounding
+            || self
+                .grounding_every
+                .is_some_and(|k| (step + 1).is_multiple_of(k))
+    }
+
     fn check(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Invalid(m));
         if self.tasks.is_empty() && self.stage == Stage::Actions {
@@ -276,39 +285,29 @@ fn grounding_items(
     Ok(items)
 }
 
-/// Where a run's samples come from.
-enum Source {
-    Demos(Dataset),
-    Scenes,
-}
-
 /// One step's batch.
 enum Work {
     Actions(Batch),
     Grounding(GroundingBatch),
 }
 
-fn make_batch(source: &Source, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Work> {
-    match source {
-        Source::Demos(_)
-            if cfg
-                .grounding_every
-                .is_some_and(|k| (step + 1).is_multiple_of(k)) =>
-        {
-            Ok(Work::Grounding(GroundingBatch::stack(&grounding_items(
-                prep, cfg, step,
-            )?)?))
-        }
-        Source::Demos(data) => {
+/// The batch of step `step`; `demos` is `None` only in stage 1, which never reads it.
+fn make_batch(
+    demos: Option<&Dataset>,
+    prep: &Preparer,
+    cfg: &TrainConfig,
+    step: usize,
+) -> Result<Work> {
+    match demos {
+        Some(data) if !cfg.is_grounding_step(step) => {
             let items = (0..cfg.batch)
                 .map(|i| make_item(data, prep, cfg.seed, step, i))
                 .collect::<Result<Vec<_>>>()?;
             Ok(Work::Actions(Batch::stack(&items)?))
         }
-        Source::Scenes => {
-            let items = grounding_items(prep, cfg, step)?;
-            Ok(Work::Grounding(GroundingBatch::stack(&items)?))
-        }
+        _ => Ok(Work::Grounding(GroundingBatch::stack(&grounding_items(
+            prep, cfg, step,
+        )?)?)),
     }
 }
 
@@ -615,9 +614,9 @@ pub fn train(
         serde_json::to_string_pretty(cfg).unwrap_or_default(),
     )
     .map_err(|e| TrainError::io(&cfg_path, e))?;
-    let source = match cfg.stage {
-        Stage::Actions => Source::Demos(Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?),
-        Stage::Grounding => Source::Scenes,
+    let demos = match cfg.stage {
+        Stage::Actions => Some(Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?),
+        Stage::Grounding => None,
     };
     let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;
     let mut metrics = read_metrics(run, state.step)?;
@@ -638,13 +637,10 @@ pub fn train(
         let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Work>)>(2 * workers);
         for w in 0..workers {
             let tx = tx.clone();
-            let (source, prep) = (&source, &prep);
+            let (demos, prep) = (demos.as_ref(), &prep);
             scope.spawn(move || {
                 for step in (first + w..cfg.steps).step_by(workers) {
-                    if tx
-                        .send((step, make_batch(source, prep, cfg, step)))
-                        .is_err()
-                    {
+                    if tx.send((step, make_batch(demos, prep, cfg, step))).is_err() {
                         break;
                     }
                 }

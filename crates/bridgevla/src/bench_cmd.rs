@@ -143,8 +143,7 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
             "calls": calls,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
         });
-        std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::write_json(path, &json)?;
     }
     Ok(())
 }
@@ -201,8 +200,7 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
             "p99_s": p99,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
         });
-        std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::write_json(path, &json)?;
     }
     Ok(())
 }

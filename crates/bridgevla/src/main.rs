@@ -26,6 +26,13 @@ fn keep_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
+/// Writes `value` as pretty JSON (and a final newline) to `path`.
+fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    use anyhow::Context;
+    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
 /// BridgeVLA: a 3D vision-language-action policy (point cloud -> three orthographic
 /// views -> vision-language model -> heatmaps -> 6-DoF keyframe action).
 #[derive(Debug, Parser)]

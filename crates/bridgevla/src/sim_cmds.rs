@@ -138,8 +138,7 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
         args.out.display()
     );
     if let Some(path) = &args.report {
-        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("cannot write report {}", path.display()))?;
+        crate::write_json(path, &report)?;
         println!("report -> {}", path.display());
     }
     Ok(())

@@ -301,8 +301,7 @@ fn run_evaluation(
     pb.finish_and_clear();
     print_report(&report);
     if let Some(path) = json {
-        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::write_json(path, &report)?;
         println!("results -> {}", path.display());
         if let (Some(dir), Agent::Model(_)) = (&pictures, agent) {
             println!("views and predicted heatmaps per task -> {}", dir.display());
@@ -379,8 +378,7 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
             r.error_mm
         );
         if let Some(path) = &args.json {
-            std::fs::write(path, serde_json::to_string_pretty(&r)? + "\n")
-                .with_context(|| format!("cannot write {}", path.display()))?;
+            crate::write_json(path, &r)?;
         }
         return Ok(());
     }
@@ -423,8 +421,7 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         }
     }
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::write_json(path, &report)?;
         println!("results -> {}", path.display());
     }
     Ok(())
