@@ -86,7 +86,7 @@ pub struct TrainConfig {
     pub init: Option<PathBuf>,
     /// In stage 2, make every `k`-th step a grounding step (as in stage 1), so that
     /// fine-tuning keeps the grounding (without it, 800 steps at lr 1e-3 took the
-    /// grounding accuracy of a stage-1 model from 52 % to chance).
+    /// grounding accuracy of a stage-1 model from 48.5 % right objects to chance).
     #[serde(default)]
     pub grounding_every: Option<usize>,
 }
