@@ -67,6 +67,14 @@ pub struct BridgeVlaConfig {
     /// regression baseline of its table 1).
     #[serde(default)]
     pub translation: TranslationHead,
+    /// Added to every attention logit whose key is a prompt token, in every layer.
+    /// Hundreds of image tokens against ten prompt tokens: a freshly initialised model
+    /// spreads each image token's attention so evenly that the instruction hardly
+    /// reaches it, and grounding a colour word is learnt slowly. +3 gives the prompt
+    /// about half of the attention at initialisation. 0 is PaliGemma exactly (the
+    /// pre-trained backbone, which has learnt where to look).
+    #[serde(default)]
+    pub text_attention_bias: f32,
 }
 
 /// The translation output of each pass.
@@ -103,6 +111,7 @@ impl Default for BridgeVlaConfig {
             freeze_vision: true,
             freeze_embeddings: true,
             translation: TranslationHead::Heatmap,
+            text_attention_bias: 0.0,
         }
     }
 }
@@ -313,6 +322,12 @@ impl PaliGemmaConfig {
             return bad(format!(
                 "projection_dim {} must equal text hidden_size {}",
                 self.projection_dim, t.hidden_size
+            ));
+        }
+        let bias = self.bridgevla.text_attention_bias;
+        if !bias.is_finite() || bias.abs() > 30.0 {
+            return bad(format!(
+                "bridgevla.text_attention_bias {bias} must be a finite number within +-30"
             ));
         }
         for (name, id) in [

@@ -69,7 +69,7 @@ impl PaliGemma {
     /// The last hidden state `[B, V * T + L, D]` for images `[B, V, C, H, W]` (pixel
     /// values in [-1, 1]) and one token list per sample (from [`crate::PromptTokenizer::encode`]).
     /// Shorter prompts are padded at the end; padding is masked out of attention, and
-    /// its hidden states are meaningless.
+    /// its hidden states are meaningless. Prompt keys get `text_attention_bias`.
     pub fn forward(&self, pixels: &Tensor, prompts: &[Vec<u32>]) -> Result<Tensor> {
         let (b, v, c, h, wd) = pixels.dims5()?;
         let vc = &self.config.vision;
@@ -92,6 +92,7 @@ impl PaliGemma {
                 "every prompt is empty (it needs at least bos)".into(),
             ));
         }
+        let text_bias = self.config.bridgevla.text_attention_bias;
         let mut ids = Vec::with_capacity(b * longest);
         let mut bias = Vec::with_capacity(b * (v * vc.num_patches() + longest));
         for p in prompts {
@@ -105,7 +106,8 @@ impl PaliGemma {
                 self.config.pad_token_id,
                 longest - p.len(),
             ));
-            bias.extend(std::iter::repeat_n(0f32, v * vc.num_patches() + p.len()));
+            bias.extend(std::iter::repeat_n(0f32, v * vc.num_patches()));
+            bias.extend(std::iter::repeat_n(text_bias, p.len()));
             bias.extend(std::iter::repeat_n(-1e9f32, longest - p.len()));
         }
         let device = pixels.device();
@@ -116,7 +118,7 @@ impl PaliGemma {
             .reshape((b, v * vc.num_patches(), self.config.text.hidden_size))?;
         let embeds = Tensor::cat(&[&images, &text], 1)?;
         let padded = prompts.iter().any(|p| p.len() < longest);
-        let key_bias = if padded {
+        let key_bias = if padded || text_bias != 0.0 {
             Some(Tensor::from_vec(
                 bias,
                 (b, 1, 1, v * vc.num_patches() + longest),
@@ -149,5 +151,47 @@ impl PaliGemma {
 
     pub fn dtype(&self) -> DType {
         self.gemma.dtype()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::{BridgeVla, preset::preset};
+    use candle_core::{Device, Tensor};
+
+    /// The prompt bias reaches the image tokens (and only changes the output when set),
+    /// and a bias that is not a finite number is refused.
+    #[test]
+    fn text_attention_bias_changes_what_image_tokens_see() {
+        let device = Device::Cpu;
+        let mut config = preset("tiny").unwrap();
+        let size = config.vision.image_size;
+        let pixels = Tensor::randn(0f32, 0.5, (1, 3, 3, size, size), &device).unwrap();
+        let prompt = vec![vec![config.bos_token_id, 100, 101, 102]];
+        let image_tokens = 3 * config.vision.num_patches();
+        let hidden = |bias: f32| {
+            let mut c = config.clone();
+            c.bridgevla.text_attention_bias = bias;
+            let (model, _) = BridgeVla::random(&c, 7, &device, false).unwrap();
+            let h = model.backbone().forward(&pixels, &prompt).unwrap();
+            h.narrow(1, 0, image_tokens).unwrap()
+        };
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let (none, again, biased) = (hidden(0.0), hidden(0.0), hidden(3.0));
+        assert_eq!(diff(&none, &again), 0.0);
+        assert!(diff(&none, &biased) > 1e-3, "{}", diff(&none, &biased));
+
+        config.bridgevla.text_attention_bias = f32::NAN;
+        let e = config.validate().unwrap_err().to_string();
+        assert!(e.contains("text_attention_bias NaN"), "{e}");
     }
 }

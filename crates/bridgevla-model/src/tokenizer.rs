@@ -59,8 +59,6 @@ pub const BYTE_UNK: u32 = 3;
 pub const BYTE_OFFSET: u32 = 4;
 /// The `<image>` placeholder.
 pub const BYTE_IMAGE: u32 = BYTE_OFFSET + 256;
-/// Vocabulary size of the byte-level tokenizer.
-pub const BYTE_VOCAB: usize = BYTE_IMAGE as usize + 1;
 
 /// GPT-2's reversible byte -> printable character map (what `ByteLevel` uses).
 fn byte_chars() -> Vec<char> {
@@ -82,11 +80,31 @@ fn byte_chars() -> Vec<char> {
     chars
 }
 
-/// A tokenizer with one token per byte (no merges): handles any text, needs no
-/// training, and writes a standard `tokenizer.json`.
-pub fn byte_level_tokenizer() -> Result<Tokenizer> {
-    let mut vocab: HashMap<String, u32> = HashMap::new();
+/// Words the small presets' tokenizer keeps whole: the benchmark's instructions and
+/// grounding phrases, and common words of tabletop instructions.
+pub const INSTRUCTION_WORDS: &[&str] = &[
+    "a", "after", "an", "and", "back", "ball", "basket", "behind", "below", "bin", "black",
+    "block", "blue", "bottle", "bottom", "bowl", "box", "brown", "button", "cabinet", "can",
+    "chicken", "close", "coffee", "colored", "coloured", "cover", "cube", "cup", "cupboard",
+    "cyan", "cylinder", "disc", "door", "down", "drag", "drawer", "first", "from", "front", "gray",
+    "green", "grey", "grill", "grip", "gripper", "grasp", "handle", "in", "inside", "into", "is",
+    "it", "jar", "left", "lid", "lift", "lower", "magenta", "middle", "move", "mug", "mustard",
+    "navy", "near", "next", "object", "of", "off", "olive", "on", "one", "onto", "open", "orange",
+    "over", "peg", "pick", "pink", "place", "plate", "press", "pull", "purple", "push", "put",
+    "red", "remove", "right", "ring", "rotate", "second", "shelf", "slide", "soup", "spam",
+    "spoke", "square", "stack", "steak", "stick", "sugar", "table", "take", "tap", "target",
+    "that", "the", "then", "to", "top", "towards", "turn", "under", "until", "up", "upper", "use",
+    "white", "with", "yellow",
+];
 
+/// The small presets' tokenizer: byte-level (any text encodes, one token per byte at
+/// worst) with merges that spell each of [`INSTRUCTION_WORDS`] as one token, so that
+/// "push the red button" is 4 tokens, not 19 bytes. A model trained from scratch then
+/// binds a colour word to the image in its first layer instead of first assembling the
+/// word from bytes. Every word gets a leading space (`Ġ`), the only place a merge can
+/// start, so merges never compete. Writes a standard `tokenizer.json`.
+pub fn instruction_tokenizer() -> Result<Tokenizer> {
+    let mut vocab: HashMap<String, u32> = HashMap::new();
     for (name, id) in [
         ("<pad>", BYTE_PAD),
         ("<eos>", BYTE_EOS),
@@ -95,22 +113,28 @@ pub fn byte_level_tokenizer() -> Result<Tokenizer> {
     ] {
         vocab.insert(name.to_string(), id);
     }
-    for (b, c) in byte_chars().into_iter().enumerate() {
+    let chars = byte_chars();
+    for (b, c) in chars.iter().enumerate() {
         vocab.insert(c.to_string(), BYTE_OFFSET + b as u32);
     }
     vocab.insert("<image>".to_string(), BYTE_IMAGE);
+    let merges = word_merges(&chars);
+    for (left, right) in &merges {
+        let id = vocab.len() as u32;
+        vocab.insert(format!("{left}{right}"), id);
+    }
     let bpe = BPE::builder()
         .vocab_and_merges(
             vocab
                 .into_iter()
                 .collect::<tokenizers::models::bpe::Vocab>(),
-            vec![],
+            merges,
         )
         .unk_token("<unk>".to_string())
         .build()
         .map_err(|e| ModelError::Tokenizer(e.to_string()))?;
     let mut tok = Tokenizer::new(bpe);
-    tok.with_pre_tokenizer(Some(ByteLevel::new(false, false, false)));
+    tok.with_pre_tokenizer(Some(ByteLevel::new(true, false, false)));
     tok.with_decoder(Some(decoders::byte_level::ByteLevel::default()));
     let specials =
         ["<pad>", "<eos>", "<bos>", "<unk>", "<image>"].map(|t| AddedToken::from(t, true));
@@ -119,17 +143,58 @@ pub fn byte_level_tokenizer() -> Result<Tokenizer> {
     Ok(tok)
 }
 
+/// The merges that grow `Ġ` + word one byte at a time, each new prefix once, in the
+/// order of [`INSTRUCTION_WORDS`].
+fn word_merges(chars: &[char]) -> Vec<(String, String)> {
+    let space = chars[b' ' as usize];
+    let mut known = std::collections::HashSet::new();
+    let mut merges = Vec::new();
+    for word in INSTRUCTION_WORDS {
+        let mut prefix = space.to_string();
+        for b in word.bytes() {
+            let c = chars[b as usize].to_string();
+            let next = format!("{prefix}{c}");
+            if known.insert(next.clone()) {
+                merges.push((prefix, c));
+            }
+            prefix = next;
+        }
+    }
+    merges
+}
+
+/// Vocabulary size of [`instruction_tokenizer`].
+pub fn instruction_vocab_size() -> usize {
+    BYTE_IMAGE as usize + 1 + word_merges(&byte_chars()).len()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn byte_tokenizer_maps_bytes_and_round_trips_through_json() {
-        let tok = byte_level_tokenizer().unwrap();
-        let ids = tok.encode("Hi é\n", false).unwrap().get_ids().to_vec();
-        let expect: Vec<u32> = "Hi é\n".bytes().map(|b| BYTE_OFFSET + b as u32).collect();
-        assert_eq!(ids, expect);
+    fn instruction_words_are_one_token_and_other_text_falls_back_to_bytes() {
+        let tok = instruction_tokenizer().unwrap();
+        assert_eq!(tok.get_vocab_size(true), instruction_vocab_size());
+        let ids = |text: &str| tok.encode(text, false).unwrap().get_ids().to_vec();
+        // Each listed word is one token, at the start of the text or after a space.
+        for word in INSTRUCTION_WORDS {
+            assert_eq!(ids(word).len(), 1, "{word}");
+            assert_eq!(ids(&format!("the {word}")).len(), 2, "{word}");
+        }
+        assert_eq!(ids("push the red button\n").len(), 5);
+        // Unlisted text: bytes (with the leading space every text gets), a listed
+        // word's prefix where one matches.
+        let bytes: Vec<u32> = " zebra é".bytes().map(|b| BYTE_OFFSET + b as u32).collect();
+        assert_eq!(ids("zebra é"), bytes);
+        assert_eq!(ids("blocks").len(), 2);
+        assert_eq!(
+            tok.decode(&ids("push the zebra"), true).unwrap().trim(),
+            "push the zebra"
+        );
         assert_eq!(tok.token_to_id("<image>"), Some(BYTE_IMAGE));
+        assert_eq!(tok.token_to_id("<bos>"), Some(BYTE_BOS));
+
         let dir = std::env::temp_dir().join(format!("bridgevla-tok-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("tokenizer.json");
@@ -138,8 +203,11 @@ mod tests {
         let p = PromptTokenizer::from_file(&path, &cfg).unwrap();
         let ids = p.encode("open the drawer").unwrap();
         assert_eq!(ids[0], cfg.bos_token_id);
-        assert_eq!(*ids.last().unwrap(), BYTE_OFFSET + b'\n' as u32);
-        assert_eq!(ids.len(), 1 + "open the drawer\n".len());
+        assert_eq!(
+            ids[1..],
+            tok.encode("open the drawer\n", false).unwrap().get_ids()[..]
+        );
+        assert_eq!(ids.len(), 5);
         std::fs::remove_dir_all(&dir).ok();
         let e =
             PromptTokenizer::from_file(Path::new("/nonexistent/tokenizer.json"), &cfg).unwrap_err();

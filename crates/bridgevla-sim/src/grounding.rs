@@ -25,6 +25,8 @@ const TEMPLATES: [&str; 3] = ["the {c} {n}", "{c} {n}", "the {n} that is {c}"];
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundedObject {
     pub phrase: String,
+    /// The colour's name in [`COLOURS`] (`None` for the gripper).
+    pub colour: Option<&'static str>,
     pub centre: Vec3,
 }
 
@@ -128,6 +130,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         );
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
+            colour: Some(COLOURS[colour].0),
             centre,
         });
     }
@@ -154,11 +157,13 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         gripper.close(&mut scene);
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
+            colour: Some(COLOURS[colour].0),
             centre,
         });
     }
     objects.push(GroundedObject {
         phrase: "the gripper".to_string(),
+        colour: None,
         centre: pose.translation,
     });
     Ok(GroundingScene {

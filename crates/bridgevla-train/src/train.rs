@@ -20,7 +20,7 @@ use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
 use bridgevla_geom::WorldPoint;
 use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
-use bridgevla_model::tokenizer::byte_level_tokenizer;
+use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::weights::LoadedParams;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
 use bridgevla_model::{Translation, TranslationHead};
@@ -365,7 +365,7 @@ fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     }
     let mut config = preset::preset(&cfg.preset)?;
     config.bridgevla.translation = cfg.translation;
-    let tokenizer = byte_level_tokenizer()?;
+    let tokenizer = instruction_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
         return Err(TrainError::Invalid(format!(
             "preset {} has a vocabulary of {} tokens; training from scratch needs the byte-level one ({})",

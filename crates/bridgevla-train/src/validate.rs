@@ -181,6 +181,10 @@ pub struct GroundingReport {
     pub right_object: f64,
     /// Mean distance of the guess to the named object's centre (mm).
     pub error_mm: f64,
+    /// `right_object` over the questions whose colour no other object in the scene has
+    /// (the colour word alone names the object), and how many of the scenes those are.
+    pub right_object_unique_colour: f64,
+    pub unique_colour_scenes: usize,
 }
 
 /// Asks about one object (in turn) in each of `scenes` held-out labelled scenes.
@@ -200,6 +204,9 @@ pub fn grounding_accuracy(
             let scene = grounding_scene(held_out_scene_seed(i), camera_size)?;
             let asked = i % scene.objects.len();
             let centre = scene.objects[asked].centre;
+            let colour = scene.objects[asked].colour;
+            let unique_colour = colour.is_some()
+                && scene.objects.iter().filter(|o| o.colour == colour).count() == 1;
             let found = policy
                 .locate(fused_cloud(&scene.cameras)?, &scene.objects[asked].phrase)?
                 .0;
@@ -213,9 +220,10 @@ pub fn grounding_accuracy(
                         .total_cmp(&found.distance(b.1.centre))
                 })
                 .map_or(asked, |(k, _)| k);
-            Ok((found.distance(centre), nearest == asked))
+            Ok((found.distance(centre), nearest == asked, unique_colour))
         })
-        .collect::<Result<Vec<(f32, bool)>>>()?;
+        .collect::<Result<Vec<(f32, bool, bool)>>>()?;
+    let unique: Vec<_> = scored.iter().filter(|s| s.2).collect();
     Ok(GroundingReport {
         scenes,
         hits: mean(
@@ -225,6 +233,8 @@ pub fn grounding_accuracy(
         ),
         right_object: mean(scored.iter().map(|s| f64::from(u8::from(s.1)))),
         error_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.0))),
+        right_object_unique_colour: mean(unique.iter().map(|s| f64::from(u8::from(s.1)))),
+        unique_colour_scenes: unique.len(),
     })
 }
 

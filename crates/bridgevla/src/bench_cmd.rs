@@ -1,7 +1,7 @@
 //! `bridgevla bench`: measured numbers a user can reproduce.
 
 use anyhow::{Context, Result};
-use bridgevla_model::tokenizer::byte_level_tokenizer;
+use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
 use bridgevla_sim::Env;
 use bridgevla_train::Policy;
@@ -160,7 +160,7 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
         None => {
             let config = preset::preset(&args.preset)?;
             let (model, _) = BridgeVla::random(&config, 0, &device, false)?;
-            let tokenizer = PromptTokenizer::new(byte_level_tokenizer()?, &config);
+            let tokenizer = PromptTokenizer::new(instruction_tokenizer()?, &config);
             Policy::new(model, tokenizer, &device)?
         }
     };

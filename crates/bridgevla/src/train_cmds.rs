@@ -371,10 +371,13 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
     if let Some(scenes) = args.grounding_scenes {
         let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
         println!(
-            "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object, mean error {:.1} mm",
+            "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object \
+             ({:.1}% of the {} whose colour alone names it), mean error {:.1} mm",
             r.scenes,
             100.0 * r.hits,
             100.0 * r.right_object,
+            100.0 * r.right_object_unique_colour,
+            r.unique_colour_scenes,
             r.error_mm
         );
         if let Some(path) = &args.json {

@@ -4,7 +4,7 @@ use bridgevla_geom::{Heatmap, PixelCoord};
 use bridgevla_model::BridgeVla;
 use bridgevla_model::PromptTokenizer;
 use bridgevla_model::loss::{ActionTargets, Losses, bridgevla_loss, heatmap_loss};
-use bridgevla_model::tokenizer::byte_level_tokenizer;
+use bridgevla_model::tokenizer::instruction_tokenizer;
 use candle_core::{Device, Tensor};
 
 /// Random views, prompts, Gaussian heatmap targets and action labels for `b` samples.
@@ -21,7 +21,7 @@ pub fn batch(model: &BridgeVla, b: usize, device: &Device) -> Batch {
     let c = model.config();
     let size = c.vision.image_size;
     let pixels = Tensor::randn(0f32, 0.5, (b, 3, 3, size, size), device).unwrap();
-    let tok = PromptTokenizer::new(byte_level_tokenizer().unwrap(), c);
+    let tok = PromptTokenizer::new(instruction_tokenizer().unwrap(), c);
     let words = [
         "put the red block in the green plate",
         "open the top drawer",
