@@ -176,19 +176,13 @@ mod tests {
             let h = model.backbone().forward(&pixels, &prompt).unwrap();
             h.narrow(1, 0, image_tokens).unwrap()
         };
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+        let diff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f32> {
+            (a - b)?.abs()?.max_all()?.to_scalar()
         };
         let (none, again, biased) = (hidden(0.0), hidden(0.0), hidden(3.0));
-        assert_eq!(diff(&none, &again), 0.0);
-        assert!(diff(&none, &biased) > 1e-3, "{}", diff(&none, &biased));
+        assert_eq!(diff(&none, &again).unwrap(), 0.0);
+        let changed = diff(&none, &biased).unwrap();
+        assert!(changed > 1e-3, "{changed}");
 
         config.bridgevla.text_attention_bias = f32::NAN;
         let e = config.validate().unwrap_err().to_string();
