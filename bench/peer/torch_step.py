@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Peer benchmark: the `small` (or `tiny`) preset's network in PyTorch, timed on the same shapes
-as `cargo bench -p bridgevla-model` (batch 8, three views, a 38-token prompt; a training step is
+as `bridgevla bench --training` (batch 8, three views, place_block_in_plate's first instruction
+through the preset's tokenizer.json, so both sides see the same prompt length; a training step is
 pass 1 + pass 2 forward, heatmap CE on both, action-head CE, backward, AdamW).
 
 The backbone is transformers' PaliGemma built from the preset's config.json (the same
@@ -19,10 +20,13 @@ import time
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from tokenizers import Tokenizer
 from transformers import PaliGemmaConfig, PaliGemmaForConditionalGeneration
 
 torch.set_num_threads(2)
-BATCH, VIEWS, PROMPT = 8, 3, 38
+BATCH, VIEWS = 8, 3
+# What `bridgevla bench --training --task place_block_in_plate` encodes (bos + text + "\n").
+INSTRUCTION = "place the red block in the cyan plate"
 
 
 class Mlp(nn.Module):
@@ -79,7 +83,8 @@ def main(preset_dir):
     opt = torch.optim.AdamW(params, lr=1e-4)
     pixels = torch.randn(BATCH * VIEWS, 3, vc.image_size, vc.image_size) * 0.5
     n_img = VIEWS * g * g
-    ids = torch.cat([torch.full((BATCH, n_img), config.image_token_index), torch.full((BATCH, PROMPT), 40)], 1)
+    prompt = 1 + len(Tokenizer.from_file(f"{preset_dir}/tokenizer.json").encode(INSTRUCTION + "\n", add_special_tokens=False).ids)
+    ids = torch.cat([torch.full((BATCH, n_img), config.image_token_index), torch.full((BATCH, prompt), 40)], 1)
     ids[:, n_img] = config.bos_token_id
     zeros = torch.zeros_like(ids)
     target = torch.softmax(torch.randn(BATCH * VIEWS, (g * vc.patch_size) ** 2), -1)
