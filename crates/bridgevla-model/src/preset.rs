@@ -12,8 +12,12 @@ pub const PRESETS: &[&str] = &["paligemma-3b-pt-224", "small", "tiny"];
 /// finds the named object 72 % of the time with it, 49 % without.
 const TEXT_ATTENTION_BIAS: f32 = 3.0;
 
-/// A small model with the byte-level tokenizer, trained from scratch (nothing frozen).
-fn byte_level(vision: VisionConfig, text: TextConfig, head_hidden: [usize; 2]) -> PaliGemmaConfig {
+/// A small model with the instruction tokenizer, trained from scratch (nothing frozen).
+fn from_scratch(
+    vision: VisionConfig,
+    text: TextConfig,
+    head_hidden: [usize; 2],
+) -> PaliGemmaConfig {
     PaliGemmaConfig {
         projection_dim: text.hidden_size,
         vision,
@@ -38,7 +42,7 @@ pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
     Ok(match name {
         "paligemma-3b-pt-224" => PaliGemmaConfig::paligemma_3b_pt_224(),
         // 112 px views, 8x8 tokens each.
-        "small" => byte_level(
+        "small" => from_scratch(
             VisionConfig {
                 hidden_size: 128,
                 intermediate_size: 256,
@@ -63,7 +67,7 @@ pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
             [256, 128],
         ),
         // 28 px views, 2x2 tokens each.
-        "tiny" => byte_level(
+        "tiny" => from_scratch(
             VisionConfig {
                 hidden_size: 32,
                 intermediate_size: 64,
@@ -96,7 +100,7 @@ pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
     })
 }
 
-/// Writes a preset's `config.json` and, for the byte-level presets, its
+/// Writes a preset's `config.json` and, for the presets trained from scratch, its
 /// `tokenizer.json` into `dir`. Returns the files written.
 pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
     let config = preset(name)?;

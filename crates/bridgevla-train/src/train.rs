@@ -368,7 +368,7 @@ fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let tokenizer = instruction_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
         return Err(TrainError::Invalid(format!(
-            "preset {} has a vocabulary of {} tokens; training from scratch needs the byte-level one ({})",
+            "preset {} has a vocabulary of {} tokens; training from scratch needs the instruction tokenizer's ({})",
             cfg.preset,
             config.text.vocab_size,
             tokenizer.get_vocab_size(true)
