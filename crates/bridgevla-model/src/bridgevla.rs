@@ -173,6 +173,13 @@ impl BridgeVla {
         &self.config
     }
 
+    /// Whether prompts carry the gripper state (see
+    /// [`crate::BridgeVlaConfig::gripper_state_prompt`]): a convention of how the
+    /// network is fed, not of its weights, so fine-tuning may choose it.
+    pub fn set_gripper_state_prompt(&mut self, on: bool) {
+        self.config.bridgevla.gripper_state_prompt = on;
+    }
+
     pub fn backbone(&self) -> &PaliGemma {
         &self.backbone
     }

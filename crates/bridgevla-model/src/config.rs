@@ -75,6 +75,23 @@ pub struct BridgeVlaConfig {
     /// pre-trained backbone, which has learnt where to look).
     #[serde(default)]
     pub text_attention_bias: f32,
+    /// Append the gripper's current state to the prompt ("... . gripper open" or
+    /// "... . gripper closed"; [`prompt_text`]). The reference feeds no robot state
+    /// (false, the default): its pre-trained backbone reads the step of a task from the
+    /// views. A small model trained on ten demos does not: with a block in the gripper it
+    /// goes back for the block, and the held block is a few pixels in 112-px views.
+    #[serde(default)]
+    pub gripper_state_prompt: bool,
+}
+
+/// The prompt for `instruction` when the gripper is open (`gripper_open`) or closed,
+/// under `config`'s [`BridgeVlaConfig::gripper_state_prompt`].
+pub fn prompt_text(config: &BridgeVlaConfig, instruction: &str, gripper_open: bool) -> String {
+    if !config.gripper_state_prompt {
+        return instruction.to_string();
+    }
+    let state = if gripper_open { "open" } else { "closed" };
+    format!("{instruction}. gripper {state}")
 }
 
 /// The translation output of each pass.
@@ -112,6 +129,7 @@ impl Default for BridgeVlaConfig {
             freeze_embeddings: true,
             translation: TranslationHead::Heatmap,
             text_attention_bias: 0.0,
+            gripper_state_prompt: false,
         }
     }
 }
@@ -418,6 +436,28 @@ mod tests {
         let c = PaliGemmaConfig::from_json(ORIGINAL_3B).unwrap();
         assert_eq!(c, PaliGemmaConfig::paligemma_3b_pt_224());
         assert_eq!(c.vision.num_patches(), 256);
+    }
+
+    #[test]
+    fn the_gripper_state_enters_the_prompt_only_when_asked() {
+        let mut c = BridgeVlaConfig::default();
+        assert_eq!(prompt_text(&c, "open the drawer", false), "open the drawer");
+        c.gripper_state_prompt = true;
+        assert_eq!(
+            prompt_text(&c, "open the drawer", true),
+            "open the drawer. gripper open"
+        );
+        assert_eq!(
+            prompt_text(&c, "open the drawer", false),
+            "open the drawer. gripper closed"
+        );
+        // Older checkpoints' config.json has no such field: off.
+        let mut old: serde_json::Value =
+            serde_json::from_str(&PaliGemmaConfig::paligemma_3b_pt_224().to_json()).unwrap();
+        let fields = old["bridgevla"].as_object_mut().unwrap();
+        assert!(fields.remove("gripper_state_prompt").is_some());
+        let back = PaliGemmaConfig::from_json(&old.to_string()).unwrap();
+        assert!(!back.bridgevla.gripper_state_prompt);
     }
 
     #[test]

@@ -21,7 +21,9 @@ pub mod tokenizer;
 pub mod weights;
 
 pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs, Translation};
-pub use config::{BridgeVlaConfig, PaliGemmaConfig, TextConfig, TranslationHead, VisionConfig};
+pub use config::{
+    BridgeVlaConfig, PaliGemmaConfig, TextConfig, TranslationHead, VisionConfig, prompt_text,
+};
 pub use error::ModelError;
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;

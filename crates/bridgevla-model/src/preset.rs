@@ -33,6 +33,7 @@ fn from_scratch(
             freeze_embeddings: false,
             translation: crate::TranslationHead::Heatmap,
             text_attention_bias: TEXT_ATTENTION_BIAS,
+            gripper_state_prompt: false,
         },
     }
 }

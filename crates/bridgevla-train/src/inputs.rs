@@ -12,7 +12,7 @@ use bridgevla_geom::{
     Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, Renderer, RigidAugmentation,
     RotationBins, ViewImage, World, WorldPoint, Zoom,
 };
-use bridgevla_model::{PaliGemma, PaliGemmaConfig, PromptTokenizer};
+use bridgevla_model::{BridgeVlaConfig, PaliGemma, PaliGemmaConfig, PromptTokenizer, prompt_text};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -47,6 +47,8 @@ pub struct Preparer {
     pub augmentation: RigidAugmentation,
     pub bins: RotationBins,
     pub tokenizer: PromptTokenizer,
+    /// How prompts are written (the gripper state or not).
+    pub prompt_config: BridgeVlaConfig,
     pub device: Device,
 }
 
@@ -62,8 +64,16 @@ impl Preparer {
             augmentation: RigidAugmentation::default(),
             bins: RotationBins::new(config.bridgevla.rotation_bins)?,
             tokenizer,
+            prompt_config: config.bridgevla.clone(),
             device: device.clone(),
         })
+    }
+
+    /// The tokens of `instruction` for an observation whose gripper is open or closed.
+    pub fn prompt(&self, instruction: &str, gripper_open: bool) -> Result<Vec<u32>> {
+        Ok(self
+            .tokenizer
+            .encode(&prompt_text(&self.prompt_config, instruction, gripper_open))?)
     }
 
     /// The views of a cube-space cloud as pixel values `[V, 3, S, S]`, and the images.
@@ -122,7 +132,7 @@ impl Preparer {
             rotation,
             gripper: u32::from(sample.target.gripper_open),
             collision: u32::from(sample.target.ignore_collisions),
-            prompt: self.tokenizer.encode(&sample.instruction)?,
+            prompt: self.prompt(&sample.instruction, sample.gripper_open)?,
         })
     }
 }
@@ -222,5 +232,34 @@ impl Batch {
             collision: items.iter().map(|i| i.collision).collect(),
             prompts: items.iter().map(|i| i.prompt.clone()).collect(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bridgevla_model::preset::preset;
+    use bridgevla_model::tokenizer::instruction_tokenizer;
+
+    fn preparer(gripper_state_prompt: bool) -> Preparer {
+        let mut config = preset("tiny").unwrap();
+        config.bridgevla.gripper_state_prompt = gripper_state_prompt;
+        let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
+        Preparer::new(&config, tokenizer, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn prompts_carry_the_gripper_state_when_configured() {
+        let plain = preparer(false);
+        let words = plain.tokenizer.encode("close the jar").unwrap();
+        assert_eq!(plain.prompt("close the jar", true).unwrap(), words);
+        assert_eq!(plain.prompt("close the jar", false).unwrap(), words);
+        let with_state = preparer(true);
+        let open = with_state.prompt("close the jar", true).unwrap();
+        let closed = with_state.prompt("close the jar", false).unwrap();
+        assert_ne!(open, closed);
+        // The instruction comes first, unchanged (the state is appended).
+        assert!(open.len() > words.len() && closed.len() > words.len());
+        assert_eq!(open[..words.len() - 1], words[..words.len() - 1]);
     }
 }

@@ -102,14 +102,24 @@ impl Policy {
 
     /// The action for `observation` under `instruction`.
     pub fn act(&self, observation: &Observation, instruction: &str) -> Result<Prediction> {
-        self.act_on_cloud(fused_cloud(&observation.cameras)?, instruction)
+        self.act_on_cloud(
+            fused_cloud(&observation.cameras)?,
+            instruction,
+            observation.gripper_open,
+        )
     }
 
-    /// The action for a fused world-frame cloud (cropped to the workspace here).
-    pub fn act_on_cloud(&self, cloud: PointCloud<World>, instruction: &str) -> Result<Prediction> {
+    /// The action for a fused world-frame cloud (cropped to the workspace here) seen
+    /// with the gripper open (`gripper_open`) or closed.
+    pub fn act_on_cloud(
+        &self,
+        cloud: PointCloud<World>,
+        instruction: &str,
+        gripper_open: bool,
+    ) -> Result<Prediction> {
         let p = &self.preparer;
         let cube = self.workspace_cloud(cloud)?;
-        let prompt = p.tokenizer.encode(instruction)?;
+        let prompt = p.prompt(instruction, gripper_open)?;
         let (pixels1, views1) = p.views(&cube)?;
         let (_, maps1, coarse) = self.pass(&pixels1, &prompt)?;
         let zoom = Zoom::around(coarse);

@@ -44,6 +44,8 @@ pub struct Pair {
 pub struct Sample {
     pub cloud: PointCloud<World>,
     pub instruction: String,
+    /// The gripper state at the observation frame.
+    pub gripper_open: bool,
     pub target: Target,
 }
 
@@ -189,6 +191,7 @@ impl Dataset {
         Ok(Sample {
             cloud: self.cloud(pair.episode, pair.observation, bounds)?,
             instruction,
+            gripper_open: frames[pair.observation].gripper_open,
             target: Target {
                 pose: key.gripper_pose,
                 gripper_open: key.gripper_open,

@@ -89,6 +89,11 @@ pub struct TrainConfig {
     /// grounding accuracy of a stage-1 model from 48.5 % right objects to chance).
     #[serde(default)]
     pub grounding_every: Option<usize>,
+    /// Whether prompts carry the gripper state
+    /// ([`bridgevla_model::BridgeVlaConfig::gripper_state_prompt`]); `None` keeps the
+    /// preset's (or the `init` checkpoint's) choice.
+    #[serde(default)]
+    pub gripper_state_prompt: Option<bool>,
 }
 
 fn default_eval_episodes() -> usize {
@@ -130,6 +135,7 @@ impl TrainConfig {
             stage: Stage::Actions,
             init: None,
             grounding_every: None,
+            gripper_state_prompt: None,
         }
     }
 
@@ -339,7 +345,10 @@ impl Learner {
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
-    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    let (mut model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    if let Some(on) = cfg.gripper_state_prompt {
+        model.set_gripper_state_prompt(on);
+    }
     if model.config().bridgevla.translation != cfg.translation {
         return Err(TrainError::Invalid(format!(
             "{} has a {:?} translation head, the run asks for {:?}",
@@ -365,6 +374,9 @@ fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     }
     let mut config = preset::preset(&cfg.preset)?;
     config.bridgevla.translation = cfg.translation;
+    if let Some(on) = cfg.gripper_state_prompt {
+        config.bridgevla.gripper_state_prompt = on;
+    }
     let tokenizer = instruction_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
         return Err(TrainError::Invalid(format!(

@@ -113,7 +113,8 @@ pub fn validate(
         .par_iter()
         .map(|&(k, pair)| {
             let sample = data.sample_pair(pair, 0, &bounds)?;
-            let prediction = policy.act_on_cloud(sample.cloud, &sample.instruction)?;
+            let prediction =
+                policy.act_on_cloud(sample.cloud, &sample.instruction, sample.gripper_open)?;
             let target = sample.target;
             let action = prediction.action;
             let fine_m = action.pose.translation.distance(target.pose.translation);

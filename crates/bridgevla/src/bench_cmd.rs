@@ -75,6 +75,7 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
     let sample = Sample {
         cloud,
         instruction,
+        gripper_open: observation.gripper_open,
         target: Target {
             pose: target.pose,
             gripper_open: target.gripper_open,

@@ -78,6 +78,10 @@ pub struct TrainArgs {
     /// what stage 1 taught.
     #[arg(long, value_name = "K")]
     grounding_every: Option<usize>,
+    /// Append the gripper's state to every prompt ("... . gripper open"), `true` or
+    /// `false` (default: the preset's, or the `--init` checkpoint's, choice).
+    #[arg(long, value_name = "BOOL")]
+    gripper_state_prompt: Option<bool>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -199,6 +203,7 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.translation = args.translation;
     cfg.init = args.init.as_deref().map(absolute).transpose()?;
     cfg.grounding_every = args.grounding_every;
+    cfg.gripper_state_prompt = args.gripper_state_prompt;
     run_training(out, &cfg, false)
 }
 
