@@ -83,7 +83,9 @@ def main(preset_dir):
     opt = torch.optim.AdamW(params, lr=1e-4)
     pixels = torch.randn(BATCH * VIEWS, 3, vc.image_size, vc.image_size) * 0.5
     n_img = VIEWS * g * g
-    prompt = 1 + len(Tokenizer.from_file(f"{preset_dir}/tokenizer.json").encode(INSTRUCTION + "\n", add_special_tokens=False).ids)
+    # The gripper is open in the benchmark's first observation.
+    text = INSTRUCTION + (". gripper open" if raw["bridgevla"].get("gripper_state_prompt") else "")
+    prompt = 1 + len(Tokenizer.from_file(f"{preset_dir}/tokenizer.json").encode(text + "\n", add_special_tokens=False).ids)
     ids = torch.cat([torch.full((BATCH, n_img), config.image_token_index), torch.full((BATCH, prompt), 40)], 1)
     ids[:, n_img] = config.bos_token_id
     zeros = torch.zeros_like(ids)

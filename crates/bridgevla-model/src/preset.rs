@@ -12,6 +12,11 @@ pub const PRESETS: &[&str] = &["paligemma-3b-pt-224", "small", "tiny"];
 /// finds the named object 72 % of the time with it, 49 % without.
 const TEXT_ATTENTION_BIAS: f32 = 3.0;
 
+/// The small presets append the gripper state to prompts (see
+/// [`crate::BridgeVlaConfig::gripper_state_prompt`]): fine-tuned from stage 1 for 2400
+/// steps on six tasks, 55.8 % success against 40.7 % without (25 episodes x 3 seeds).
+const GRIPPER_STATE_PROMPT: bool = true;
+
 /// A small model with the instruction tokenizer, trained from scratch (nothing frozen).
 fn from_scratch(
     vision: VisionConfig,
@@ -33,7 +38,7 @@ fn from_scratch(
             freeze_embeddings: false,
             translation: crate::TranslationHead::Heatmap,
             text_attention_bias: TEXT_ATTENTION_BIAS,
-            gripper_state_prompt: false,
+            gripper_state_prompt: GRIPPER_STATE_PROMPT,
         },
     }
 }

@@ -225,9 +225,9 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     stage2.batch = 2;
     stage2.warmup = 1;
     stage2.grounding_every = Some(2);
-    // Stage 1 never saw the gripper state; fine-tuning turns it on.
-    assert!(!model.config().bridgevla.gripper_state_prompt);
-    stage2.gripper_state_prompt = Some(true);
+    // The small presets put the gripper state in the prompt; a run may turn it off.
+    assert!(model.config().bridgevla.gripper_state_prompt);
+    stage2.gripper_state_prompt = Some(false);
     let run = temp("grounded-run");
     let steps = train(&run, &stage2, false, &Device::Cpu, &mut run_on()).unwrap();
     let kinds: Vec<bool> = steps.iter().map(|m| m.grounding).collect();
@@ -235,7 +235,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     assert!(steps.iter().all(|m| m.loss.is_finite()));
     assert!(steps[0].rotation > 0.0 && steps[1].rotation == 0.0);
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu).unwrap();
-    assert!(policy.model.config().bridgevla.gripper_state_prompt);
+    assert!(!policy.model.config().bridgevla.gripper_state_prompt);
     stage2.grounding_every = Some(1);
     assert!(
         train(
