@@ -437,23 +437,42 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct QuickstartArgs {
-    /// Folder for the demos, the run and `eval.json`.
+    /// Folder for the demos, both runs and `eval.json`.
     #[arg(long, default_value = "runs/quickstart")]
     out: PathBuf,
-    /// Training steps of the small preset (batch 8; ~1.2 s each on two cores, so the
-    /// default keeps the whole quickstart near 20 minutes).
+    /// Tasks to learn (10 demos each).
+    #[arg(long, default_value = QUICKSTART_TASKS)]
+    tasks: String,
+    /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.45 s each on two
+    /// cores); 0 fine-tunes from random weights.
+    #[arg(long, default_value_t = 800)]
+    pretrain_steps: usize,
+    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.8 s each on two cores).
+    /// The defaults keep the whole quickstart within 20 minutes.
     #[arg(long, default_value_t = 800)]
     steps: usize,
 }
 
-/// The quickstart's tasks: short ones, one of each kind of motion.
-const QUICKSTART_TASKS: &str = "push_buttons,slide_block_to_color_target,place_block_in_plate";
+/// The quickstart's tasks: what the small preset learns within its budget (a button
+/// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (README).
+const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
+
+/// `train` on `run`, resuming it when an earlier quickstart left a checkpoint there.
+fn train_or_resume(run: &Path, cfg: &TrainConfig) -> Result<()> {
+    let resume = checkpoint_dir(run).join("state.json").is_file();
+    run_training(run, cfg, resume)
+}
 
 pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
-    let tasks = parse_tasks(QUICKSTART_TASKS)?;
-    let data = args.out.join("demos");
+    let tasks = parse_tasks(&args.tasks)?;
+    let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
+    // Absolute, so that the runs' configs (and `train --resume`) work from any directory.
+    let out = std::path::absolute(&args.out)
+        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
+    let data = out.join("demos");
     println!(
-        "1/3 recording 10 expert demos per task ({QUICKSTART_TASKS}) -> {}",
+        "1/4 recording 10 expert demos per task ({}) -> {}",
+        names.join(", "),
         data.display()
     );
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
@@ -463,18 +482,32 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
     }
-    let run = args.out.join("run");
+    let mut cfg = TrainConfig::new(data, names, "small");
+    cfg.steps = args.steps;
+    if args.pretrain_steps > 0 {
+        let stage1 = out.join("stage1");
+        println!(
+            "2/4 stage 1: grounding pre-training for {} steps -> {}",
+            args.pretrain_steps,
+            stage1.display()
+        );
+        let mut grounding = TrainConfig::grounding("small");
+        grounding.steps = args.pretrain_steps;
+        grounding.save_every = 200;
+        train_or_resume(&stage1, &grounding)?;
+        cfg.init = Some(stage1);
+        cfg.grounding_every = Some(4);
+    } else {
+        println!("2/4 stage 1 skipped (--pretrain-steps 0)");
+    }
+    let run = out.join("run");
     println!(
-        "2/3 training the small preset for {} steps -> {}",
+        "3/4 fine-tuning on the demos for {} steps -> {}",
         args.steps,
         run.display()
     );
-    let names = tasks.iter().map(|t| t.name().to_string()).collect();
-    let mut cfg = TrainConfig::new(data, names, "small");
-    cfg.steps = args.steps;
-    let resume = checkpoint_dir(&run).join("state.json").is_file();
-    run_training(&run, &cfg, resume)?;
-    println!("3/3 evaluating (10 episodes per task, 1 seed)");
+    train_or_resume(&run, &cfg)?;
+    println!("4/4 evaluating (10 episodes per task, 1 seed)");
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu)?;
     run_evaluation(
         &Agent::Model(&policy),
@@ -482,7 +515,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         10,
         1,
         128,
-        Some(&args.out.join("eval.json")),
+        Some(&out.join("eval.json")),
     )?;
     Ok(())
 }
