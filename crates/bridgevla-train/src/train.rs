@@ -345,10 +345,7 @@ impl Learner {
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
-    let (mut model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
-    if let Some(on) = cfg.gripper_state_prompt {
-        model.set_gripper_state_prompt(on);
-    }
+    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
     if model.config().bridgevla.translation != cfg.translation {
         return Err(TrainError::Invalid(format!(
             "{} has a {:?} translation head, the run asks for {:?}",
@@ -368,15 +365,21 @@ fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learne
     })
 }
 
+/// A new run's learner (random or `cfg.init` weights), with the run's prompt convention.
 fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
-    if let Some(init) = &cfg.init {
-        return initialised(init, cfg, device);
+    let mut learner = match &cfg.init {
+        Some(init) => initialised(init, cfg, device)?,
+        None => from_preset(cfg, device)?,
+    };
+    if let Some(on) = cfg.gripper_state_prompt {
+        learner.model.set_gripper_state_prompt(on);
     }
+    Ok(learner)
+}
+
+fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let mut config = preset::preset(&cfg.preset)?;
     config.bridgevla.translation = cfg.translation;
-    if let Some(on) = cfg.gripper_state_prompt {
-        config.bridgevla.gripper_state_prompt = on;
-    }
     let tokenizer = instruction_tokenizer()?;
     if tokenizer.get_vocab_size(true) != config.text.vocab_size {
         return Err(TrainError::Invalid(format!(

@@ -457,12 +457,6 @@ pub struct QuickstartArgs {
 /// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (README).
 const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
 
-/// `train` on `run`, resuming it when an earlier quickstart left a checkpoint there.
-fn train_or_resume(run: &Path, cfg: &TrainConfig) -> Result<()> {
-    let resume = checkpoint_dir(run).join("state.json").is_file();
-    run_training(run, cfg, resume)
-}
-
 pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
     let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
@@ -494,7 +488,8 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         let mut grounding = TrainConfig::grounding("small");
         grounding.steps = args.pretrain_steps;
         grounding.save_every = 200;
-        train_or_resume(&stage1, &grounding)?;
+        // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
+        run_training(&stage1, &grounding, true)?;
         cfg.init = Some(stage1);
         cfg.grounding_every = Some(4);
     } else {
@@ -506,7 +501,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         args.steps,
         run.display()
     );
-    train_or_resume(&run, &cfg)?;
+    run_training(&run, &cfg, true)?;
     println!("4/4 evaluating (10 episodes per task, 1 seed)");
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu)?;
     run_evaluation(
