@@ -16,8 +16,20 @@ use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// The shapes of grounding scenes and the nouns that name them.
-const NOUNS: [&str; 5] = ["block", "cylinder", "ball", "square", "disc"];
+/// The shapes of grounding scenes and the nouns that name them; "plate" and "target"
+/// are the benchmark's own placing surfaces (a wide flat disc, a square marker), so that
+/// stage 1 already binds "the red plate" to a plate rather than to any red thing.
+const NOUNS: [&str; 6] = ["block", "cylinder", "ball", "square", "plate", "target"];
+
+/// The shape a noun names: "target" is another word for a square marker (as in
+/// slide_block_to_color_target's instructions), so one scene never holds a red square
+/// and a red target that look the same.
+fn shape_of(noun: &str) -> &str {
+    match noun {
+        "target" => "square",
+        n => n,
+    }
+}
 /// How a phrase is worded (`{c}` colour, `{n}` noun).
 const TEMPLATES: [&str; 3] = ["the {c} {n}", "{c} {n}", "the {n} that is {c}"];
 
@@ -39,7 +51,7 @@ pub struct GroundingScene {
 
 /// The parts of a `noun` in object frame, and its centre's height above the table.
 fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32) {
-    match noun {
+    match shape_of(noun) {
         "block" => {
             let h = rng.random_range(0.018..0.03);
             (vec![Part::cuboid(Vec3::splat(h), Vec3::ZERO, colour)], h)
@@ -62,12 +74,12 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
         ),
         _ => (
             vec![Part::cylinder(
-                0.004,
-                rng.random_range(0.04..0.065),
+                0.006,
+                rng.random_range(0.045..0.08),
                 Vec3::ZERO,
                 colour,
             )],
-            0.004,
+            0.006,
         ),
     }
 }
@@ -77,7 +89,8 @@ const HELD_NOUNS: [&str; 3] = ["block", "cylinder", "ball"];
 /// Share of scenes where the gripper holds an object.
 const HELD_SHARE: f64 = 0.35;
 
-/// A (colour index, noun) pair not in `used` (there are far more pairs than objects).
+/// A (colour index, noun) pair whose colour and shape are not in `used` (there are far
+/// more pairs than objects).
 fn new_label(
     rng: &mut ChaCha8Rng,
     nouns: &[&'static str],
@@ -86,7 +99,10 @@ fn new_label(
     loop {
         let c = rng.random_range(0..COLOURS.len());
         let noun = nouns.choose(rng).copied().unwrap_or("block");
-        if !used.contains(&(c, noun)) {
+        if !used
+            .iter()
+            .any(|&(uc, un)| uc == c && shape_of(un) == shape_of(noun))
+        {
             return (c, noun);
         }
     }
@@ -112,7 +128,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     let rig = CameraRig::rlbench(camera_size)?;
     let mut scene = Scene::new();
     let n = rng.random_range(3..=6);
-    let spots = spread_positions(&mut rng, n, [-0.02, 0.52], [-0.33, 0.33], 0.11)?;
+    let spots = spread_positions(&mut rng, n, [-0.02, 0.52], [-0.33, 0.33], 0.12)?;
     let mut objects = Vec::with_capacity(n + 1);
     let mut used: Vec<(usize, &str)> = Vec::with_capacity(n);
     for at in spots {
@@ -215,6 +231,31 @@ mod tests {
                 "{}",
                 o.phrase
             );
+        }
+    }
+
+    #[test]
+    fn no_two_objects_of_a_scene_look_alike_and_the_benchmarks_surfaces_are_named() {
+        let noun_of = |phrase: &str| {
+            NOUNS
+                .into_iter()
+                .find(|n| phrase.split(' ').any(|w| w == *n))
+                .unwrap_or("gripper")
+        };
+        let mut seen = Vec::new();
+        for seed in 0..200 {
+            let s = grounding_scene(seed, 32).unwrap();
+            for (i, a) in s.objects.iter().enumerate() {
+                seen.push(noun_of(&a.phrase));
+                for b in &s.objects[i + 1..] {
+                    let alike = a.colour == b.colour
+                        && shape_of(noun_of(&a.phrase)) == shape_of(noun_of(&b.phrase));
+                    assert!(!alike, "seed {seed}: {} and {}", a.phrase, b.phrase);
+                }
+            }
+        }
+        for noun in NOUNS {
+            assert!(seen.contains(&noun), "no {noun} in 200 scenes");
         }
     }
 }
