@@ -137,14 +137,15 @@ impl Preparer {
     }
 }
 
-/// Stage-1 (grounding) inputs: the pass-1 views of a labelled scene and the target
-/// maps of the named object.
+/// Stage-1 (grounding) inputs: the pass-1 views of a labelled scene and the named
+/// object's target maps (the heatmap head) and position (the regression ablation).
 #[derive(Debug, Clone)]
 pub struct GroundingInputs {
     /// `[V, 3, S, S]`.
     pub pixels: Tensor,
     /// `[V, S, S]`.
     pub targets: Tensor,
+    pub position: CubePoint,
     pub prompt: Vec<u32>,
 }
 
@@ -164,6 +165,7 @@ impl Preparer {
         Ok(GroundingInputs {
             pixels,
             targets: self.targets(target)?,
+            position: target,
             prompt: self.tokenizer.encode(phrase)?,
         })
     }
@@ -175,6 +177,8 @@ pub struct GroundingBatch {
     pub pixels: Tensor,
     /// `[B, V, S, S]`.
     pub targets: Tensor,
+    /// `[B, 3]`, cube coordinates.
+    pub positions: Tensor,
     pub prompts: Vec<Vec<u32>>,
 }
 
@@ -182,12 +186,25 @@ impl GroundingBatch {
     pub fn stack(items: &[GroundingInputs]) -> Result<Self> {
         let pixels: Vec<&Tensor> = items.iter().map(|i| &i.pixels).collect();
         let targets: Vec<&Tensor> = items.iter().map(|i| &i.targets).collect();
+        // Stacking fails on an empty batch, so the pixels also give the device.
+        let pixels = Tensor::stack(&pixels, 0)?;
         Ok(Self {
-            pixels: Tensor::stack(&pixels, 0)?,
+            positions: positions_tensor(items.iter().map(|i| i.position), pixels.device())?,
+            pixels,
             targets: Tensor::stack(&targets, 0)?,
             prompts: items.iter().map(|i| i.prompt.clone()).collect(),
         })
     }
+}
+
+/// Cube-frame points as a `[N, 3]` tensor (the regression head's targets).
+fn positions_tensor(
+    points: impl ExactSizeIterator<Item = CubePoint>,
+    device: &Device,
+) -> Result<Tensor> {
+    let n = points.len();
+    let values: Vec<f32> = points.flat_map(|p| p.0.to_array()).collect();
+    Ok(Tensor::from_vec(values, (n, 3), device)?)
 }
 
 /// A batch of [`Inputs`] stacked along a new first axis.
@@ -211,16 +228,8 @@ impl Batch {
         };
         // Stacking fails on an empty batch, so the pixels also give the device.
         let pixels = [stack(&|i| &i.pixels[0])?, stack(&|i| &i.pixels[1])?];
-        let positions = |pass: usize| -> Result<Tensor> {
-            let values: Vec<f32> = items
-                .iter()
-                .flat_map(|i| i.positions[pass].0.to_array())
-                .collect();
-            Ok(Tensor::from_vec(
-                values,
-                (items.len(), 3),
-                pixels[0].device(),
-            )?)
+        let positions = |pass: usize| {
+            positions_tensor(items.iter().map(|i| i.positions[pass]), pixels[0].device())
         };
         Ok(Self {
             positions: [positions(0)?, positions(1)?],

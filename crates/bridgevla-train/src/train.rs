@@ -161,11 +161,6 @@ impl TrainConfig {
         if self.tasks.is_empty() && self.stage == Stage::Actions {
             return bad("no tasks to train on".into());
         }
-        if self.stage == Stage::Grounding && self.translation != TranslationHead::Heatmap {
-            return bad(
-                "grounding pre-training trains the heatmap head; use --translation heatmap".into(),
-            );
-        }
         if self.grounding_every.is_some_and(|k| k < 2) {
             return bad(
                 "grounding_every must be at least 2 (every step would be grounding: use pretrain)"
@@ -756,19 +751,18 @@ fn check_finite(loss: f32, step: usize) -> Result<()> {
     }
 }
 
-/// A stage-1 step: pass 1 on labelled scenes, the heatmap loss alone.
+/// A stage-1 step: pass 1 on labelled scenes, the translation loss alone (the heatmap
+/// cross-entropy, or the position MSE of the regression ablation).
 fn grounding_step(
     state: &mut Learner,
     cfg: &TrainConfig,
     b: &GroundingBatch,
 ) -> Result<StepMetrics> {
     let out = state.model.pass(&b.pixels, &b.prompts)?;
-    let Translation::Heatmaps(h) = &out.translation else {
-        return Err(TrainError::Invalid(
-            "grounding pre-training needs the heatmap translation head".into(),
-        ));
+    let total = match &out.translation {
+        Translation::Heatmaps(h) => heatmap_loss(h, &b.targets)?,
+        Translation::Position(p) => position_loss(p, &b.positions)?,
     };
-    let total = heatmap_loss(h, &b.targets)?;
     let loss = total.to_scalar::<f32>()?;
     check_finite(loss, state.step)?;
     let (grad_norm, lr) = apply_gradients(state, cfg, &total)?;

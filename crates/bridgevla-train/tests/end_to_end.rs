@@ -131,9 +131,27 @@ fn train_checkpoint_resume_evaluate() {
     }
 }
 
-/// The table-1 ablation trains, saves its head kind and acts through the same policy.
+/// The table-1 ablation takes the same two stages (stage 1 regresses the named
+/// object's position), saves its head kind and acts through the same policy.
 #[test]
 fn regression_ablation_trains_and_acts() {
+    let mut stage1 = TrainConfig::grounding("tiny");
+    stage1.translation = TranslationHead::Regression;
+    stage1.steps = 2;
+    stage1.batch = 2;
+    stage1.warmup = 1;
+    stage1.save_every = 2;
+    stage1.eval_every = Some(2);
+    stage1.eval_episodes = 2;
+    let pre = temp("reg-grounding");
+    let grounding = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
+    assert!(
+        grounding
+            .iter()
+            .all(|m| m.grounding && m.translation.is_finite() && m.translation < 10.0)
+    );
+    assert_eq!(read_successes(&pre, usize::MAX).unwrap().len(), 1);
+
     let data = temp("reg-data");
     let list = [task_by_name("push_buttons").unwrap()];
     generate(&list, 1, 0, 32, &data, &|_, _| {}).unwrap();
@@ -142,9 +160,15 @@ fn regression_ablation_trains_and_acts() {
     cfg.batch = 2;
     cfg.warmup = 1;
     cfg.translation = TranslationHead::Regression;
+    cfg.init = Some(pre.clone());
+    cfg.grounding_every = Some(2);
     let run = temp("reg-run");
     let metrics = train(&run, &cfg, false, &Device::Cpu, &mut run_on()).unwrap();
     assert_eq!(metrics.len(), 3);
+    assert_eq!(
+        metrics.iter().map(|m| m.grounding).collect::<Vec<_>>(),
+        [false, true, false]
+    );
     // Cube coordinates lie in [-1, 1]: an MSE per pass far below the heatmaps' entropy.
     assert!(
         metrics
@@ -158,7 +182,7 @@ fn regression_ablation_trains_and_acts() {
     );
     let report = evaluate(&Agent::Model(&policy), &list, 1, 1, 32, None, &|| {}).unwrap();
     assert_eq!(report.tasks["push_buttons"].episodes, 1);
-    for dir in [data, run] {
+    for dir in [pre, data, run] {
         std::fs::remove_dir_all(dir).ok();
     }
 }

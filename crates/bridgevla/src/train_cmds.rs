@@ -16,12 +16,16 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
-/// The schedule every training run takes (`train` and `pretrain`).
+/// The model and schedule every training run takes (`train` and `pretrain`).
 #[derive(Debug, clap::Args)]
 pub struct ScheduleArgs {
     /// Model preset (`bridgevla preset --help` lists them).
     #[arg(long, default_value = "small")]
     preset: String,
+    /// `heatmap` (BridgeVLA) or `regression`: the paper's table-1 ablation, an MLP on
+    /// the pooled image tokens regressing the position (MSE loss).
+    #[arg(long, default_value = "heatmap")]
+    translation: TranslationHead,
     #[arg(long, default_value_t = 1000)]
     steps: usize,
     #[arg(long, default_value_t = 8)]
@@ -39,6 +43,7 @@ pub struct ScheduleArgs {
 impl ScheduleArgs {
     fn apply(&self, cfg: &mut TrainConfig) {
         cfg.preset = self.preset.clone();
+        cfg.translation = self.translation;
         cfg.steps = self.steps;
         cfg.batch = self.batch;
         cfg.lr = self.lr;
@@ -67,10 +72,6 @@ pub struct TrainArgs {
     /// Episodes per task of each of those evaluations.
     #[arg(long, default_value_t = 10)]
     eval_episodes: usize,
-    /// `heatmap` (BridgeVLA) or `regression`: the paper's table-1 ablation, an MLP on
-    /// the pooled image tokens regressing the position (MSE loss).
-    #[arg(long, default_value = "heatmap")]
-    translation: TranslationHead,
     /// Start from the weights of this run (e.g. a `bridgevla pretrain` run) instead of random ones.
     #[arg(long, value_name = "RUN")]
     init: Option<PathBuf>,
@@ -200,7 +201,6 @@ pub fn run_train(args: &TrainArgs) -> Result<()> {
     cfg.demos = args.demos;
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_episodes;
-    cfg.translation = args.translation;
     cfg.init = args.init.as_deref().map(absolute).transpose()?;
     cfg.grounding_every = args.grounding_every;
     cfg.gripper_state_prompt = args.gripper_state_prompt;
