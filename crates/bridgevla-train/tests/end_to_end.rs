@@ -36,6 +36,19 @@ fn temp(name: &str) -> PathBuf {
     dir
 }
 
+/// A stage-1 run of the tiny preset for `steps` steps, checkpointed and measured (on 2
+/// scenes) once at the end.
+fn tiny_stage1(steps: usize, batch: usize) -> TrainConfig {
+    let mut cfg = TrainConfig::grounding("tiny");
+    cfg.steps = steps;
+    cfg.batch = batch;
+    cfg.warmup = 1;
+    cfg.save_every = steps;
+    cfg.eval_every = Some(steps);
+    cfg.eval_episodes = 2;
+    cfg
+}
+
 #[test]
 fn train_checkpoint_resume_evaluate() {
     let data = temp("data");
@@ -135,14 +148,8 @@ fn train_checkpoint_resume_evaluate() {
 /// object's position), saves its head kind and acts through the same policy.
 #[test]
 fn regression_ablation_trains_and_acts() {
-    let mut stage1 = TrainConfig::grounding("tiny");
+    let mut stage1 = tiny_stage1(2, 2);
     stage1.translation = TranslationHead::Regression;
-    stage1.steps = 2;
-    stage1.batch = 2;
-    stage1.warmup = 1;
-    stage1.save_every = 2;
-    stage1.eval_every = Some(2);
-    stage1.eval_episodes = 2;
     let pre = temp("reg-grounding");
     let grounding = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
     assert!(
@@ -191,13 +198,7 @@ fn regression_ablation_trains_and_acts() {
 /// its weights.
 #[test]
 fn grounding_pretraining_then_fine_tuning_from_it() {
-    let mut stage1 = TrainConfig::grounding("tiny");
-    stage1.steps = 3;
-    stage1.batch = 6;
-    stage1.warmup = 1;
-    stage1.save_every = 3;
-    stage1.eval_every = Some(3);
-    stage1.eval_episodes = 2;
+    let stage1 = tiny_stage1(3, 6);
     let pre = temp("grounding");
     let metrics = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
     assert_eq!(metrics.len(), 3);
