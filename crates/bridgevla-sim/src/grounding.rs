@@ -37,6 +37,8 @@ const TEMPLATES: [&str; 3] = ["the {c} {n}", "{c} {n}", "the {n} that is {c}"];
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundedObject {
     pub phrase: String,
+    /// The noun the phrase uses (one of [`NOUNS`], or "gripper").
+    pub noun: &'static str,
     /// The colour's name in [`COLOURS`] (`None` for the gripper).
     pub colour: Option<&'static str>,
     pub centre: Vec3,
@@ -146,6 +148,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         );
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
+            noun,
             colour: Some(COLOURS[colour].0),
             centre,
         });
@@ -173,12 +176,14 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         gripper.close(&mut scene);
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
+            noun,
             colour: Some(COLOURS[colour].0),
             centre,
         });
     }
     objects.push(GroundedObject {
         phrase: "the gripper".to_string(),
+        noun: "gripper",
         colour: None,
         centre: pose.translation,
     });
@@ -236,20 +241,14 @@ mod tests {
 
     #[test]
     fn no_two_objects_of_a_scene_look_alike_and_the_benchmarks_surfaces_are_named() {
-        let noun_of = |phrase: &str| {
-            NOUNS
-                .into_iter()
-                .find(|n| phrase.split(' ').any(|w| w == *n))
-                .unwrap_or("gripper")
-        };
         let mut seen = Vec::new();
         for seed in 0..200 {
             let s = grounding_scene(seed, 32).unwrap();
             for (i, a) in s.objects.iter().enumerate() {
-                seen.push(noun_of(&a.phrase));
+                assert!(a.phrase.split(' ').any(|w| w == a.noun), "{}", a.phrase);
+                seen.push(a.noun);
                 for b in &s.objects[i + 1..] {
-                    let alike = a.colour == b.colour
-                        && shape_of(noun_of(&a.phrase)) == shape_of(noun_of(&b.phrase));
+                    let alike = a.colour == b.colour && shape_of(a.noun) == shape_of(b.noun);
                     assert!(!alike, "seed {seed}: {} and {}", a.phrase, b.phrase);
                 }
             }
