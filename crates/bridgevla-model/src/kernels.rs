@@ -8,15 +8,12 @@
 //! test compares values and gradients with it. Backward passes are first-order only:
 //! their results carry no graph.
 
+use crate::parallel::{GRAIN, chunk, for_each_chunk, for_each_row_block, map_chunks};
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Shape, Storage, Tensor, bail,
 };
-use rayon::prelude::*;
 
 type CResult<T> = candle_core::Result<T>;
-
-/// Elements per parallel task: below this, thread hand-off costs more than it saves.
-const GRAIN: usize = 16 * 1024;
 
 /// Query rows per attention block.
 const ATTENTION_BLOCK: usize = 64;
@@ -63,14 +60,12 @@ fn last_dim(layout: &Layout) -> CResult<usize> {
 /// Row-wise map over `rows` of `width`: `f(row index within task start, input rows, output rows)`.
 fn map_rows(x: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
-    let chunk = rows_per_task(width) * width;
-    out.par_chunks_mut(chunk)
-        .zip(x.par_chunks(chunk))
-        .for_each(|(o, x)| {
-            for (o, x) in o.chunks_mut(width).zip(x.chunks(width)) {
-                f(x, o)
-            }
-        });
+    let size = rows_per_task(width) * width;
+    for_each_chunk([&mut out], [size], |i, [o]| {
+        for (o, x) in o.chunks_mut(width).zip(chunk(x, size, i).chunks(width)) {
+            f(x, o)
+        }
+    });
     out
 }
 
@@ -106,17 +101,16 @@ impl CustomOp1 for Softmax {
         let dx = with_data(res, self.name(), |y| {
             with_data(grad, self.name(), |g| {
                 let mut out = vec![0f32; y.len()];
-                let chunk = rows_per_task(d) * d;
-                out.par_chunks_mut(chunk)
-                    .zip(y.par_chunks(chunk).zip(g.par_chunks(chunk)))
-                    .for_each(|(o, (y, g))| {
-                        for ((o, y), g) in o.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
-                            let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-                            for ((o, &y), &g) in o.iter_mut().zip(y).zip(g) {
-                                *o = y * (g - dot);
-                            }
+                let size = rows_per_task(d) * d;
+                for_each_chunk([&mut out], [size], |i, [o]| {
+                    let (y, g) = (chunk(y, size, i), chunk(g, size, i));
+                    for ((o, y), g) in o.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
+                        let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+                        for ((o, &y), &g) in o.iter_mut().zip(y).zip(g) {
+                            *o = y * (g - dot);
                         }
-                    });
+                    }
+                });
                 Ok(out)
             })
         })?;
@@ -161,13 +155,12 @@ fn gelu_grad(x: f32) -> f32 {
 /// Element-wise map over equal-length slices, in parallel.
 fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; a.len()];
-    out.par_chunks_mut(GRAIN)
-        .zip(a.par_chunks(GRAIN).zip(b.par_chunks(GRAIN)))
-        .for_each(|(o, (a, b))| {
-            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                *o = f(a, b);
-            }
-        });
+    for_each_chunk([&mut out], [GRAIN], |i, [o]| {
+        let (a, b) = (chunk(a, GRAIN, i), chunk(b, GRAIN, i));
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = f(a, b);
+        }
+    });
     out
 }
 
@@ -242,17 +235,15 @@ impl CustomOp2 for GeGlu {
                 with_data(grad, self.name(), |gr| {
                     let mut dg = vec![0f32; g.len()];
                     let mut du = vec![0f32; g.len()];
-                    dg.par_chunks_mut(GRAIN)
-                        .zip(du.par_chunks_mut(GRAIN))
-                        .zip(g.par_chunks(GRAIN).zip(u.par_chunks(GRAIN)))
-                        .zip(gr.par_chunks(GRAIN))
-                        .for_each(|(((dg, du), (g, u)), gr)| {
-                            for i in 0..g.len() {
-                                let (value, slope) = gelu_and_grad(g[i]);
-                                dg[i] = gr[i] * slope * u[i];
-                                du[i] = gr[i] * value;
-                            }
-                        });
+                    for_each_chunk([&mut dg, &mut du], [GRAIN; 2], |c, [dg, du]| {
+                        let (g, u, gr) =
+                            (chunk(g, GRAIN, c), chunk(u, GRAIN, c), chunk(gr, GRAIN, c));
+                        for i in 0..g.len() {
+                            let (value, slope) = gelu_and_grad(g[i]);
+                            dg[i] = gr[i] * slope * u[i];
+                            du[i] = gr[i] * value;
+                        }
+                    });
                     Ok((dg, du))
                 })
             })
@@ -330,14 +321,18 @@ impl CustomOp2 for ConvexUpsample {
         let nb = cpu_slice(s2, l2, self.name())?;
         let mut out = vec![0f32; logits.len() / k.max(1)];
         if k > 0 && s > 0 {
-            out.par_chunks_mut(s)
-                .zip(logits.par_chunks(s * k).zip(nb.par_chunks(k)))
-                .for_each(|(o, (l, nb))| {
-                    let mut w = vec![0f32; k];
+            // One task per run of cells of about GRAIN logits.
+            let cells = (GRAIN / (s * k)).max(1);
+            for_each_chunk([&mut out], [cells * s], |c, [o]| {
+                let l = chunk(logits, cells * s * k, c);
+                let nb = chunk(nb, cells * k, c);
+                let mut w = vec![0f32; k];
+                for ((o, l), nb) in o.chunks_mut(s).zip(l.chunks(s * k)).zip(nb.chunks(k)) {
                     for (o, l) in o.iter_mut().zip(l.chunks(k)) {
                         *o = self.blend(l, nb, &mut w);
                     }
-                });
+                }
+            });
         }
         let dims = l1.dims();
         Ok((CpuStorage::F32(out), Shape::from(&dims[..dims.len() - 1])))
@@ -358,12 +353,16 @@ impl CustomOp2 for ConvexUpsample {
                     let mut dl = vec![0f32; l.len()];
                     let mut dn = vec![0f32; nb.len()];
                     if k > 0 && s > 0 {
-                        dl.par_chunks_mut(s * k)
-                            .zip(dn.par_chunks_mut(k))
-                            .zip(l.par_chunks(s * k).zip(nb.par_chunks(k)))
-                            .zip(g.par_chunks(s))
-                            .for_each(|(((dl, dn), (l, nb)), g)| {
-                                let mut w = vec![0f32; k];
+                        let cells = (GRAIN / (s * k)).max(1);
+                        let sizes = [cells * s * k, cells * k];
+                        for_each_chunk([&mut dl, &mut dn], sizes, |c, [dl, dn]| {
+                            let l = chunk(l, cells * s * k, c);
+                            let nb = chunk(nb, cells * k, c);
+                            let g = chunk(g, cells * s, c);
+                            let mut w = vec![0f32; k];
+                            let cell = dl.chunks_mut(s * k).zip(dn.chunks_mut(k));
+                            let inputs = l.chunks(s * k).zip(nb.chunks(k)).zip(g.chunks(s));
+                            for ((dl, dn), ((l, nb), g)) in cell.zip(inputs) {
                                 for ((dl, l), &g) in dl.chunks_mut(k).zip(l.chunks(k)).zip(g) {
                                     let out = self.blend(l, nb, &mut w);
                                     for i in 0..k {
@@ -371,7 +370,8 @@ impl CustomOp2 for ConvexUpsample {
                                         dn[i] += g * w[i];
                                     }
                                 }
-                            });
+                            }
+                        });
                     }
                     Ok((dl, dn))
                 })
@@ -447,17 +447,15 @@ impl CustomOp1 for Im2Col {
         let row = self.k * self.k * c;
         let mut out = vec![0f32; n * oh * ow * row];
         // One task per output row of one image.
-        out.par_chunks_mut(ow * row)
-            .enumerate()
-            .for_each(|(ny, o)| {
-                let (img, y) = (ny / oh, ny % oh);
-                let src = &x[img * h * w * c..(img + 1) * h * w * c];
-                for (xo, o) in o.chunks_mut(row).enumerate() {
-                    for (t, p) in self.taps(y, xo, h, w, c) {
-                        o[t..t + c].copy_from_slice(&src[p * c..(p + 1) * c]);
-                    }
+        for_each_chunk([&mut out], [ow * row], |ny, [o]| {
+            let (img, y) = (ny / oh, ny % oh);
+            let src = &x[img * h * w * c..(img + 1) * h * w * c];
+            for (xo, o) in o.chunks_mut(row).enumerate() {
+                for (t, p) in self.taps(y, xo, h, w, c) {
+                    o[t..t + c].copy_from_slice(&src[p * c..(p + 1) * c]);
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(out), Shape::from((n, oh, ow, row))))
     }
 
@@ -467,18 +465,16 @@ impl CustomOp1 for Im2Col {
         let dx = with_data(grad, self.name(), |g| {
             let mut dx = vec![0f32; n * h * w * c];
             // One task per image: the taps of different output pixels overlap.
-            dx.par_chunks_mut(h * w * c)
-                .enumerate()
-                .for_each(|(img, d)| {
-                    let g = &g[img * oh * ow * row..(img + 1) * oh * ow * row];
-                    for (pixel, gr) in g.chunks(row).enumerate() {
-                        for (t, p) in self.taps(pixel / ow, pixel % ow, h, w, c) {
-                            for (d, g) in d[p * c..(p + 1) * c].iter_mut().zip(&gr[t..t + c]) {
-                                *d += g;
-                            }
+            for_each_chunk([&mut dx], [h * w * c], |img, [d]| {
+                let g = &g[img * oh * ow * row..(img + 1) * oh * ow * row];
+                for (pixel, gr) in g.chunks(row).enumerate() {
+                    for (t, p) in self.taps(pixel / ow, pixel % ow, h, w, c) {
+                        for (d, g) in d[p * c..(p + 1) * c].iter_mut().zip(&gr[t..t + c]) {
+                            *d += g;
                         }
                     }
-                });
+                }
+            });
             Ok(dx)
         })?;
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
@@ -549,36 +545,33 @@ impl Norm {
     fn backward(&self, x: &[f32], w: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let d = w.len();
         let mut dx = vec![0f32; x.len()];
-        let chunk = rows_per_task(d) * d;
-        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
-            .par_chunks_mut(chunk)
-            .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
-            .map(|(dx, (x, g))| {
-                let mut dw = vec![0f32; d];
-                let mut db = vec![0f32; d];
-                let mut gy = vec![0f32; d];
-                for ((dx, x), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
-                    let (mean, r) = self.stats(x);
-                    let (mut sum_gy, mut sum_gy_xhat) = (0f32, 0f32);
-                    for i in 0..d {
-                        let xhat = (x[i] - mean) * r;
-                        gy[i] = g[i] * (self.offset + w[i]);
-                        sum_gy += gy[i];
-                        sum_gy_xhat += gy[i] * xhat;
-                        dw[i] += g[i] * xhat;
-                        db[i] += g[i];
-                    }
-                    let n = d as f32;
-                    let (mean_gy, mean_gy_xhat) = (sum_gy / n, sum_gy_xhat / n);
-                    for i in 0..d {
-                        let xhat = (x[i] - mean) * r;
-                        let centred = if self.centre { gy[i] - mean_gy } else { gy[i] };
-                        dx[i] = r * (centred - xhat * mean_gy_xhat);
-                    }
+        let size = rows_per_task(d) * d;
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = map_chunks(&mut dx, size, |c, dx| {
+            let (x, g) = (chunk(x, size, c), chunk(g, size, c));
+            let mut dw = vec![0f32; d];
+            let mut db = vec![0f32; d];
+            let mut gy = vec![0f32; d];
+            for ((dx, x), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
+                let (mean, r) = self.stats(x);
+                let (mut sum_gy, mut sum_gy_xhat) = (0f32, 0f32);
+                for i in 0..d {
+                    let xhat = (x[i] - mean) * r;
+                    gy[i] = g[i] * (self.offset + w[i]);
+                    sum_gy += gy[i];
+                    sum_gy_xhat += gy[i] * xhat;
+                    dw[i] += g[i] * xhat;
+                    db[i] += g[i];
                 }
-                (dw, db)
-            })
-            .collect();
+                let n = d as f32;
+                let (mean_gy, mean_gy_xhat) = (sum_gy / n, sum_gy_xhat / n);
+                for i in 0..d {
+                    let xhat = (x[i] - mean) * r;
+                    let centred = if self.centre { gy[i] - mean_gy } else { gy[i] };
+                    dx[i] = r * (centred - xhat * mean_gy_xhat);
+                }
+            }
+            (dw, db)
+        });
         let (dw, db): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
         (dx, sum_partials(dw, d), sum_partials(db, d))
     }
@@ -891,30 +884,22 @@ impl CustomOp3 for Attention {
         let v = cpu_slice(s3, l3, self.name())?;
         let mut out = vec![0f32; g * n * e];
         if n > 0 && e > 0 {
-            out.par_chunks_mut(n * e)
-                .enumerate()
-                .flat_map(|(gi, o)| {
-                    o.par_chunks_mut(ATTENTION_BLOCK * e)
-                        .enumerate()
-                        .map(move |(bi, ob)| (gi, bi, ob))
-                })
-                .for_each(|(gi, bi, ob)| {
-                    let rows = ob.len() / e;
-                    let r0 = bi * ATTENTION_BLOCK;
-                    let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
-                    let kg = &k[gi * m * d..(gi + 1) * m * d];
-                    let vg = &v[gi * m * e..(gi + 1) * m * e];
-                    let mut p = vec![0f32; rows * m];
-                    self.probabilities(&mut p, qb, kg, gi, (rows, m, d));
-                    matmul_into(
-                        ob,
-                        (rows, e, m),
-                        Mat::rows(&p, m),
-                        Mat::rows(vg, e),
-                        1.0,
-                        false,
-                    );
-                });
+            for_each_row_block(&mut out, (g, n, e), ATTENTION_BLOCK, |gi, r0, ob| {
+                let rows = ob.len() / e;
+                let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
+                let kg = &k[gi * m * d..(gi + 1) * m * d];
+                let vg = &v[gi * m * e..(gi + 1) * m * e];
+                let mut p = vec![0f32; rows * m];
+                self.probabilities(&mut p, qb, kg, gi, (rows, m, d));
+                matmul_into(
+                    ob,
+                    (rows, e, m),
+                    Mat::rows(&p, m),
+                    Mat::rows(vg, e),
+                    1.0,
+                    false,
+                );
+            });
         }
         let mut shape = l1.dims().to_vec();
         if let Some(last) = shape.last_mut() {
@@ -969,65 +954,60 @@ impl Attention {
         if n == 0 || d == 0 {
             return (dq, dk, dv);
         }
-        dq.par_chunks_mut(n * d)
-            .zip(
-                dk.par_chunks_mut(m * d)
-                    .zip(dv.par_chunks_mut(m * e.max(1))),
-            )
-            .enumerate()
-            .for_each(|(gi, (dq, (dk, dv)))| {
-                let kg = &k[gi * m * d..(gi + 1) * m * d];
-                let vg = &v[gi * m * e..(gi + 1) * m * e];
-                let mut p = vec![0f32; ATTENTION_BLOCK * m];
-                let mut dp = vec![0f32; ATTENTION_BLOCK * m];
-                for r0 in (0..n).step_by(ATTENTION_BLOCK) {
-                    let rows = ATTENTION_BLOCK.min(n - r0);
-                    let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
-                    let gob = &go[(gi * n + r0) * e..(gi * n + r0 + rows) * e];
-                    let p = &mut p[..rows * m];
-                    let dp = &mut dp[..rows * m];
-                    self.probabilities(p, qb, kg, gi, (rows, m, d));
-                    matmul_into(
-                        dv,
-                        (m, e, rows),
-                        Mat::transposed(p, m),
-                        Mat::rows(gob, e),
-                        1.0,
-                        true,
-                    );
-                    matmul_into(
-                        dp,
-                        (rows, m, e),
-                        Mat::rows(gob, e),
-                        Mat::transposed(vg, e),
-                        1.0,
-                        false,
-                    );
-                    for (ds, pr) in dp.chunks_mut(m).zip(p.chunks(m)) {
-                        let dot: f32 = ds.iter().zip(pr).map(|(a, b)| a * b).sum();
-                        ds.iter_mut()
-                            .zip(pr)
-                            .for_each(|(s, &pv)| *s = pv * (*s - dot));
-                    }
-                    let dqb = &mut dq[r0 * d..(r0 + rows) * d];
-                    matmul_into(
-                        dqb,
-                        (rows, d, m),
-                        Mat::rows(dp, m),
-                        Mat::rows(kg, d),
-                        self.scale,
-                        false,
-                    );
-                    matmul_into(
-                        dk,
-                        (m, d, rows),
-                        Mat::transposed(dp, m),
-                        Mat::rows(qb, d),
-                        self.scale,
-                        true,
-                    );
+        let sizes = [n * d, m * d, m * e.max(1)];
+        for_each_chunk([&mut dq, &mut dk, &mut dv], sizes, |gi, [dq, dk, dv]| {
+            let kg = &k[gi * m * d..(gi + 1) * m * d];
+            let vg = &v[gi * m * e..(gi + 1) * m * e];
+            let mut p = vec![0f32; ATTENTION_BLOCK * m];
+            let mut dp = vec![0f32; ATTENTION_BLOCK * m];
+            for r0 in (0..n).step_by(ATTENTION_BLOCK) {
+                let rows = ATTENTION_BLOCK.min(n - r0);
+                let qb = &q[(gi * n + r0) * d..(gi * n + r0 + rows) * d];
+                let gob = &go[(gi * n + r0) * e..(gi * n + r0 + rows) * e];
+                let p = &mut p[..rows * m];
+                let dp = &mut dp[..rows * m];
+                self.probabilities(p, qb, kg, gi, (rows, m, d));
+                matmul_into(
+                    dv,
+                    (m, e, rows),
+                    Mat::transposed(p, m),
+                    Mat::rows(gob, e),
+                    1.0,
+                    true,
+                );
+                matmul_into(
+                    dp,
+                    (rows, m, e),
+                    Mat::rows(gob, e),
+                    Mat::transposed(vg, e),
+                    1.0,
+                    false,
+                );
+                for (ds, pr) in dp.chunks_mut(m).zip(p.chunks(m)) {
+                    let dot: f32 = ds.iter().zip(pr).map(|(a, b)| a * b).sum();
+                    ds.iter_mut()
+                        .zip(pr)
+                        .for_each(|(s, &pv)| *s = pv * (*s - dot));
                 }
-            });
+                let dqb = &mut dq[r0 * d..(r0 + rows) * d];
+                matmul_into(
+                    dqb,
+                    (rows, d, m),
+                    Mat::rows(dp, m),
+                    Mat::rows(kg, d),
+                    self.scale,
+                    false,
+                );
+                matmul_into(
+                    dk,
+                    (m, d, rows),
+                    Mat::transposed(dp, m),
+                    Mat::rows(qb, d),
+                    self.scale,
+                    true,
+                );
+            }
+        });
         (dq, dk, dv)
     }
 }

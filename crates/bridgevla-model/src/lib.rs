@@ -15,6 +15,7 @@ pub mod kernels;
 pub mod loss;
 pub mod nn;
 pub mod paligemma;
+pub mod parallel;
 pub mod preset;
 pub mod siglip;
 pub mod tokenizer;
