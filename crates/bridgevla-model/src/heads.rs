@@ -217,9 +217,11 @@ impl BatchNorm {
             self.running_var.set(&new_var)?;
             (mean, var)
         } else {
+            // Detached: the statistics are `Var`s (training updates them), and an op on a
+            // `Var` would make inference record a backward graph through the heads.
             (
-                self.running_mean.as_tensor().unsqueeze(0)?,
-                self.running_var.as_tensor().unsqueeze(0)?,
+                self.running_mean.as_tensor().detach().unsqueeze(0)?,
+                self.running_var.as_tensor().detach().unsqueeze(0)?,
             )
         };
         let normed = x

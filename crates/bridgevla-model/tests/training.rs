@@ -45,6 +45,26 @@ fn every_trainable_parameter_gets_a_gradient() {
 }
 
 #[test]
+fn an_inference_model_records_no_backward_graph() {
+    // Loaded without `train`, the weights are plain tensors: no output of a pass or of
+    // the action heads (whose BatchNorm statistics are `Var`s) carries a graph.
+    let device = Device::Cpu;
+    let config = preset("tiny").unwrap();
+    let (model, params) = BridgeVla::random(&config, 3, &device, false).unwrap();
+    assert!(params.trainable.is_empty());
+    let b = batch(&model, 2, &device);
+    let out = model.pass(&b.pixels, &b.prompts).unwrap();
+    assert!(!out.heatmaps().unwrap().track_op() && !out.tokens.track_op());
+    let actions = model.actions(&out.tokens, &b.points, None, false).unwrap();
+    assert!(actions.rotation.iter().all(|r| !r.track_op()));
+    assert!(!actions.gripper.track_op() && !actions.collision.track_op());
+    // The same heads in a trainable model do record one.
+    let (model, _) = BridgeVla::random(&config, 3, &device, true).unwrap();
+    let out = model.pass(&b.pixels, &b.prompts).unwrap();
+    assert!(out.heatmaps().unwrap().track_op());
+}
+
+#[test]
 fn frozen_parts_follow_the_config() {
     let device = Device::Cpu;
     let mut config = preset("tiny").unwrap();
