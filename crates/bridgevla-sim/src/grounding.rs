@@ -8,7 +8,6 @@ use crate::Result;
 use crate::camera::CameraRig;
 use crate::gripper::{FINGER_Z, Gripper, top_down};
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
-use crate::tasks::push_buttons::{CAP_HALF, CAP_RADIUS, HOUSING_GREY, HOUSING_HALF};
 use crate::tasks::spread_positions;
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::Pose;
@@ -18,12 +17,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// The shapes of grounding scenes and the nouns that name them; "plate" and "target"
-/// are the benchmark's own placing surfaces (a wide flat disc, a square marker), and
-/// "button" push_buttons' coloured cap on a grey housing, so that stage 1 already binds
-/// "the red plate" to a plate and "the red button" to a button rather than to any red thing.
-const NOUNS: [&str; 7] = [
-    "block", "cylinder", "ball", "square", "plate", "target", "button",
-];
+/// are the benchmark's own placing surfaces (a wide flat disc, a square marker), so that
+/// stage 1 already binds "the red plate" to a plate rather than to any red thing.
+const NOUNS: [&str; 6] = ["block", "cylinder", "ball", "square", "plate", "target"];
 
 /// The shape a noun names: "target" is another word for a square marker (as in
 /// slide_block_to_color_target's instructions), so one scene never holds a red square
@@ -69,22 +65,6 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
         "ball" => {
             let r = rng.random_range(0.02..0.032);
             (vec![Part::ball(r, Vec3::ZERO, colour)], r)
-        }
-        "button" => {
-            // The object's centre is the cap's; the housing sits under it.
-            let cap = 2.0 * HOUSING_HALF + CAP_HALF;
-            let housing = Vec3::new(0.04, 0.04, HOUSING_HALF);
-            (
-                vec![
-                    Part::cylinder(CAP_HALF, CAP_RADIUS, Vec3::ZERO, colour),
-                    Part::cuboid(
-                        housing,
-                        Vec3::new(0.0, 0.0, HOUSING_HALF - cap),
-                        HOUSING_GREY,
-                    ),
-                ],
-                cap,
-            )
         }
         "square" => (
             vec![Part::marker(

@@ -8,7 +8,7 @@ mod insert_onto_square_peg;
 mod meat_off_grill;
 mod open_drawer;
 mod place_block_in_plate;
-pub(crate) mod push_buttons;
+mod push_buttons;
 mod put_groceries_in_cupboard;
 mod put_item_in_drawer;
 mod reach_and_drag;

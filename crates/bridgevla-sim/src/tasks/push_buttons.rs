@@ -15,12 +15,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub struct PushButtons;
 
 const BUTTONS: [usize; 6] = [0, 1, 2, 3, 4, 5];
-/// Half-height of a button's grey housing, and of its cap; the cap's radius (metres).
-pub(crate) const HOUSING_HALF: f32 = 0.02;
-pub(crate) const CAP_HALF: f32 = 0.01;
-pub(crate) const CAP_RADIUS: f32 = 0.022;
-/// The housing's grey.
-pub(crate) const HOUSING_GREY: [f32; 3] = [0.3, 0.3, 0.3];
+const HOUSING_HALF: f32 = 0.02;
+const CAP_HALF: f32 = 0.01;
+const CAP_RADIUS: f32 = 0.022;
 const PRESSED: f32 = 0.008;
 
 impl Task for PushButtons {
@@ -61,7 +58,7 @@ impl Task for PushButtons {
                 &[Part::cuboid(
                     Vec3::new(0.04, 0.04, HOUSING_HALF),
                     Vec3::ZERO,
-                    HOUSING_GREY,
+                    [0.3, 0.3, 0.3],
                 )],
             );
             let rest = TABLE_TOP + 2.0 * HOUSING_HALF + CAP_HALF + 0.001;
