@@ -68,15 +68,8 @@ pub fn for_each_chunk<const N: usize>(
         lens,
         sizes: sizes.map(|s| s.max(1)),
     };
-    let run = |i: usize| {
-        // SAFETY: every index in 0..n is visited exactly once below.
-        f(i, unsafe { outputs.claim(i) })
-    };
-    if n <= 1 {
-        (0..n).for_each(run);
-    } else {
-        barrier_pool().execute_chunked(n, |range| range.for_each(run));
-    }
+    // SAFETY: `for_each_index` visits every index in 0..n exactly once.
+    for_each_index(n, |i| f(i, unsafe { outputs.claim(i) }));
 }
 
 /// Like [`for_each_chunk`] with one output, collecting each task's result in index order.
