@@ -59,6 +59,11 @@ pub struct TrainConfig {
     pub demos: Option<usize>,
     pub preset: String,
     pub steps: usize,
+    /// Steps the learning-rate schedule spans, when longer than `steps`: the run stops
+    /// part-way down the cosine, at a still-high rate. A stage-1 run stopped so
+    /// fine-tunes better than one annealed to the end (README, Results).
+    #[serde(default)]
+    pub schedule_steps: Option<usize>,
     pub batch: usize,
     pub lr: f64,
     pub warmup: usize,
@@ -119,6 +124,7 @@ impl TrainConfig {
             demos: None,
             preset: preset.to_string(),
             steps: 1000,
+            schedule_steps: None,
             // The recipe of the README's Results runs (other batch sizes and rates
             // were not compared).
             batch: 8,
@@ -179,7 +185,18 @@ impl TrainConfig {
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("learning rate must be positive, got {}", self.lr));
         }
+        if let Some(span) = self.schedule_steps.filter(|&span| span < self.steps) {
+            return bad(format!(
+                "schedule_steps ({span}) must be at least steps ({})",
+                self.steps
+            ));
+        }
         Ok(())
+    }
+
+    /// Steps the learning-rate schedule spans.
+    pub fn schedule_span(&self) -> usize {
+        self.schedule_steps.unwrap_or(self.steps)
     }
 }
 
@@ -736,7 +753,7 @@ fn apply_gradients(state: &mut Learner, cfg: &TrainConfig, total: &Tensor) -> Re
     } else {
         1.0
     };
-    let lr = learning_rate(state.step, cfg.steps, cfg.warmup, cfg.lr);
+    let lr = learning_rate(state.step, cfg.schedule_span(), cfg.warmup, cfg.lr);
     state.opt.update(&grads, lr, scale)?;
     Ok((norm, lr))
 }

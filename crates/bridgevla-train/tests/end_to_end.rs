@@ -6,6 +6,7 @@ use bridgevla_sim::demos::generate;
 use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, evaluate};
+use bridgevla_train::optim::learning_rate;
 use bridgevla_train::train::{
     Learner, Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes,
     train,
@@ -253,14 +254,33 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     // The small presets put the gripper state in the prompt; a run may turn it off.
     assert!(model.config().bridgevla.gripper_state_prompt);
     stage2.gripper_state_prompt = Some(false);
+    // A schedule longer than the run: it stops part-way down the cosine.
+    stage2.schedule_steps = Some(400);
     let run = temp("grounded-run");
     let steps = train(&run, &stage2, false, &Device::Cpu, &mut run_on()).unwrap();
     let kinds: Vec<bool> = steps.iter().map(|m| m.grounding).collect();
     assert_eq!(kinds, [false, true, false, true]);
+    let last_lr = steps[3].lr;
+    assert!((last_lr - learning_rate(3, 400, 1, stage2.lr)).abs() < 1e-12);
+    assert!(
+        last_lr > 2.0 * learning_rate(3, 4, 1, stage2.lr),
+        "{last_lr}"
+    );
     assert!(steps.iter().all(|m| m.loss.is_finite()));
     assert!(steps[0].rotation > 0.0 && steps[1].rotation == 0.0);
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu).unwrap();
     assert!(!policy.model.config().bridgevla.gripper_state_prompt);
+    stage2.schedule_steps = Some(3);
+    let short = train(
+        &temp("short-schedule"),
+        &stage2,
+        false,
+        &Device::Cpu,
+        &mut run_on(),
+    );
+    let message = short.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(message.contains("schedule_steps (3)"), "{message}");
+    stage2.schedule_steps = None;
     stage2.grounding_every = Some(1);
     assert!(
         train(

@@ -28,6 +28,10 @@ pub struct ScheduleArgs {
     translation: TranslationHead,
     #[arg(long, default_value_t = 1000)]
     steps: usize,
+    /// Let the learning-rate schedule span this many steps (at least --steps): the run
+    /// stops part-way down the cosine, at a still-high rate.
+    #[arg(long, value_name = "STEPS")]
+    schedule_steps: Option<usize>,
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Peak learning rate (linear warmup, then cosine decay to 10 %).
@@ -45,6 +49,7 @@ impl ScheduleArgs {
         cfg.preset = self.preset.clone();
         cfg.translation = self.translation;
         cfg.steps = self.steps;
+        cfg.schedule_steps = self.schedule_steps;
         cfg.batch = self.batch;
         cfg.lr = self.lr;
         cfg.seed = self.seed;
