@@ -448,13 +448,14 @@ pub struct QuickstartArgs {
     /// Tasks to learn (10 demos each).
     #[arg(long, default_value = QUICKSTART_TASKS)]
     tasks: String,
-    /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.3 s each on two
-    /// cores); 0 fine-tunes from random weights.
-    #[arg(long, default_value_t = 1000)]
+    /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.33 s each on two
+    /// cores); 0 fine-tunes from random weights. Grounding is what the quickstart's
+    /// tasks lack, and it keeps improving to ~2000 steps and beyond (README, Results).
+    #[arg(long, default_value_t = 2000)]
     pretrain_steps: usize,
-    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.6 s each on two cores).
-    /// The defaults keep the whole quickstart within 20 minutes (16 min on the dev machine).
-    #[arg(long, default_value_t = 1100)]
+    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.56 s each on two cores).
+    /// The defaults keep the whole quickstart within 20 minutes (18 min on the dev machine).
+    #[arg(long, default_value_t = 700)]
     steps: usize,
 }
 
