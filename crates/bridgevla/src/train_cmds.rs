@@ -450,12 +450,14 @@ pub struct QuickstartArgs {
     tasks: String,
     /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.33 s each on two
     /// cores); 0 fine-tunes from random weights. Grounding is what the quickstart's
-    /// tasks lack, and it keeps improving to ~2000 steps and beyond (README, Results).
-    #[arg(long, default_value_t = 2000)]
+    /// tasks lack, and it keeps improving to 2500 steps (README, Results); 1500 is what
+    /// the 20 minutes leave beside the fine-tuning.
+    #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
     /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.56 s each on two cores).
-    /// The defaults keep the whole quickstart within 20 minutes (18 min on the dev machine).
-    #[arg(long, default_value_t = 700)]
+    /// The defaults keep the whole quickstart within 20 minutes (19 min on the dev machine;
+    /// 700 steps after 2000 stage-1 steps did worse: turn_tap 60 % instead of 100 %).
+    #[arg(long, default_value_t = 1100)]
     steps: usize,
 }
 
