@@ -60,8 +60,8 @@ pub struct TrainConfig {
     pub preset: String,
     pub steps: usize,
     /// Steps the learning-rate schedule spans, when longer than `steps`: the run stops
-    /// part-way down the cosine, at a still-high rate. A stage-1 run stopped so
-    /// fine-tunes better than one annealed to the end (README, Results).
+    /// part-way down the cosine, at a still-high rate (as the README's `tb3`, a
+    /// stage-1 checkpoint a third of the way down a 3000-step schedule).
     #[serde(default)]
     pub schedule_steps: Option<usize>,
     pub batch: usize,
