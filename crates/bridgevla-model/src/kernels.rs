@@ -9,6 +9,7 @@
 //! their results carry no graph.
 
 use crate::parallel::{GRAIN, chunk, for_each_chunk, for_each_row_block, map_chunks};
+use crate::simd;
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Shape, Storage, Tensor, bail,
 };
@@ -70,14 +71,7 @@ fn map_rows(x: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> V
 }
 
 fn softmax_row(x: &[f32], out: &mut [f32]) {
-    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0f32;
-    for (o, &v) in out.iter_mut().zip(x) {
-        *o = (v - max).exp();
-        sum += *o;
-    }
-    let inv = 1.0 / sum;
-    out.iter_mut().for_each(|o| *o *= inv);
+    simd::softmax_scaled_into(x, 1.0, out)
 }
 
 struct Softmax;
@@ -131,12 +125,15 @@ const GELU_C: f32 = 0.797_884_6; // sqrt(2 / pi)
 const GELU_A: f32 = 0.044_715;
 
 /// `tanh` as `1 - 2 / (exp(2z) + 1)`: libm's `tanhf` (through `expm1f`) cost several
-/// times `expf` here; this form is within 1e-7 absolute and saturates correctly.
+/// times `expf` here; this form is within 1e-7 absolute, saturates correctly and, with
+/// the inlined [`simd::exp`], vectorises.
+#[inline(always)]
 fn tanh(z: f32) -> f32 {
-    1.0 - 2.0 / ((2.0 * z).exp() + 1.0)
+    1.0 - 2.0 / (simd::exp(2.0 * z) + 1.0)
 }
 
 /// (gelu(x), d gelu(x) / dx).
+#[inline(always)]
 fn gelu_and_grad(x: f32) -> (f32, f32) {
     let t = tanh(GELU_C * (x + GELU_A * x * x * x));
     let value = 0.5 * x * (1.0 + t);
@@ -144,10 +141,12 @@ fn gelu_and_grad(x: f32) -> (f32, f32) {
     (value, grad)
 }
 
+#[inline(always)]
 fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + tanh(GELU_C * (x + GELU_A * x * x * x)))
 }
 
+#[inline(always)]
 fn gelu_grad(x: f32) -> f32 {
     gelu_and_grad(x).1
 }
@@ -156,10 +155,7 @@ fn gelu_grad(x: f32) -> f32 {
 fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; a.len()];
     for_each_chunk([&mut out], [GRAIN], |i, [o]| {
-        let (a, b) = (chunk(a, GRAIN, i), chunk(b, GRAIN, i));
-        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-            *o = f(a, b);
-        }
+        simd::map2(o, chunk(a, GRAIN, i), chunk(b, GRAIN, i), &f);
     });
     out
 }
@@ -238,11 +234,13 @@ impl CustomOp2 for GeGlu {
                     for_each_chunk([&mut dg, &mut du], [GRAIN; 2], |c, [dg, du]| {
                         let (g, u, gr) =
                             (chunk(g, GRAIN, c), chunk(u, GRAIN, c), chunk(gr, GRAIN, c));
-                        for i in 0..g.len() {
-                            let (value, slope) = gelu_and_grad(g[i]);
-                            dg[i] = gr[i] * slope * u[i];
-                            du[i] = gr[i] * value;
-                        }
+                        simd::dispatch(|| {
+                            for i in 0..g.len() {
+                                let (value, slope) = gelu_and_grad(g[i]);
+                                dg[i] = gr[i] * slope * u[i];
+                                du[i] = gr[i] * value;
+                            }
+                        });
                     });
                     Ok((dg, du))
                 })
@@ -286,21 +284,29 @@ impl ConvexUpsample {
         Ok((p, logits[n - 2], logits[n - 1]))
     }
 
-    /// Softmax weights of one sub-pixel's logits into `w`, and the blended value.
-    fn blend(&self, logits: &[f32], nb: &[f32], w: &mut [f32]) -> f32 {
-        let max = logits.iter().fold(f32::NEG_INFINITY, |m, &l| m.max(l)) * self.scale;
-        let mut sum = 0f32;
-        for (w, &l) in w.iter_mut().zip(logits) {
-            *w = (l * self.scale - max).exp();
-            sum += *w;
+    /// One cell: the softmax weights of its `S x K` logits `l` into `w` (row `s` for
+    /// sub-pixel `s`) and the blended values into `out` (`S`). The exponentials, the
+    /// costly part, run as one contiguous loop over the cell, each against its own
+    /// sub-pixel's maximum (`shift`, scratch of `S x K`), so that under
+    /// [`simd::dispatch`] they vectorise; K (9) is too short a row for that.
+    #[inline(always)]
+    fn blend_cell(&self, l: &[f32], nb: &[f32], out: &mut [f32], w: &mut [f32], shift: &mut [f32]) {
+        let (k, scale) = (nb.len(), self.scale);
+        for (shift, l) in shift.chunks_mut(k).zip(l.chunks(k)) {
+            shift.fill(l.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) * scale);
         }
-        let inv = 1.0 / sum;
-        let mut out = 0f32;
-        for (w, &n) in w.iter_mut().zip(nb) {
-            *w *= inv;
-            out += *w * n;
+        for ((w, &l), &m) in w.iter_mut().zip(l).zip(shift.iter()) {
+            *w = simd::exp(l * scale - m);
         }
-        out
+        for (o, w) in out.iter_mut().zip(w.chunks_mut(k)) {
+            let inv = 1.0 / w.iter().sum::<f32>();
+            let mut blended = 0f32;
+            for (w, &n) in w.iter_mut().zip(nb) {
+                *w *= inv;
+                blended += *w * n;
+            }
+            *o = blended;
+        }
     }
 }
 
@@ -326,12 +332,12 @@ impl CustomOp2 for ConvexUpsample {
             for_each_chunk([&mut out], [cells * s], |c, [o]| {
                 let l = chunk(logits, cells * s * k, c);
                 let nb = chunk(nb, cells * k, c);
-                let mut w = vec![0f32; k];
-                for ((o, l), nb) in o.chunks_mut(s).zip(l.chunks(s * k)).zip(nb.chunks(k)) {
-                    for (o, l) in o.iter_mut().zip(l.chunks(k)) {
-                        *o = self.blend(l, nb, &mut w);
+                let (mut w, mut shift) = (vec![0f32; s * k], vec![0f32; s * k]);
+                simd::dispatch(|| {
+                    for ((o, l), nb) in o.chunks_mut(s).zip(l.chunks(s * k)).zip(nb.chunks(k)) {
+                        self.blend_cell(l, nb, o, &mut w, &mut shift);
                     }
-                }
+                });
             });
         }
         let dims = l1.dims();
@@ -359,18 +365,22 @@ impl CustomOp2 for ConvexUpsample {
                             let l = chunk(l, cells * s * k, c);
                             let nb = chunk(nb, cells * k, c);
                             let g = chunk(g, cells * s, c);
-                            let mut w = vec![0f32; k];
+                            let (mut w, mut shift) = (vec![0f32; s * k], vec![0f32; s * k]);
+                            let mut out = vec![0f32; s];
                             let cell = dl.chunks_mut(s * k).zip(dn.chunks_mut(k));
                             let inputs = l.chunks(s * k).zip(nb.chunks(k)).zip(g.chunks(s));
-                            for ((dl, dn), ((l, nb), g)) in cell.zip(inputs) {
-                                for ((dl, l), &g) in dl.chunks_mut(k).zip(l.chunks(k)).zip(g) {
-                                    let out = self.blend(l, nb, &mut w);
-                                    for i in 0..k {
-                                        dl[i] = g * w[i] * (nb[i] - out) * self.scale;
-                                        dn[i] += g * w[i];
+                            simd::dispatch(|| {
+                                for ((dl, dn), ((l, nb), g)) in cell.zip(inputs) {
+                                    self.blend_cell(l, nb, &mut out, &mut w, &mut shift);
+                                    let rows = dl.chunks_mut(k).zip(w.chunks(k));
+                                    for ((dl, w), (&g, &out)) in rows.zip(g.iter().zip(&out)) {
+                                        for i in 0..k {
+                                            dl[i] = g * w[i] * (nb[i] - out) * self.scale;
+                                            dn[i] += g * w[i];
+                                        }
                                     }
                                 }
-                            }
+                            });
                         });
                     }
                     Ok((dl, dn))
@@ -834,19 +844,12 @@ impl Attention {
             .bias
             .as_ref()
             .map(|b| &b[(gi / self.group) * m..(gi / self.group + 1) * m]);
-        for row in p.chunks_mut(m) {
-            if let Some(b) = bias {
+        if let Some(b) = bias {
+            for row in p.chunks_mut(m) {
                 row.iter_mut().zip(b).for_each(|(s, b)| *s += b);
             }
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for s in row.iter_mut() {
-                *s = (*s - max).exp();
-                sum += *s;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|s| *s *= inv);
         }
+        simd::softmax_rows(p, m);
     }
 
     fn check_bias(&self, g: usize, m: usize) -> CResult<()> {
@@ -1051,6 +1054,88 @@ pub fn attention(
     }
 }
 
+/// Row-wise cross-entropy against soft targets, `-sum(t * log_softmax(x))`, of `x` and
+/// `t` `[N, L]` -> `[N]`.
+struct SoftCrossEntropy;
+
+impl SoftCrossEntropy {
+    fn dims(x: &[usize], t: &[usize]) -> CResult<(usize, usize)> {
+        match (x, t) {
+            ([n, l], [tn, tl]) if n == tn && l == tl && *l > 0 => Ok((*n, *l)),
+            _ => bail!("cross-entropy: logits {x:?} and targets {t:?} must be the same [N, L]"),
+        }
+    }
+}
+
+impl CustomOp2 for SoftCrossEntropy {
+    fn name(&self) -> &'static str {
+        "bridgevla-soft-cross-entropy"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let (n, l) = Self::dims(l1.dims(), l2.dims())?;
+        let x = cpu_slice(s1, l1, self.name())?;
+        let t = cpu_slice(s2, l2, self.name())?;
+        let mut out = vec![0f32; n];
+        for_each_chunk([&mut out], [1], |r, [o]| {
+            let (lse, mass, tx) = simd::cross_entropy_parts(chunk(x, l, r), chunk(t, l, r));
+            o[0] = lse * mass - tx;
+        });
+        Ok((CpuStorage::F32(out), Shape::from(n)))
+    }
+
+    fn bwd(
+        &self,
+        logits: &Tensor,
+        targets: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (_, l) = Self::dims(logits.dims(), targets.dims())?;
+        let name = self.name();
+        let (dx, dt) = with_data(logits, name, |x| {
+            with_data(targets, name, |t| {
+                with_data(grad, name, |g| {
+                    let mut dx = vec![0f32; x.len()];
+                    let mut dt = vec![0f32; x.len()];
+                    // d/dx_i = g (sum(t) softmax(x)_i - t_i); d/dt_i = -g log_softmax(x)_i.
+                    for_each_chunk([&mut dx, &mut dt], [l, l], |r, [dx, dt]| {
+                        let (x, t, g) = (chunk(x, l, r), chunk(t, l, r), g[r]);
+                        let (lse, mass, _) = simd::cross_entropy_parts(x, t);
+                        simd::map2(dx, x, t, |x, t| g * (mass * simd::exp(x - lse) - t));
+                        simd::map2(dt, x, x, |x, _| g * (lse - x));
+                    });
+                    Ok((dx, dt))
+                })
+            })
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dx, logits.shape(), logits.device())?),
+            Some(Tensor::from_vec(dt, targets.shape(), targets.device())?),
+        ))
+    }
+}
+
+/// Cross-entropy of each row of `logits [N, L]` against soft `targets [N, L]`:
+/// `-sum(targets * log_softmax(logits))` -> `[N]` (the heatmap loss, one pass over the
+/// maps instead of candle's five ops and their backward passes).
+pub fn soft_cross_entropy(logits: &Tensor, targets: &Tensor) -> CResult<Tensor> {
+    if fused(logits) && fused(targets) {
+        SoftCrossEntropy::dims(logits.dims(), targets.dims())?;
+        logits
+            .contiguous()?
+            .apply_op2(&targets.contiguous()?, SoftCrossEntropy)
+    } else {
+        reference::soft_cross_entropy(logits, targets)
+    }
+}
+
 /// The same functions as compositions of candle ops (which have backward passes): the
 /// fallback off the CPU or outside f32, and what the tests compare the kernels with.
 pub mod reference {
@@ -1059,6 +1144,11 @@ pub mod reference {
 
     pub fn softmax_last_dim(x: &Tensor) -> CResult<Tensor> {
         candle_nn::ops::softmax(x, D::Minus1)
+    }
+
+    pub fn soft_cross_entropy(logits: &Tensor, targets: &Tensor) -> CResult<Tensor> {
+        let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+        (logp * targets)?.sum(D::Minus1)?.neg()
     }
 
     pub fn convex_upsample(logits: &Tensor, neighbours: &Tensor, scale: f64) -> CResult<Tensor> {
@@ -1209,6 +1299,89 @@ mod tests {
                 |t| reference::softmax_last_dim(&t[0]),
             );
         }
+    }
+
+    #[test]
+    fn soft_cross_entropy_matches_f64_and_the_composition() {
+        // Against f64 rather than candle's composition for the gradients: on [5, 4099]
+        // the composition's logit gradient is itself 1.1e-5 off the f64 one (ours 8e-8).
+        // Targets are arbitrary reals, not distributions: the gradients hold for any
+        // weights, so this also checks the sum(t) term.
+        let dev = Device::Cpu;
+        for (seed, (n, l)) in [(1usize, 1usize), (3, 17), (2, 1000), (5, 4099)]
+            .into_iter()
+            .enumerate()
+        {
+            let mut state = seed as u64 + 7;
+            let mut random = |count: usize| -> Vec<f32> {
+                (0..count)
+                    .map(|_| {
+                        state = state
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+                    })
+                    .collect()
+            };
+            let (x, t, g) = (random(n * l), random(n * l), random(n));
+            let (mut value, mut dx, mut dt) = (vec![0f64; n], vec![0f64; n * l], vec![0f64; n * l]);
+            for r in 0..n {
+                let (xs, ts) = (&x[r * l..(r + 1) * l], &t[r * l..(r + 1) * l]);
+                let m = xs.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64));
+                let lse = m + xs.iter().map(|&v| (v as f64 - m).exp()).sum::<f64>().ln();
+                let mass: f64 = ts.iter().map(|&v| v as f64).sum();
+                value[r] = -xs
+                    .iter()
+                    .zip(ts)
+                    .map(|(&a, &b)| b as f64 * (a as f64 - lse))
+                    .sum::<f64>();
+                for j in 0..l {
+                    let (xj, tj, gr) = (xs[j] as f64, ts[j] as f64, g[r] as f64);
+                    dx[r * l + j] = gr * (mass * (xj - lse).exp() - tj);
+                    dt[r * l + j] = gr * (lse - xj);
+                }
+            }
+            let rel = |ours: &Tensor, exact: &[f64]| {
+                let ours: Vec<f32> = ours.flatten_all().unwrap().to_vec1().unwrap();
+                let scale = exact.iter().fold(1e-12f64, |a, &b| a.max(b.abs()));
+                ours.iter()
+                    .zip(exact)
+                    .fold(0f64, |a, (&p, &q)| a.max((p as f64 - q).abs()))
+                    / scale
+            };
+            let xv = Var::from_tensor(&Tensor::from_vec(x, (n, l), &dev).unwrap()).unwrap();
+            let tv = Var::from_tensor(&Tensor::from_vec(t, (n, l), &dev).unwrap()).unwrap();
+            let ours = soft_cross_entropy(xv.as_tensor(), tv.as_tensor()).unwrap();
+            let theirs = reference::soft_cross_entropy(xv.as_tensor(), tv.as_tensor()).unwrap();
+            assert!(
+                rel_err(&ours, &theirs) <= 1e-5,
+                "values against the composition, {n} x {l}"
+            );
+            assert!(rel(&ours, &value) <= 1e-5, "values against f64, {n} x {l}");
+            let g = Tensor::from_vec(g, n, &dev).unwrap();
+            let grads = (ours * g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gx = grads.get(xv.as_tensor()).expect("logit gradient");
+            let gt = grads.get(tv.as_tensor()).expect("target gradient");
+            assert!(
+                rel(gx, &dx) <= 1e-5,
+                "logit gradient {} for {n} x {l}",
+                rel(gx, &dx)
+            );
+            assert!(
+                rel(gt, &dt) <= 1e-5,
+                "target gradient {} for {n} x {l}",
+                rel(gt, &dt)
+            );
+        }
+    }
+
+    #[test]
+    fn soft_cross_entropy_rejects_mismatched_shapes() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+        let t = Tensor::zeros((2, 4), DType::F32, &dev).unwrap();
+        let err = soft_cross_entropy(&x, &t).unwrap_err().to_string();
+        assert!(err.contains("[2, 5]") && err.contains("[2, 4]"), "{err}");
     }
 
     #[test]

@@ -18,6 +18,7 @@ pub mod paligemma;
 pub mod parallel;
 pub mod preset;
 pub mod siglip;
+pub mod simd;
 pub mod tokenizer;
 pub mod weights;
 

@@ -23,11 +23,10 @@ fn same_shape(what: &str, output: &Tensor, targets: &Tensor) -> Result<()> {
 pub fn heatmap_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     same_shape("heatmap logits", logits, targets)?;
     let (b, v, h, w) = logits.dims4()?;
-    let flat = logits.reshape((b * v, h * w))?;
-    let logp = candle_nn::ops::log_softmax(&flat, D::Minus1)?;
-    let ce = (logp * targets.reshape((b * v, h * w))?)?
-        .sum(D::Minus1)?
-        .neg()?;
+    let ce = crate::kernels::soft_cross_entropy(
+        &logits.reshape((b * v, h * w))?,
+        &targets.reshape((b * v, h * w))?,
+    )?;
     Ok(ce.mean_all()?)
 }
 

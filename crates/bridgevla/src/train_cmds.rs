@@ -37,6 +37,8 @@ pub struct ScheduleArgs {
     /// Peak learning rate (linear warmup, then cosine decay to 10 %).
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Seed of the random weights and of every batch (samples, augmentation, generated
+    /// scenes): the same seed gives the same batches, another one measures the spread.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Steps between checkpoints.
