@@ -55,10 +55,8 @@ impl Conv {
             .weight
             .permute((0, 2, 3, 1))?
             .reshape((out, k * k * c))?;
-        let y = cols
-            .reshape((n * h * wd, k * k * c))?
-            .matmul(&w.t()?)?
-            .broadcast_add(&self.bias)?;
+        let y = cols.reshape((n * h * wd, k * k * c))?.matmul(&w.t()?)?;
+        let y = crate::kernels::add_bias(&y, &self.bias)?;
         Ok(y.reshape((n, h, wd, out))?)
     }
 

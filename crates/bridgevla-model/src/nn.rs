@@ -19,7 +19,7 @@ impl Linear {
         let rows = lead.iter().product::<usize>();
         let y = x.reshape((rows, last))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => kernels::add_bias(&y, b)?,
             None => y,
         };
         let mut out = lead.to_vec();

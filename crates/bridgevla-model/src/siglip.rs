@@ -97,10 +97,10 @@ impl SiglipVision {
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((b * g * g, ch * p * p))?;
         let w = self.patch_weight.reshape((c.hidden_size, ch * p * p))?;
-        let x = patches.matmul(&w.t()?)?.broadcast_add(&self.patch_bias)?;
+        let x = crate::kernels::add_bias(&patches.matmul(&w.t()?)?, &self.patch_bias)?;
         // Row-major over the patch grid, as the convolution's flattened output.
         let x = x.reshape((b, g * g, c.hidden_size))?;
-        let mut x = x.broadcast_add(&self.position_embedding)?;
+        let mut x = crate::kernels::add_bias(&x, &self.position_embedding)?;
         let heads = c.num_attention_heads;
         let hd = c.head_dim();
         let n = c.num_patches();
