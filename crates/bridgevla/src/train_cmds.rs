@@ -456,8 +456,8 @@ pub struct QuickstartArgs {
     /// the 20 minutes leave beside the fine-tuning.
     #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
-    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.56 s each on two cores).
-    /// The defaults keep the whole quickstart within 20 minutes (19 min on the dev machine;
+    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.58 s each on two cores).
+    /// The defaults keep the whole quickstart within 20 minutes (19.5 min on the dev VM;
     /// 700 steps after 2000 stage-1 steps did worse: turn_tap 74.7 % instead of 97.3 % on
     /// 25 episodes x 3 seeds).
     #[arg(long, default_value_t = 1100)]
