@@ -43,6 +43,32 @@ fn with_data<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> CResult<R>) -> C
     }
 }
 
+/// [`with_data`] on three tensors at once (a two-input op's inputs and its gradient).
+fn with_data3<R>(
+    a: &Tensor,
+    b: &Tensor,
+    c: &Tensor,
+    op: &str,
+    f: impl FnOnce(&[f32], &[f32], &[f32]) -> CResult<R>,
+) -> CResult<R> {
+    with_data(a, op, |a| {
+        with_data(b, op, |b| with_data(c, op, |c| f(a, b, c)))
+    })
+}
+
+/// A two-input op's gradients, shaped as its inputs `a` and `b`.
+fn two_grads(
+    a: &Tensor,
+    da: Vec<f32>,
+    b: &Tensor,
+    db: Vec<f32>,
+) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+    Ok((
+        Some(Tensor::from_vec(da, a.shape(), a.device())?),
+        Some(Tensor::from_vec(db, b.shape(), b.device())?),
+    ))
+}
+
 /// Rows of `width` per parallel task.
 fn rows_per_task(width: usize) -> usize {
     (GRAIN / width.max(1)).max(1)
@@ -226,30 +252,22 @@ impl CustomOp2 for GeGlu {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
-        let (dg, du) = with_data(gate, self.name(), |g| {
-            with_data(up, self.name(), |u| {
-                with_data(grad, self.name(), |gr| {
-                    let mut dg = vec![0f32; g.len()];
-                    let mut du = vec![0f32; g.len()];
-                    for_each_chunk([&mut dg, &mut du], [GRAIN; 2], |c, [dg, du]| {
-                        let (g, u, gr) =
-                            (chunk(g, GRAIN, c), chunk(u, GRAIN, c), chunk(gr, GRAIN, c));
-                        simd::dispatch(|| {
-                            for i in 0..g.len() {
-                                let (value, slope) = gelu_and_grad(g[i]);
-                                dg[i] = gr[i] * slope * u[i];
-                                du[i] = gr[i] * value;
-                            }
-                        });
-                    });
-                    Ok((dg, du))
-                })
-            })
+        let (dg, du) = with_data3(gate, up, grad, self.name(), |g, u, gr| {
+            let mut dg = vec![0f32; g.len()];
+            let mut du = vec![0f32; g.len()];
+            for_each_chunk([&mut dg, &mut du], [GRAIN; 2], |c, [dg, du]| {
+                let (g, u, gr) = (chunk(g, GRAIN, c), chunk(u, GRAIN, c), chunk(gr, GRAIN, c));
+                simd::dispatch(|| {
+                    for i in 0..g.len() {
+                        let (value, slope) = gelu_and_grad(g[i]);
+                        dg[i] = gr[i] * slope * u[i];
+                        du[i] = gr[i] * value;
+                    }
+                });
+            });
+            Ok((dg, du))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dg, gate.shape(), gate.device())?),
-            Some(Tensor::from_vec(du, up.shape(), up.device())?),
-        ))
+        two_grads(gate, dg, up, du)
     }
 }
 
@@ -353,48 +371,37 @@ impl CustomOp2 for ConvexUpsample {
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
         let (_, s, k) = Self::dims(logits.dims(), neighbours.dims())?;
         let name = self.name();
-        let (dl, dn) = with_data(logits, name, |l| {
-            with_data(neighbours, name, |nb| {
-                with_data(grad, name, |g| {
-                    let mut dl = vec![0f32; l.len()];
-                    let mut dn = vec![0f32; nb.len()];
-                    if k > 0 && s > 0 {
-                        let cells = (GRAIN / (s * k)).max(1);
-                        let sizes = [cells * s * k, cells * k];
-                        for_each_chunk([&mut dl, &mut dn], sizes, |c, [dl, dn]| {
-                            let l = chunk(l, cells * s * k, c);
-                            let nb = chunk(nb, cells * k, c);
-                            let g = chunk(g, cells * s, c);
-                            let (mut w, mut shift) = (vec![0f32; s * k], vec![0f32; s * k]);
-                            let mut out = vec![0f32; s];
-                            let cell = dl.chunks_mut(s * k).zip(dn.chunks_mut(k));
-                            let inputs = l.chunks(s * k).zip(nb.chunks(k)).zip(g.chunks(s));
-                            simd::dispatch(|| {
-                                for ((dl, dn), ((l, nb), g)) in cell.zip(inputs) {
-                                    self.blend_cell(l, nb, &mut out, &mut w, &mut shift);
-                                    let rows = dl.chunks_mut(k).zip(w.chunks(k));
-                                    for ((dl, w), (&g, &out)) in rows.zip(g.iter().zip(&out)) {
-                                        for i in 0..k {
-                                            dl[i] = g * w[i] * (nb[i] - out) * self.scale;
-                                            dn[i] += g * w[i];
-                                        }
-                                    }
+        let (dl, dn) = with_data3(logits, neighbours, grad, name, |l, nb, g| {
+            let mut dl = vec![0f32; l.len()];
+            let mut dn = vec![0f32; nb.len()];
+            if k > 0 && s > 0 {
+                let cells = (GRAIN / (s * k)).max(1);
+                let sizes = [cells * s * k, cells * k];
+                for_each_chunk([&mut dl, &mut dn], sizes, |c, [dl, dn]| {
+                    let l = chunk(l, cells * s * k, c);
+                    let nb = chunk(nb, cells * k, c);
+                    let g = chunk(g, cells * s, c);
+                    let (mut w, mut shift) = (vec![0f32; s * k], vec![0f32; s * k]);
+                    let mut out = vec![0f32; s];
+                    let cell = dl.chunks_mut(s * k).zip(dn.chunks_mut(k));
+                    let inputs = l.chunks(s * k).zip(nb.chunks(k)).zip(g.chunks(s));
+                    simd::dispatch(|| {
+                        for ((dl, dn), ((l, nb), g)) in cell.zip(inputs) {
+                            self.blend_cell(l, nb, &mut out, &mut w, &mut shift);
+                            let rows = dl.chunks_mut(k).zip(w.chunks(k));
+                            for ((dl, w), (&g, &out)) in rows.zip(g.iter().zip(&out)) {
+                                for i in 0..k {
+                                    dl[i] = g * w[i] * (nb[i] - out) * self.scale;
+                                    dn[i] += g * w[i];
                                 }
-                            });
-                        });
-                    }
-                    Ok((dl, dn))
-                })
-            })
+                            }
+                        }
+                    });
+                });
+            }
+            Ok((dl, dn))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dl, logits.shape(), logits.device())?),
-            Some(Tensor::from_vec(
-                dn,
-                neighbours.shape(),
-                neighbours.device(),
-            )?),
-        ))
+        two_grads(logits, dl, neighbours, dn)
     }
 }
 
@@ -1184,26 +1191,19 @@ impl CustomOp2 for SoftCrossEntropy {
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
         let (_, l) = Self::dims(logits.dims(), targets.dims())?;
         let name = self.name();
-        let (dx, dt) = with_data(logits, name, |x| {
-            with_data(targets, name, |t| {
-                with_data(grad, name, |g| {
-                    let mut dx = vec![0f32; x.len()];
-                    let mut dt = vec![0f32; x.len()];
-                    // d/dx_i = g (sum(t) softmax(x)_i - t_i); d/dt_i = -g log_softmax(x)_i.
-                    for_each_chunk([&mut dx, &mut dt], [l, l], |r, [dx, dt]| {
-                        let (x, t, g) = (chunk(x, l, r), chunk(t, l, r), g[r]);
-                        let (lse, mass, _) = simd::cross_entropy_parts(x, t);
-                        simd::map2(dx, x, t, |x, t| g * (mass * simd::exp(x - lse) - t));
-                        simd::map2(dt, x, x, |x, _| g * (lse - x));
-                    });
-                    Ok((dx, dt))
-                })
-            })
+        let (dx, dt) = with_data3(logits, targets, grad, name, |x, t, g| {
+            let mut dx = vec![0f32; x.len()];
+            let mut dt = vec![0f32; x.len()];
+            // d/dx_i = g (sum(t) softmax(x)_i - t_i); d/dt_i = -g log_softmax(x)_i.
+            for_each_chunk([&mut dx, &mut dt], [l, l], |r, [dx, dt]| {
+                let (x, t, g) = (chunk(x, l, r), chunk(t, l, r), g[r]);
+                let (lse, mass, _) = simd::cross_entropy_parts(x, t);
+                simd::map2(dx, x, t, |x, t| g * (mass * simd::exp(x - lse) - t));
+                simd::map2(dt, x, x, |x, _| g * (lse - x));
+            });
+            Ok((dx, dt))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dx, logits.shape(), logits.device())?),
-            Some(Tensor::from_vec(dt, targets.shape(), targets.device())?),
-        ))
+        two_grads(logits, dx, targets, dt)
     }
 }
 
