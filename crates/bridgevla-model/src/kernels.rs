@@ -97,7 +97,7 @@ fn map_rows(x: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> V
 }
 
 fn softmax_row(x: &[f32], out: &mut [f32]) {
-    simd::softmax_scaled_into(x, 1.0, out)
+    simd::softmax_into(x, out)
 }
 
 struct Softmax;
@@ -1176,8 +1176,9 @@ impl CustomOp2 for SoftCrossEntropy {
         let t = cpu_slice(s2, l2, self.name())?;
         let mut out = vec![0f32; n];
         for_each_chunk([&mut out], [1], |r, [o]| {
-            let (lse, mass, tx) = simd::cross_entropy_parts(chunk(x, l, r), chunk(t, l, r));
-            o[0] = lse * mass - tx;
+            let (x, t) = (chunk(x, l, r), chunk(t, l, r));
+            let (lse, mass) = simd::cross_entropy_parts(x, t);
+            o[0] = lse * mass - simd::dot(t, x);
         });
         Ok((CpuStorage::F32(out), Shape::from(n)))
     }
@@ -1197,7 +1198,7 @@ impl CustomOp2 for SoftCrossEntropy {
             // d/dx_i = g (sum(t) softmax(x)_i - t_i); d/dt_i = -g log_softmax(x)_i.
             for_each_chunk([&mut dx, &mut dt], [l, l], |r, [dx, dt]| {
                 let (x, t, g) = (chunk(x, l, r), chunk(t, l, r), g[r]);
-                let (lse, mass, _) = simd::cross_entropy_parts(x, t);
+                let (lse, mass) = simd::cross_entropy_parts(x, t);
                 simd::map2(dx, x, t, |x, t| g * (mass * simd::exp(x - lse) - t));
                 simd::map2(dt, x, x, |x, _| g * (lse - x));
             });

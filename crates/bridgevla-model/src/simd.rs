@@ -126,7 +126,7 @@ fn sum_exp(v: &[f32], m: f32) -> f32 {
 
 /// `sum(a * b)`, in [`LANES`] partial sums.
 #[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+fn dot_lanes(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     let tail: f32 = ca
@@ -143,9 +143,15 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// For one row of logits `x` and target weights `t`: (`log(sum(exp(x)))`, `sum(t)`,
-/// `sum(t * x)`), the parts of the cross-entropy `-sum(t * log_softmax(x))`.
-pub fn cross_entropy_parts(x: &[f32], t: &[f32]) -> (f32, f32, f32) {
+/// `sum(a * b)`.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    dispatch(|| dot_lanes(a, b))
+}
+
+/// For one row of logits `x` and target weights `t`: (`log(sum(exp(x)))`, `sum(t)`), what
+/// both passes of the cross-entropy `-sum(t * log_softmax(x))` need (the forward pass
+/// adds [`dot`]`(t, x)`).
+pub fn cross_entropy_parts(x: &[f32], t: &[f32]) -> (f32, f32) {
     dispatch(|| {
         let m = max(x);
         let lse = if m == f32::NEG_INFINITY {
@@ -153,23 +159,15 @@ pub fn cross_entropy_parts(x: &[f32], t: &[f32]) -> (f32, f32, f32) {
         } else {
             m + sum_exp(x, m).ln()
         };
-        (lse, sum(t), dot(t, x))
+        (lse, sum(t))
     })
 }
 
-/// `row <- softmax(scale * row)`.
+/// `row <- softmax(row)`.
 #[inline(always)]
-fn softmax_scaled(row: &mut [f32], scale: f32) {
+fn softmax(row: &mut [f32]) {
     let m = max(row);
-    // The maximum of the scaled row (for scale < 0 it is the scaled minimum).
-    let m = if scale >= 0.0 {
-        m * scale
-    } else {
-        row.iter()
-            .map(|&x| x * scale)
-            .fold(f32::NEG_INFINITY, f32::max)
-    };
-    row.iter_mut().for_each(|x| *x = exp(*x * scale - m));
+    row.iter_mut().for_each(|x| *x = exp(*x - m));
     let inv = 1.0 / sum(row);
     row.iter_mut().for_each(|x| *x *= inv);
 }
@@ -179,14 +177,14 @@ pub fn softmax_rows(rows: &mut [f32], width: usize) {
     if width == 0 {
         return;
     }
-    dispatch(|| rows.chunks_mut(width).for_each(|r| softmax_scaled(r, 1.0)));
+    dispatch(|| rows.chunks_mut(width).for_each(softmax));
 }
 
-/// `out[i] = softmax(scale * x)` for one row (`out` and `x` of equal length).
-pub fn softmax_scaled_into(x: &[f32], scale: f32, out: &mut [f32]) {
+/// `out = softmax(x)` for one row (`out` and `x` of equal length).
+pub fn softmax_into(x: &[f32], out: &mut [f32]) {
     dispatch(|| {
         out.copy_from_slice(x);
-        softmax_scaled(out, scale)
+        softmax(out)
     });
 }
 
@@ -262,25 +260,10 @@ mod tests {
                     );
                 }
             }
-            for scale in [0.125f32, -2.0] {
-                let mut out = vec![0f32; width];
-                softmax_scaled_into(&rows[..width], scale, &mut out);
-                let m = rows[..width]
-                    .iter()
-                    .map(|&x| (x * scale) as f64)
-                    .fold(f64::NEG_INFINITY, f64::max);
-                let e: Vec<f64> = rows[..width]
-                    .iter()
-                    .map(|&x| ((x * scale) as f64 - m).exp())
-                    .collect();
-                let s: f64 = e.iter().sum();
-                for (e, &o) in e.iter().zip(&out) {
-                    assert!(
-                        (o as f64 - e / s).abs() <= 1e-6 * (e / s) + 1e-12,
-                        "scale {scale}"
-                    );
-                }
-            }
+            // One row on its own: the same code, so the same bits.
+            let mut out = vec![0f32; width];
+            softmax_into(&rows[..width], &mut out);
+            assert_eq!(out, ours[..width], "width {width}");
         }
     }
 
