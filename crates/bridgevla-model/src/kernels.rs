@@ -1390,7 +1390,8 @@ mod tests {
     #[test]
     fn soft_cross_entropy_matches_f64_and_the_composition() {
         // Against f64 rather than candle's composition for the gradients: on [5, 4099]
-        // the composition's logit gradient is itself 1.1e-5 off the f64 one (ours 8e-8).
+        // the composition's logit gradient was itself 1.1e-5 off the f64 one in a one-off
+        // check (ours 8e-8), above this test's 1e-5 bound.
         // Targets are arbitrary reals, not distributions: the gradients hold for any
         // weights, so this also checks the sum(t) term.
         let dev = Device::Cpu;
