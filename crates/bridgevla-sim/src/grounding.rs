@@ -90,6 +90,10 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
 const HELD_NOUNS: [&str; 3] = ["block", "cylinder", "ball"];
 /// Share of scenes where the gripper holds an object.
 const HELD_SHARE: f64 = 0.35;
+/// Share of scenes whose table objects are all of one kind (three red, blue and green
+/// cylinders): there only the colour word tells them apart, as among the buttons of
+/// push_buttons or the blocks and plates of the pick-and-place tasks.
+const SAME_KIND_SHARE: f64 = 0.5;
 
 /// A (colour index, noun) pair whose colour and shape are not in `used` (there are far
 /// more pairs than objects).
@@ -120,7 +124,8 @@ fn phrase(rng: &mut ChaCha8Rng, colour: usize, noun: &str) -> String {
 }
 
 /// The scene of `seed`: 3 to 6 objects with distinct phrases (colours may repeat
-/// across nouns, so that both words matter), the gripper at a random pose above the
+/// across nouns, so that both words matter; in half the scenes all are of one kind,
+/// so that the colour alone must), the gripper at a random pose above the
 /// table, in about a third of the scenes holding one more object (so that a named
 /// object is sometimes found in the gripper rather than on the table: what tells a
 /// pick-and-place policy which step it is at), rendered by the benchmark's four
@@ -133,8 +138,14 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     let spots = spread_positions(&mut rng, n, [-0.02, 0.52], [-0.33, 0.33], 0.12)?;
     let mut objects = Vec::with_capacity(n + 1);
     let mut used: Vec<(usize, &str)> = Vec::with_capacity(n);
+    let one_kind = [*NOUNS.choose(&mut rng).unwrap_or(&NOUNS[0])];
+    let nouns: &[&'static str] = if rng.random_bool(SAME_KIND_SHARE) {
+        &one_kind
+    } else {
+        &NOUNS
+    };
     for at in spots {
-        let (colour, noun) = new_label(&mut rng, &NOUNS, &used);
+        let (colour, noun) = new_label(&mut rng, nouns, &used);
         used.push((colour, noun));
         let (parts, height) = shape(noun, COLOURS[colour].1, &mut rng);
         let centre = at.with_z(TABLE_TOP + height);
@@ -256,5 +267,23 @@ mod tests {
         for noun in NOUNS {
             assert!(seen.contains(&noun), "no {noun} in 200 scenes");
         }
+    }
+
+    /// About half the scenes hold one kind of object on the table, told apart by colour.
+    #[test]
+    fn half_the_scenes_hold_one_kind_of_object() {
+        let one_kind = (0..100)
+            .filter(|&seed| {
+                let s = grounding_scene(seed, 16).unwrap();
+                let on_table: Vec<_> = s
+                    .objects
+                    .iter()
+                    .filter(|o| o.noun != "gripper")
+                    .take(3)
+                    .collect();
+                on_table.iter().all(|o| o.noun == on_table[0].noun)
+            })
+            .count();
+        assert!((35..=70).contains(&one_kind), "{one_kind} of 100 scenes");
     }
 }
