@@ -462,6 +462,10 @@ pub struct QuickstartArgs {
     /// 25 episodes x 3 seeds).
     #[arg(long, default_value_t = 1100)]
     steps: usize,
+    /// Seed of both stages' random weights and batches; the demos and the evaluation
+    /// episodes stay the same, so another seed measures the recipe's spread.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 /// The quickstart's tasks: what the small preset learns within its budget (a button
@@ -489,6 +493,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     }
     let mut cfg = TrainConfig::new(data, names, "small");
     cfg.steps = args.steps;
+    cfg.seed = args.seed;
     if args.pretrain_steps > 0 {
         let stage1 = out.join("stage1");
         println!(
@@ -498,6 +503,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         );
         let mut grounding = TrainConfig::grounding("small");
         grounding.steps = args.pretrain_steps;
+        grounding.seed = args.seed;
         grounding.save_every = 200;
         // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
         run_training(&stage1, &grounding, true)?;
