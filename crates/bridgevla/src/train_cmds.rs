@@ -457,7 +457,8 @@ pub struct QuickstartArgs {
     #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
     /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.58 s each on two cores).
-    /// The defaults keep the whole quickstart within 20 minutes (19.5 min on the dev VM;
+    /// The defaults take about 20 minutes in all (18 min 16 s to 21 min 14 s over three
+    /// seeds on the 2-core dev VM, the slowest on a busy moment;
     /// 700 steps after 2000 stage-1 steps did worse: turn_tap 74.7 % instead of 97.3 % on
     /// 25 episodes x 3 seeds).
     #[arg(long, default_value_t = 1100)]
