@@ -194,6 +194,40 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// Checks that `self` may continue the run that was started with `stored`: every
+    /// field that decides what the run learns (data, tasks, seed, batch, learning
+    /// rate, stage, init, ...) must match. `steps` may change (to extend a run or
+    /// stop it sooner), as may what only decides how it is run and watched (save_every,
+    /// workers, eval_every, eval_episodes). Without this a resumed run would report
+    /// the stored policy under a config that did not make it.
+    pub fn check_continues(&self, stored: &TrainConfig) -> Result<()> {
+        const FREE: [&str; 5] = [
+            "steps",
+            "save_every",
+            "workers",
+            "eval_every",
+            "eval_episodes",
+        ];
+        let as_map = |c: &TrainConfig| match serde_json::to_value(c) {
+            Ok(serde_json::Value::Object(m)) => Ok(m),
+            _ => Err(TrainError::Invalid(
+                "a config that is not a JSON object".into(),
+            )),
+        };
+        let (new, old) = (as_map(self)?, as_map(stored)?);
+        let null = serde_json::Value::Null;
+        for (field, value) in &new {
+            let before = old.get(field).unwrap_or(&null);
+            if !FREE.contains(&field.as_str()) && value != before {
+                return Err(TrainError::Invalid(format!(
+                    "the run was started with {field} = {before}, not {value} \
+                     (resuming it would mix two runs)"
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Steps the learning-rate schedule spans.
     pub fn schedule_span(&self) -> usize {
         self.schedule_steps.unwrap_or(self.steps)
@@ -626,7 +660,25 @@ pub fn train(
     std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
     let cfg_path = run.join("config.json");
     let mut state = if resume && checkpoint_dir(run).join("state.json").is_file() {
-        restore(run, cfg, device)?
+        if cfg_path.is_file() {
+            let text =
+                std::fs::read_to_string(&cfg_path).map_err(|e| TrainError::io(&cfg_path, e))?;
+            let stored: TrainConfig =
+                serde_json::from_str(&text).map_err(|e| TrainError::io(&cfg_path, e))?;
+            cfg.check_continues(&stored).map_err(|e| {
+                TrainError::Invalid(format!("{}: {e}; choose another folder", run.display()))
+            })?;
+        }
+        let state = restore(run, cfg, device)?;
+        if state.step > cfg.steps {
+            return Err(TrainError::Invalid(format!(
+                "{} is at step {}, beyond the {} steps asked for",
+                run.display(),
+                state.step,
+                cfg.steps
+            )));
+        }
+        state
     } else {
         if checkpoint_dir(run).exists() && !resume {
             return Err(TrainError::Invalid(format!(
@@ -844,4 +896,47 @@ fn append_line(path: &Path, line: &str) -> Result<()> {
         .open(path)
         .map_err(|e| TrainError::io(path, e))?;
     writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn started() -> TrainConfig {
+        TrainConfig::new(
+            PathBuf::from("/demos"),
+            vec!["push_buttons".into()],
+            "small",
+        )
+    }
+
+    #[test]
+    fn a_run_continues_only_under_the_config_that_made_it() {
+        let stored = started();
+        let mut longer = started();
+        longer.steps *= 2;
+        longer.save_every = 7;
+        longer.workers = 1;
+        longer.eval_every = Some(50);
+        assert!(longer.check_continues(&stored).is_ok());
+        type Change = fn(&mut TrainConfig);
+        let changes: [(&str, Change); 6] = [
+            ("seed", |c| c.seed = 1),
+            ("batch", |c| c.batch = 4),
+            ("tasks", |c| c.tasks.push("turn_tap".into())),
+            ("lr", |c| c.lr = 2e-3),
+            ("init", |c| c.init = Some("/stage1".into())),
+            ("grounding_every", |c| c.grounding_every = Some(4)),
+        ];
+        for (field, change) in changes {
+            let mut other = started();
+            change(&mut other);
+            let err = other.check_continues(&stored).unwrap_err().to_string();
+            assert!(err.contains(field), "{field}: {err}");
+        }
+        let mut seeded = started();
+        seeded.seed = 1;
+        let err = seeded.check_continues(&stored).unwrap_err().to_string();
+        assert!(err.contains("seed = 0, not 1"), "{err}");
+    }
 }

@@ -99,6 +99,16 @@ fn train_checkpoint_resume_evaluate() {
     assert_eq!(cut.len(), 5);
     // A second fresh start on a used folder is refused.
     assert!(train(&part, &cfg, false, &device, &mut run_on()).is_err());
+    // Resuming under another config (here another seed) is refused.
+    let mut other = cfg.clone();
+    other.seed = 7;
+    let err = train(&part, &other, true, &device, &mut run_on()).unwrap_err();
+    assert!(err.to_string().contains("seed = 0, not 7"), "{err}");
+    // A finished run is not passed off as a shorter one.
+    let mut shorter = cfg.clone();
+    shorter.steps = 3;
+    let err = train(&whole, &shorter, true, &device, &mut run_on()).unwrap_err();
+    assert!(err.to_string().contains("beyond the 3 steps"), "{err}");
     // Metrics written after the checkpoint are dropped on resume.
     let resumed = train(&part, &cfg, true, &device, &mut run_on()).unwrap();
     assert_eq!(
