@@ -447,9 +447,12 @@ pub struct QuickstartArgs {
     /// Folder for the demos, both runs and `eval.json`.
     #[arg(long, default_value = "runs/quickstart")]
     out: PathBuf,
-    /// Tasks to learn (10 demos each).
+    /// Tasks to learn.
     #[arg(long, default_value = QUICKSTART_TASKS)]
     tasks: String,
+    /// Expert demos recorded per task (seconds to record; the first N of `gen --seed 0`).
+    #[arg(long, default_value_t = 10)]
+    demos: usize,
     /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.33 s each on two
     /// cores); 0 fine-tunes from random weights. Grounding is what the quickstart's
     /// tasks lack, and it keeps improving to 2500 steps (README, Results); 1500 is what
@@ -473,6 +476,11 @@ pub struct QuickstartArgs {
 /// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (README).
 const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
 
+/// Evaluation episodes per task: the reference protocol's 25 (one seed; about 30 s
+/// for the three tasks), so that the printed rate is within a few points of what more
+/// seeds give.
+const QUICKSTART_EPISODES: usize = 25;
+
 pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
     let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
@@ -480,19 +488,25 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let out = std::path::absolute(&args.out)
         .with_context(|| format!("cannot resolve {}", args.out.display()))?;
     let data = out.join("demos");
+    if args.demos == 0 {
+        bail!("--demos must be at least 1");
+    }
     println!(
-        "1/4 recording 10 expert demos per task ({}) -> {}",
+        "1/4 recording {} expert demos per task ({}) -> {}",
+        args.demos,
         names.join(", "),
         data.display()
     );
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
-    pb.set_length((tasks.len() * 10) as u64);
-    let report = demos::generate(&tasks, 10, 0, 128, &data, &|_, _| pb.inc(1))?;
+    pb.set_length((tasks.len() * args.demos) as u64);
+    let report = demos::generate(&tasks, args.demos, 0, 128, &data, &|_, _| pb.inc(1))?;
     pb.finish_and_clear();
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
     }
     let mut cfg = TrainConfig::new(data, names, "small");
+    // All on disk would include demos of an earlier quickstart with a larger --demos.
+    cfg.demos = Some(args.demos);
     cfg.steps = args.steps;
     cfg.seed = args.seed;
     if args.pretrain_steps > 0 {
@@ -520,12 +534,12 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         run.display()
     );
     run_training(&run, &cfg, true)?;
-    println!("4/4 evaluating (10 episodes per task, 1 seed)");
+    println!("4/4 evaluating ({QUICKSTART_EPISODES} episodes per task, 1 seed)");
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu)?;
     run_evaluation(
         &Agent::Model(&policy),
         &tasks,
-        10,
+        QUICKSTART_EPISODES,
         1,
         128,
         Some(&out.join("eval.json")),
