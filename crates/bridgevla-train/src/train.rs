@@ -216,12 +216,18 @@ impl TrainConfig {
         };
         let (new, old) = (as_map(self)?, as_map(stored)?);
         let null = serde_json::Value::Null;
+        let shown = |v: &serde_json::Value| match v {
+            serde_json::Value::Null => "none".to_string(),
+            v => v.to_string(),
+        };
         for (field, value) in &new {
             let before = old.get(field).unwrap_or(&null);
             if !FREE.contains(&field.as_str()) && value != before {
                 return Err(TrainError::Invalid(format!(
-                    "the run was started with {field} = {before}, not {value} \
-                     (resuming it would mix two runs)"
+                    "the run was started with {field} = {}, not {} \
+                     (resuming it would mix two runs)",
+                    shown(before),
+                    shown(value)
                 )));
             }
         }
@@ -938,5 +944,9 @@ mod tests {
         seeded.seed = 1;
         let err = seeded.check_continues(&stored).unwrap_err().to_string();
         assert!(err.contains("seed = 0, not 1"), "{err}");
+        let mut capped = started();
+        capped.demos = Some(10);
+        let err = capped.check_continues(&stored).unwrap_err().to_string();
+        assert!(err.contains("demos = none, not 10"), "{err}");
     }
 }
