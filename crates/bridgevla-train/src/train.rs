@@ -1,7 +1,8 @@
 //! The fine-tuning loop and its run folder.
 //!
 //! ```text
-//! RUN/config.json         the TrainConfig (what `--resume` reads back)
+//! RUN/config.json         the TrainConfig (what `--resume` reads back, and what a resumed
+//!                         run's config must match: [`TrainConfig::check_continues`])
 //! RUN/metrics.jsonl       one line per step: losses, learning rate, gradient norm, samples/s
 //! RUN/loss.png            loss curves
 //! RUN/checkpoint/         config.json, model.safetensors, tokenizer.json,
