@@ -172,8 +172,19 @@ fn held_out_scene_seed(i: usize) -> u64 {
     0x6e0d_0000_0000_0000 | i as u64
 }
 
+/// How often the questions naming one colour (whose colour no other object in the
+/// scene has) found the named object, and what the wrong guesses landed on.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ColourScore {
+    pub asked: usize,
+    pub right: usize,
+    /// The colour of the object nearest each wrong guess ("gripper" for the gripper),
+    /// with how often.
+    pub mistaken_for: BTreeMap<String, usize>,
+}
+
 /// How well pass 1 finds named objects in held-out labelled scenes.
-#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct GroundingReport {
     pub scenes: usize,
     /// Found within [`GROUNDING_HIT_M`] of the named object's centre.
@@ -186,6 +197,46 @@ pub struct GroundingReport {
     /// (the colour word alone names the object), and how many of the scenes those are.
     pub right_object_unique_colour: f64,
     pub unique_colour_scenes: usize,
+    /// The unique-colour questions by the colour they name: which colours the model
+    /// knows and which it takes for which.
+    pub by_colour: BTreeMap<String, ColourScore>,
+}
+
+impl GroundingReport {
+    /// The colours found least often (at most `n`, worst first), each as
+    /// "navy 7/12 (blue 3, purple 2)".
+    pub fn weakest_colours(&self, n: usize) -> Vec<String> {
+        let mut scores: Vec<_> = self.by_colour.iter().filter(|(_, s)| s.asked > 0).collect();
+        scores.sort_by(|a, b| {
+            let rate = |s: &ColourScore| s.right as f64 / s.asked as f64;
+            rate(a.1).total_cmp(&rate(b.1)).then(a.0.cmp(b.0))
+        });
+        scores
+            .into_iter()
+            .take(n)
+            .map(|(colour, s)| {
+                let mut wrong: Vec<_> = s.mistaken_for.iter().collect();
+                wrong.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+                let wrong: Vec<String> = wrong.iter().map(|(c, k)| format!("{c} {k}")).collect();
+                if wrong.is_empty() {
+                    format!("{colour} {}/{}", s.right, s.asked)
+                } else {
+                    format!("{colour} {}/{} ({})", s.right, s.asked, wrong.join(", "))
+                }
+            })
+            .collect()
+    }
+}
+
+/// One grounding question's outcome.
+struct Question {
+    /// Distance of the guess to the named object's centre (m).
+    error_m: f32,
+    /// The object nearest the guess is the named one.
+    right: bool,
+    /// Where the named colour is unique in the scene: it, and the colour of the object
+    /// nearest the guess.
+    unique_colour: Option<(&'static str, &'static str)>,
 }
 
 /// Asks about one object (in turn) in each of `scenes` held-out labelled scenes.
@@ -221,21 +272,43 @@ pub fn grounding_accuracy(
                         .total_cmp(&found.distance(b.1.centre))
                 })
                 .map_or(asked, |(k, _)| k);
-            Ok((found.distance(centre), nearest == asked, unique_colour))
+            let of = |k: usize| scene.objects[k].colour.unwrap_or("gripper");
+            Ok(Question {
+                error_m: found.distance(centre),
+                right: nearest == asked,
+                unique_colour: unique_colour.then(|| (of(asked), of(nearest))),
+            })
         })
-        .collect::<Result<Vec<(f32, bool, bool)>>>()?;
-    let unique: Vec<_> = scored.iter().filter(|s| s.2).collect();
+        .collect::<Result<Vec<Question>>>()?;
+    let unique: Vec<_> = scored
+        .iter()
+        .filter(|s| s.unique_colour.is_some())
+        .collect();
+    let mut by_colour: BTreeMap<String, ColourScore> = BTreeMap::new();
+    for q in &unique {
+        let Some((named, nearest)) = q.unique_colour else {
+            continue;
+        };
+        let score = by_colour.entry(named.to_string()).or_default();
+        score.asked += 1;
+        if q.right {
+            score.right += 1;
+        } else {
+            *score.mistaken_for.entry(nearest.to_string()).or_default() += 1;
+        }
+    }
     Ok(GroundingReport {
         scenes,
         hits: mean(
             scored
                 .iter()
-                .map(|s| f64::from(u8::from(s.0 <= GROUNDING_HIT_M))),
+                .map(|s| f64::from(u8::from(s.error_m <= GROUNDING_HIT_M))),
         ),
-        right_object: mean(scored.iter().map(|s| f64::from(u8::from(s.1)))),
-        error_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.0))),
-        right_object_unique_colour: mean(unique.iter().map(|s| f64::from(u8::from(s.1)))),
+        right_object: mean(scored.iter().map(|s| f64::from(u8::from(s.right)))),
+        error_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.error_m))),
+        right_object_unique_colour: mean(unique.iter().map(|s| f64::from(u8::from(s.right)))),
         unique_colour_scenes: unique.len(),
+        by_colour,
     })
 }
 
@@ -263,5 +336,35 @@ mod tests {
         assert_eq!(row.collision_accuracy, 1.0);
         assert_eq!(row.wrong_step, 0.5);
         assert!((row.rotation_deg - 10.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn weakest_colours_come_first_with_what_they_were_taken_for() {
+        let score = |asked, right, wrong: &[(&str, usize)]| ColourScore {
+            asked,
+            right,
+            mistaken_for: wrong.iter().map(|&(c, k)| (c.to_string(), k)).collect(),
+        };
+        let report = GroundingReport {
+            scenes: 30,
+            hits: 0.5,
+            right_object: 0.7,
+            error_mm: 40.0,
+            right_object_unique_colour: 0.7,
+            unique_colour_scenes: 30,
+            by_colour: BTreeMap::from([
+                ("red".to_string(), score(10, 10, &[])),
+                (
+                    "navy".to_string(),
+                    score(12, 7, &[("purple", 2), ("blue", 3)]),
+                ),
+                ("olive".to_string(), score(8, 7, &[("gripper", 1)])),
+            ]),
+        };
+        assert_eq!(
+            report.weakest_colours(2),
+            ["navy 7/12 (blue 3, purple 2)", "olive 7/8 (gripper 1)"]
+        );
+        assert_eq!(report.weakest_colours(5).len(), 3);
     }
 }

@@ -392,6 +392,10 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
             r.unique_colour_scenes,
             r.error_mm
         );
+        println!(
+            "  weakest colours (right / asked; the wrong guesses' colours): {}",
+            r.weakest_colours(4).join("; ")
+        );
         if let Some(path) = &args.json {
             crate::write_json(path, &r)?;
         }
