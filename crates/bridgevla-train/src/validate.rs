@@ -280,12 +280,8 @@ pub fn grounding_accuracy(
             })
         })
         .collect::<Result<Vec<Question>>>()?;
-    let unique: Vec<_> = scored
-        .iter()
-        .filter(|s| s.unique_colour.is_some())
-        .collect();
     let mut by_colour: BTreeMap<String, ColourScore> = BTreeMap::new();
-    for q in &unique {
+    for q in &scored {
         let Some((named, nearest)) = q.unique_colour else {
             continue;
         };
@@ -297,6 +293,9 @@ pub fn grounding_accuracy(
             *score.mistaken_for.entry(nearest.to_string()).or_default() += 1;
         }
     }
+    let (asked, right) = by_colour
+        .values()
+        .fold((0, 0), |(a, r), s| (a + s.asked, r + s.right));
     Ok(GroundingReport {
         scenes,
         hits: mean(
@@ -306,8 +305,13 @@ pub fn grounding_accuracy(
         ),
         right_object: mean(scored.iter().map(|s| f64::from(u8::from(s.right)))),
         error_mm: mean(scored.iter().map(|s| 1e3 * f64::from(s.error_m))),
-        right_object_unique_colour: mean(unique.iter().map(|s| f64::from(u8::from(s.right)))),
-        unique_colour_scenes: unique.len(),
+        // The unique-colour totals are the sums of the per-colour counts.
+        right_object_unique_colour: if asked == 0 {
+            0.0
+        } else {
+            right as f64 / asked as f64
+        },
+        unique_colour_scenes: asked,
         by_colour,
     })
 }
