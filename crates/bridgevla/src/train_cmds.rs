@@ -463,6 +463,11 @@ pub struct QuickstartArgs {
     /// the 20 minutes leave beside the fine-tuning.
     #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
+    /// Stage 1's peak learning rate. Half of `pretrain`'s 1e-3: over this short
+    /// schedule it grounds colours 10-15 points better (README, Results, "Stage 1 at
+    /// half the learning rate"), which is what push_buttons needs.
+    #[arg(long, default_value_t = 5e-4)]
+    pretrain_lr: f64,
     /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.58 s each on two cores).
     /// The defaults take about 20 minutes in all (18 min 16 s to 21 min 14 s over three
     /// seeds on the 2-core dev VM, the slowest on a busy moment;
@@ -523,6 +528,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         let mut grounding = TrainConfig::grounding("small");
         grounding.steps = args.pretrain_steps;
         grounding.seed = args.seed;
+        grounding.lr = args.pretrain_lr;
         grounding.save_every = 200;
         // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
         run_training(&stage1, &grounding, true)?;
