@@ -464,7 +464,7 @@ pub struct QuickstartArgs {
     #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
     /// Stage 1's peak learning rate. Half of `pretrain`'s 1e-3: over this short
-    /// schedule it grounds colours 10-15 points better (README, Results, "Stage 1 at
+    /// schedule it grounds colours 5-15 points better (README, Results, "Stage 1 at
     /// half the learning rate"), which is what push_buttons needs.
     #[arg(long, default_value_t = 5e-4)]
     pretrain_lr: f64,
