@@ -3,10 +3,12 @@
 //! schedule and gradient clipping.
 
 use crate::{Result, TrainError};
+use bridgevla_model::parallel::{GRAIN, chunk, for_each_chunk};
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Storage, Tensor, Var, bail};
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Mutex;
 
 /// Decoupled-weight-decay Adam over named parameters.
 pub struct AdamW {
@@ -20,10 +22,11 @@ pub struct AdamW {
 }
 
 /// Adam's first and second moments of one parameter. For `f32` parameters on the CPU
-/// they are plain vectors and an update is one fused loop (the dozen tensor operations
-/// per parameter, each a pass over memory and a thread-pool dispatch, took 27 ms per
-/// step of the small preset against 12 ms: `bridgevla bench --training`); elsewhere
-/// they are tensors on the parameter's device.
+/// they are plain vectors and an update is one fused loop, run in place on the thread
+/// pool ([`HostStep`]; the dozen tensor operations per parameter, each a pass over memory
+/// and a thread-pool dispatch, took 27 ms per step of the small preset against 12 ms for a
+/// copying one-thread loop: `bridgevla bench --training`); elsewhere they are tensors on
+/// the parameter's device.
 enum Moments {
     Host { m: Vec<f32>, v: Vec<f32> },
     Tensors { m: Tensor, v: Tensor },
@@ -88,20 +91,11 @@ impl Moments {
     fn update(&mut self, var: &Var, g: &Tensor, k: Step) -> Result<()> {
         match self {
             Moments::Host { m, v } => {
-                let g = g.flatten_all()?.to_vec1::<f32>()?;
-                let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                let f = |x: f64| x as f32;
-                let (scale, b1, b2, c1, c2) = (f(k.scale), f(k.b1), f(k.b2), f(k.c1), f(k.c2));
-                let (lr, eps, decay) = (f(k.lr), f(k.eps), f(1.0 - k.lr * k.weight_decay));
-                let all = p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut());
-                for (((p, &g), m), v) in all {
-                    let g = g * scale;
-                    *m = *m * b1 + g * (1.0 - b1);
-                    *v = *v * b2 + g * g * (1.0 - b2);
-                    let update = (*m / c1) / ((*v / c2).sqrt() + eps);
-                    *p = *p * decay - update * lr;
-                }
-                var.set(&Tensor::from_vec(p, var.shape(), var.device())?)?;
+                let step = HostStep {
+                    moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())),
+                    k,
+                };
+                var.as_tensor().inplace_op2(&g.contiguous()?, &step)?;
             }
             Moments::Tensors { m, v } => {
                 let g = (g * k.scale)?;
@@ -121,6 +115,86 @@ impl Moments {
 /// Whether a parameter's moments live in host vectors (see [`Moments`]).
 fn on_host(var: &Var) -> bool {
     var.device().is_cpu() && var.dtype() == DType::F32
+}
+
+/// One AdamW step of an `f32` CPU parameter, written into the parameter's own storage
+/// (which the model's layers share) in chunks on candle's thread pool: no copies of the
+/// parameter or its gradient, both cores busy.
+struct HostStep<'a> {
+    /// Taken by the one call of `cpu_fwd` (the trait hands it `&self`).
+    moments: Mutex<(&'a mut [f32], &'a mut [f32])>,
+    k: Step,
+}
+
+impl InplaceOp2 for HostStep<'_> {
+    fn name(&self) -> &'static str {
+        "adamw-step"
+    }
+
+    fn cpu_fwd(
+        &self,
+        param: &mut CpuStorage,
+        param_layout: &Layout,
+        grad: &CpuStorage,
+        grad_layout: &Layout,
+    ) -> candle_core::Result<()> {
+        let (CpuStorage::F32(p), CpuStorage::F32(g)) = (param, grad) else {
+            bail!("adamw-step: expected an f32 parameter and gradient")
+        };
+        let (Some((p0, p1)), Some((g0, g1))) = (
+            param_layout.contiguous_offsets(),
+            grad_layout.contiguous_offsets(),
+        ) else {
+            bail!("adamw-step: expected a contiguous parameter and gradient")
+        };
+        let (p, g) = (&mut p[p0..p1], &g[g0..g1]);
+        let mut moments = self
+            .moments
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("adamw-step: moments poisoned".into()))?;
+        let (m, v) = &mut *moments;
+        if g.len() != p.len() || m.len() != p.len() || v.len() != p.len() {
+            bail!(
+                "adamw-step: {} parameters, {} gradients, {} + {} moments",
+                p.len(),
+                g.len(),
+                m.len(),
+                v.len()
+            )
+        }
+        let k = self.k;
+        let f = |x: f64| x as f32;
+        let (scale, b1, b2, c1, c2) = (f(k.scale), f(k.b1), f(k.b2), f(k.c1), f(k.c2));
+        let (lr, eps, decay) = (f(k.lr), f(k.eps), f(1.0 - k.lr * k.weight_decay));
+        for_each_chunk([p, m, v], [GRAIN; 3], |i, [p, m, v]| {
+            let g = chunk(g, GRAIN, i);
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                let g = g * scale;
+                *m = *m * b1 + g * (1.0 - b1);
+                *v = *v * b2 + g * g * (1.0 - b2);
+                let update = (*m / c1) / ((*v / c2).sqrt() + eps);
+                *p = *p * decay - update * lr;
+            }
+        });
+        Ok(())
+    }
+}
+
+/// The sum of the squares of an `f32` CPU tensor's elements, read where they lie. One
+/// thread, in order and in `f32`, as the copy-and-loop it replaced summed them: a pass over
+/// memory either way, and runs stay bit for bit those of earlier builds.
+fn host_sum_of_squares(t: &Tensor) -> Result<f32> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
+        (&*storage, layout.contiguous_offsets())
+    else {
+        return Err(TrainError::Invalid(format!(
+            "gradient norm: expected a contiguous f32 CPU tensor, got {:?}",
+            t.dtype()
+        )));
+    };
+    Ok(data[start..end].iter().map(|x| x * x).sum())
 }
 
 impl AdamW {
@@ -146,9 +220,8 @@ impl AdamW {
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
                 total += if on_host(var) {
-                    // One copy and a loop, not three tensor operations.
-                    let g = g.flatten_all()?.to_vec1::<f32>()?;
-                    g.iter().map(|x| x * x).sum::<f32>()
+                    // One pass over the gradient where it lies, not three tensor operations.
+                    host_sum_of_squares(g)?
                 } else {
                     g.sqr()?
                         .sum_all()?
@@ -302,6 +375,85 @@ mod tests {
         assert!(max_diff(&hm, &rm) < 1e-5 && max_diff(&hv, &rv) < 1e-5);
         // The parameters moved: the comparison is not between two untouched copies.
         assert!(max_diff(a.as_tensor(), &init) > 0.1);
+    }
+
+    /// Against candle-nn's AdamW (an independent implementation of the same update) over
+    /// several steps with weight decay: parameters of odd sizes, one spread over several
+    /// of the thread pool's chunks, a gradient that arrives transposed (not contiguous),
+    /// and a tensor sharing a parameter's storage (as the model's layers do) that sees
+    /// the update.
+    #[test]
+    fn host_update_matches_candle_nn_adamw() {
+        use candle_nn::Optimizer;
+        let dev = Device::Cpu;
+        let shapes: [&[usize]; 3] = [&[3, 17_001], &[7], &[13, 5]];
+        let inits: Vec<Tensor> = shapes
+            .iter()
+            .map(|s| Tensor::randn(0f32, 1.0, *s, &dev).unwrap())
+            .collect();
+        let vars = |inits: &[Tensor]| -> Vec<Var> {
+            inits
+                .iter()
+                .map(|t| Var::from_tensor(&t.copy().unwrap()).unwrap())
+                .collect()
+        };
+        let (ours, theirs) = (vars(&inits), vars(&inits));
+        let (lr, weight_decay) = (0.01, 0.05);
+        let named = ours
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (format!("p{i}"), v.clone()))
+            .collect();
+        let mut opt = AdamW::new(named, weight_decay).unwrap();
+        assert!(
+            opt.moments
+                .iter()
+                .all(|m| matches!(m, Moments::Host { .. }))
+        );
+        let params = candle_nn::ParamsAdamW {
+            lr,
+            beta1: opt.beta1,
+            beta2: opt.beta2,
+            eps: opt.eps,
+            weight_decay,
+        };
+        let mut reference = candle_nn::AdamW::new(theirs.clone(), params).unwrap();
+        let alias = ours[0].as_tensor().clone();
+        let targets: Vec<Tensor> = shapes
+            .iter()
+            .map(|s| Tensor::randn(0f32, 1.0, *s, &dev).unwrap())
+            .collect();
+        let loss = |vars: &[Var]| {
+            let mut total = Tensor::zeros((), DType::F32, &dev).unwrap();
+            for (k, (v, t)) in vars.iter().zip(&targets).enumerate() {
+                let d = (v.as_tensor() - t).unwrap();
+                // The last parameter's gradient comes back through a transpose.
+                let d = if k == 2 { d.t().unwrap() } else { d };
+                let term = (&d * &d).unwrap().sum_all().unwrap();
+                total = (total + (term * (k + 1) as f64).unwrap()).unwrap();
+            }
+            total
+        };
+        for _ in 0..6 {
+            let (g_ours, g_theirs) = (
+                loss(&ours).backward().unwrap(),
+                loss(&theirs).backward().unwrap(),
+            );
+            opt.update(&g_ours, lr, 1.0).unwrap();
+            reference.step(&g_theirs).unwrap();
+            for (a, b) in ours.iter().zip(&theirs) {
+                let a: Vec<f32> = a.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                let b: Vec<f32> = b.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                for (x, y) in a.iter().zip(&b) {
+                    assert!((x - y).abs() <= 1e-5 * y.abs().max(1.0), "{x} vs {y}");
+                }
+            }
+        }
+        let moved = (ours[0].as_tensor() - &inits[0]).unwrap().abs().unwrap();
+        let moved = moved.max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(moved > 0.03, "{moved}");
+        let seen = (&alias - ours[0].as_tensor()).unwrap().abs().unwrap();
+        assert_eq!(seen.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
     }
 
     /// Minimises (x - 3)^2 and matches a hand-written Adam step.
