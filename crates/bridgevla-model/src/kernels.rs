@@ -1298,7 +1298,7 @@ pub mod reference {
                 let shape = scores.dims().to_vec();
                 scores
                     .reshape((b, (), m))?
-                    .broadcast_add(&bias.reshape((b, 1, m))?)?
+                    .broadcast_add(&bias.reshape((b, 1, m))?.to_dtype(scores.dtype())?)?
                     .reshape(shape)?
             }
             None => scores,
@@ -1312,20 +1312,27 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// max |a - b| / max |b| over all elements.
-    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
+    /// max |a - b| / max |b| over all elements (compared in f64).
+    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
         assert_eq!(a.dims(), b.dims());
-        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-        let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+        let values = |t: &Tensor| -> Vec<f64> {
+            let t = t.to_dtype(DType::F64).unwrap();
+            t.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let (a, b) = (values(a), values(b));
+        let scale = b.iter().fold(1e-30f64, |m, v| m.max(v.abs()));
         a.iter()
             .zip(&b)
-            .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+            .fold(0f64, |m, (x, y)| m.max((x - y).abs()))
             / scale
     }
 
     /// Runs `fused` and `reference` on the same inputs and compares values and the
-    /// gradients of a random projection of the output with respect to every input.
+    /// gradients of a random projection of the output with respect to every input:
+    /// within 1e-5 relative error. Where they are further apart, f64 referees: some
+    /// results are a cancellation of O(1) terms in any f32 arithmetic (the input gradient
+    /// of a LayerNorm two wide is ~1e-6 of its terms, and 1e-3 off in both), and then the
+    /// kernel must be as close to the f64 composition as the f32 composition is (within 4x).
     fn compare(
         shapes: &[&[usize]],
         seed: u64,
@@ -1346,29 +1353,61 @@ mod tests {
                 .collect();
             Tensor::from_vec(v, shape, &dev).unwrap()
         };
-        let vars: Vec<Var> = shapes
-            .iter()
-            .enumerate()
-            .map(|(i, s)| Var::from_tensor(&rng_tensor(s, i as u64 + 1)).unwrap())
-            .collect();
+        let as_vars = |ts: &[Tensor]| -> Vec<Var> {
+            ts.iter().map(|t| Var::from_tensor(t).unwrap()).collect()
+        };
+        let vars = as_vars(
+            &shapes
+                .iter()
+                .enumerate()
+                .map(|(i, s)| rng_tensor(s, i as u64 + 1))
+                .collect::<Vec<_>>(),
+        );
         let inputs: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let ours = fused(&inputs).unwrap();
         let theirs = reference(&inputs).unwrap();
-        let err = rel_err(&ours, &theirs);
-        assert!(err <= 1e-5, "values differ: {err} for {shapes:?}");
         let r = rng_tensor(ours.dims(), 99);
-        let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_theirs = (&theirs * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let project = |t: &Tensor, r: &Tensor| (t * r).unwrap().sum_all().unwrap();
+        let g_ours = project(&ours, &r).backward().unwrap();
+        let g_theirs = project(&theirs, &r).backward().unwrap();
+        // The composition in f64, on the same numbers.
+        let exact = std::cell::OnceCell::new();
+        let exact = || {
+            exact.get_or_init(|| {
+                let vars64 = as_vars(
+                    &inputs
+                        .iter()
+                        .map(|t| t.to_dtype(DType::F64).unwrap())
+                        .collect::<Vec<_>>(),
+                );
+                let inputs64: Vec<Tensor> = vars64.iter().map(|v| v.as_tensor().clone()).collect();
+                let value = reference(&inputs64).unwrap();
+                let grads = project(&value, &r.to_dtype(DType::F64).unwrap())
+                    .backward()
+                    .unwrap();
+                let grads: Vec<Tensor> = vars64
+                    .iter()
+                    .map(|v| grads.get(v.as_tensor()).expect("f64 gradient").clone())
+                    .collect();
+                (value, grads)
+            })
+        };
+        let check = |what: &str, a: &Tensor, b: &Tensor, exact: &dyn Fn() -> Tensor| {
+            if rel_err(a, b) <= 1e-5 {
+                return;
+            }
+            let exact = exact();
+            let (ours, theirs) = (rel_err(a, &exact), rel_err(b, &exact));
+            assert!(
+                ours <= (4.0 * theirs).max(1e-5),
+                "{what} differ for {shapes:?}: {ours} from f64, the composition {theirs}"
+            );
+        };
+        check("values", &ours, &theirs, &|| exact().0.clone());
         for (i, v) in vars.iter().enumerate() {
             let a = g_ours.get(v.as_tensor()).expect("fused gradient");
             let b = g_theirs.get(v.as_tensor()).expect("reference gradient");
-            let err = rel_err(a, b);
-            assert!(err <= 1e-5, "gradient {i} differs: {err} for {shapes:?}");
+            check(&format!("gradients {i}"), a, b, &|| exact().1[i].clone());
         }
     }
 
@@ -1611,6 +1650,69 @@ mod tests {
                 |t| attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
                 |t| reference::attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
             );
+        }
+    }
+
+    // Random shapes, odd sizes likely, for every kernel against its composition (the
+    // fixed cases above pin the corner cases; these search between them).
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn random_shapes_match_composition(
+            seed in 0u64..1000,
+            lead in proptest::collection::vec(1usize..5, 1..3),
+            last in 1usize..300,
+            (rows, width) in (1usize..40, 1usize..70),
+            (n, m, d, e, biased) in (1usize..140, 1usize..80, 1usize..17, 1usize..17, proptest::bool::ANY),
+            (s, k) in (1usize..30, 1usize..10),
+            (h, w, c, half, pad) in (1usize..9, 1usize..9, 1usize..4, 0usize..3, 0usize..3),
+        ) {
+            let x = [&lead[..], &[last]].concat();
+            compare(&[&x], seed, |t| softmax_last_dim(&t[0]), |t| reference::softmax_last_dim(&t[0]));
+            compare(&[&x], seed, |t| gelu_tanh(&t[0]), |t| reference::gelu_tanh(&t[0]));
+            compare(&[&x, &x], seed, |t| geglu(&t[0], &t[1]), |t| reference::geglu(&t[0], &t[1]));
+            compare(&[&x, &[last]], seed, |t| add_bias(&t[0], &t[1]), |t| t[0].broadcast_add(&t[1]));
+
+            let (y, g) = (&[rows, width][..], &[width][..]);
+            compare(&[y, g], seed, |t| rms_norm(&t[0], &t[1], 1e-6), |t| reference::rms_norm(&t[0], &t[1], 1e-6));
+            compare(
+                &[y, g, g],
+                seed,
+                |t| layer_norm(&t[0], &t[1], &t[2], 1e-6),
+                |t| reference::layer_norm(&t[0], &t[1], &t[2], 1e-6),
+            );
+
+            let shape = |r: usize, c: usize| [&lead[..], &[r, c]].concat();
+            let (q, kk, v) = (shape(n, d), shape(m, d), shape(m, e));
+            let scale = 1.0 / (d as f64).sqrt();
+            let b = lead[0];
+            let bias = biased.then(|| {
+                let values: Vec<f32> = (0..b * m).map(|i| ((i * 7 % 5) as f32 - 2.0) * 0.5).collect();
+                let mut dims = vec![b];
+                dims.extend(std::iter::repeat_n(1, lead.len()));
+                dims.push(m);
+                Tensor::from_vec(values, dims, &Device::Cpu).unwrap()
+            });
+            compare(
+                &[&q, &kk, &v],
+                seed,
+                |t| attention(&t[0], &t[1], &t[2], scale, bias.as_ref()),
+                |t| reference::attention(&t[0], &t[1], &t[2], scale, bias.as_ref()),
+            );
+
+            let (l, nb) = ([&lead[..], &[s, k]].concat(), [&lead[..], &[k]].concat());
+            compare(
+                &[&l, &nb],
+                seed,
+                |t| convex_upsample(&t[0], &t[1], 0.1),
+                |t| reference::convex_upsample(&t[0], &t[1], 0.1),
+            );
+
+            let kernel = 2 * half + 1;
+            let pad = pad.min(half);
+            let image = [lead[0], h + kernel, w + kernel, c];
+            compare(&[&image], seed, |t| im2col(&t[0], kernel, pad), |t| reference::im2col(&t[0], kernel, pad));
         }
     }
 
