@@ -490,6 +490,33 @@ const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
 /// seeds give.
 const QUICKSTART_EPISODES: usize = 25;
 
+/// The quickstart's two training configs for the folder `out`: stage 1 with its run
+/// folder (`None` with `--pretrain-steps 0`), and the fine-tuning on `out/demos`, which
+/// starts from stage 1's weights when there is one.
+fn quickstart_configs(
+    args: &QuickstartArgs,
+    out: &Path,
+    tasks: Vec<String>,
+) -> (Option<(PathBuf, TrainConfig)>, TrainConfig) {
+    let mut cfg = TrainConfig::new(out.join("demos"), tasks, "small");
+    // All on disk would include demos of an earlier quickstart with a larger --demos.
+    cfg.demos = Some(args.demos);
+    cfg.steps = args.steps;
+    cfg.seed = args.seed;
+    if args.pretrain_steps == 0 {
+        return (None, cfg);
+    }
+    let mut grounding = TrainConfig::grounding("small");
+    grounding.steps = args.pretrain_steps;
+    grounding.seed = args.seed;
+    grounding.lr = args.pretrain_lr;
+    grounding.save_every = 200;
+    let stage1 = out.join("stage1");
+    cfg.init = Some(stage1.clone());
+    cfg.grounding_every = Some(4);
+    (Some((stage1, grounding)), cfg)
+}
+
 pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
     let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
@@ -513,29 +540,18 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
     }
-    let mut cfg = TrainConfig::new(data, names, "small");
-    // All on disk would include demos of an earlier quickstart with a larger --demos.
-    cfg.demos = Some(args.demos);
-    cfg.steps = args.steps;
-    cfg.seed = args.seed;
-    if args.pretrain_steps > 0 {
-        let stage1 = out.join("stage1");
-        println!(
-            "2/4 stage 1: grounding pre-training for {} steps -> {}",
-            args.pretrain_steps,
-            stage1.display()
-        );
-        let mut grounding = TrainConfig::grounding("small");
-        grounding.steps = args.pretrain_steps;
-        grounding.seed = args.seed;
-        grounding.lr = args.pretrain_lr;
-        grounding.save_every = 200;
-        // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
-        run_training(&stage1, &grounding, true)?;
-        cfg.init = Some(stage1);
-        cfg.grounding_every = Some(4);
-    } else {
-        println!("2/4 stage 1 skipped (--pretrain-steps 0)");
+    let (stage1, cfg) = quickstart_configs(args, &out, names);
+    match &stage1 {
+        Some((stage1, grounding)) => {
+            println!(
+                "2/4 stage 1: grounding pre-training for {} steps -> {}",
+                grounding.steps,
+                stage1.display()
+            );
+            // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
+            run_training(stage1, grounding, true)?;
+        }
+        None => println!("2/4 stage 1 skipped (--pretrain-steps 0)"),
     }
     let run = out.join("run");
     println!(
@@ -555,4 +571,72 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         Some(&out.join("eval.json")),
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Quickstart {
+        #[command(flatten)]
+        args: QuickstartArgs,
+    }
+
+    fn configs(flags: &[&str]) -> (Option<(PathBuf, TrainConfig)>, TrainConfig) {
+        let cli =
+            Quickstart::try_parse_from(std::iter::once("quickstart").chain(flags.iter().copied()))
+                .expect("flags parse");
+        quickstart_configs(&cli.args, Path::new("/q"), vec!["turn_tap".into()])
+    }
+
+    /// The flags reach the config of the stage they name, and only that one.
+    #[test]
+    fn quickstart_flags_reach_their_stage() {
+        let (stage1, ft) = configs(&[]);
+        let (folder, grounding) = stage1.expect("stage 1 by default");
+        assert_eq!(folder, Path::new("/q/stage1"));
+        assert_eq!(
+            (grounding.steps, grounding.lr, grounding.seed),
+            (1500, 5e-4, 0)
+        );
+        assert_eq!(
+            ft.lr,
+            TrainConfig::new(PathBuf::new(), Vec::new(), "small").lr
+        );
+        assert_eq!(
+            (ft.steps, ft.demos, ft.grounding_every),
+            (1100, Some(10), Some(4))
+        );
+        assert_eq!(
+            (ft.data.as_path(), ft.init.as_deref()),
+            (Path::new("/q/demos"), Some(folder.as_path()))
+        );
+
+        let flags = [
+            "--pretrain-lr",
+            "2e-4",
+            "--pretrain-steps",
+            "30",
+            "--steps",
+            "7",
+            "--seed",
+            "3",
+            "--demos",
+            "2",
+        ];
+        let (stage1, ft) = configs(&flags);
+        let (_, grounding) = stage1.expect("stage 1");
+        assert_eq!(
+            (grounding.steps, grounding.lr, grounding.seed),
+            (30, 2e-4, 3)
+        );
+        assert_eq!((ft.steps, ft.seed, ft.demos), (7, 3, Some(2)));
+        assert_ne!(ft.lr, 2e-4);
+
+        let (stage1, ft) = configs(&["--pretrain-steps", "0"]);
+        assert!(stage1.is_none());
+        assert_eq!((ft.init, ft.grounding_every), (None, None));
+    }
 }
