@@ -1328,11 +1328,7 @@ mod tests {
     }
 
     /// Runs `fused` and `reference` on the same inputs and compares values and the
-    /// gradients of a random projection of the output with respect to every input:
-    /// within 1e-5 relative error. Where they are further apart, f64 referees: some
-    /// results are a cancellation of O(1) terms in any f32 arithmetic (the input gradient
-    /// of a LayerNorm two wide is ~1e-6 of its terms, and 1e-3 off in both), and then the
-    /// kernel must be as close to the f64 composition as the f32 composition is (within 4x).
+    /// gradients of a random projection of the output with respect to every input.
     fn compare(
         shapes: &[&[usize]],
         seed: u64,
@@ -1353,61 +1349,29 @@ mod tests {
                 .collect();
             Tensor::from_vec(v, shape, &dev).unwrap()
         };
-        let as_vars = |ts: &[Tensor]| -> Vec<Var> {
-            ts.iter().map(|t| Var::from_tensor(t).unwrap()).collect()
-        };
-        let vars = as_vars(
-            &shapes
-                .iter()
-                .enumerate()
-                .map(|(i, s)| rng_tensor(s, i as u64 + 1))
-                .collect::<Vec<_>>(),
-        );
+        let vars: Vec<Var> = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| Var::from_tensor(&rng_tensor(s, i as u64 + 1)).unwrap())
+            .collect();
         let inputs: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let ours = fused(&inputs).unwrap();
         let theirs = reference(&inputs).unwrap();
+        let err = rel_err(&ours, &theirs);
+        assert!(err <= 1e-5, "values differ: {err} for {shapes:?}");
         let r = rng_tensor(ours.dims(), 99);
-        let project = |t: &Tensor, r: &Tensor| (t * r).unwrap().sum_all().unwrap();
-        let g_ours = project(&ours, &r).backward().unwrap();
-        let g_theirs = project(&theirs, &r).backward().unwrap();
-        // The composition in f64, on the same numbers.
-        let exact = std::cell::OnceCell::new();
-        let exact = || {
-            exact.get_or_init(|| {
-                let vars64 = as_vars(
-                    &inputs
-                        .iter()
-                        .map(|t| t.to_dtype(DType::F64).unwrap())
-                        .collect::<Vec<_>>(),
-                );
-                let inputs64: Vec<Tensor> = vars64.iter().map(|v| v.as_tensor().clone()).collect();
-                let value = reference(&inputs64).unwrap();
-                let grads = project(&value, &r.to_dtype(DType::F64).unwrap())
-                    .backward()
-                    .unwrap();
-                let grads: Vec<Tensor> = vars64
-                    .iter()
-                    .map(|v| grads.get(v.as_tensor()).expect("f64 gradient").clone())
-                    .collect();
-                (value, grads)
-            })
-        };
-        let check = |what: &str, a: &Tensor, b: &Tensor, exact: &dyn Fn() -> Tensor| {
-            if rel_err(a, b) <= 1e-5 {
-                return;
-            }
-            let exact = exact();
-            let (ours, theirs) = (rel_err(a, &exact), rel_err(b, &exact));
-            assert!(
-                ours <= (4.0 * theirs).max(1e-5),
-                "{what} differ for {shapes:?}: {ours} from f64, the composition {theirs}"
-            );
-        };
-        check("values", &ours, &theirs, &|| exact().0.clone());
+        let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (&theirs * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         for (i, v) in vars.iter().enumerate() {
             let a = g_ours.get(v.as_tensor()).expect("fused gradient");
             let b = g_theirs.get(v.as_tensor()).expect("reference gradient");
-            check(&format!("gradients {i}"), a, b, &|| exact().1[i].clone());
+            let err = rel_err(a, b);
+            assert!(err <= 1e-5, "gradient {i} differs: {err} for {shapes:?}");
         }
     }
 
@@ -1654,16 +1618,24 @@ mod tests {
     }
 
     // Random shapes, odd sizes likely, for every kernel against its composition (the
-    // fixed cases above pin the corner cases; these search between them).
+    // fixed cases above pin the corner cases; these search between them). A fixed seed,
+    // so that CI runs the same 256 cases every time (3000 random ones passed).
     proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 256,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(20261216),
+            ..proptest::prelude::ProptestConfig::default()
+        })]
 
         #[test]
         fn random_shapes_match_composition(
             seed in 0u64..1000,
             lead in proptest::collection::vec(1usize..5, 1..3),
             last in 1usize..300,
-            (rows, width) in (1usize..40, 1usize..70),
+            // Norms at least 3 wide: a LayerNorm of 1 or 2 elements (an RMSNorm of 1) has a
+            // constant output up to sign, and its input gradient is rounding noise in any
+            // f32 arithmetic (candle's composition is itself 1e-4 off f64 there).
+            (rows, width) in (1usize..40, 3usize..70),
             (n, m, d, e, biased) in (1usize..140, 1usize..80, 1usize..17, 1usize..17, proptest::bool::ANY),
             (s, k) in (1usize..30, 1usize..10),
             (h, w, c, half, pad) in (1usize..9, 1usize..9, 1usize..4, 0usize..3, 0usize..3),
