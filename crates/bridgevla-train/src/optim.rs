@@ -3,12 +3,13 @@
 //! schedule and gradient clipping.
 
 use crate::{Result, TrainError};
+use bridgevla_model::kernels::{cpu_slice, cpu_slice_mut, with_data};
 use bridgevla_model::parallel::{GRAIN, chunk, for_each_chunk};
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Storage, Tensor, Var, bail};
+use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Tensor, Var, bail};
+use std::cell::Cell;
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Mutex;
 
 /// Decoupled-weight-decay Adam over named parameters.
 pub struct AdamW {
@@ -92,7 +93,7 @@ impl Moments {
         match self {
             Moments::Host { m, v } => {
                 let step = HostStep {
-                    moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())),
+                    moments: Cell::new(Some((m.as_mut_slice(), v.as_mut_slice()))),
                     k,
                 };
                 var.as_tensor().inplace_op2(&g.contiguous()?, &step)?;
@@ -122,7 +123,7 @@ fn on_host(var: &Var) -> bool {
 /// parameter or its gradient, both cores busy.
 struct HostStep<'a> {
     /// Taken by the one call of `cpu_fwd` (the trait hands it `&self`).
-    moments: Mutex<(&'a mut [f32], &'a mut [f32])>,
+    moments: Cell<Option<(&'a mut [f32], &'a mut [f32])>>,
     k: Step,
 }
 
@@ -138,24 +139,15 @@ impl InplaceOp2 for HostStep<'_> {
         grad: &CpuStorage,
         grad_layout: &Layout,
     ) -> candle_core::Result<()> {
-        let (CpuStorage::F32(p), CpuStorage::F32(g)) = (param, grad) else {
-            bail!("adamw-step: expected an f32 parameter and gradient")
+        let name = self.name();
+        let p = cpu_slice_mut(param, param_layout, name)?;
+        let g = cpu_slice(grad, grad_layout, name)?;
+        let Some((m, v)) = self.moments.take() else {
+            bail!("{name}: the moments were already used")
         };
-        let (Some((p0, p1)), Some((g0, g1))) = (
-            param_layout.contiguous_offsets(),
-            grad_layout.contiguous_offsets(),
-        ) else {
-            bail!("adamw-step: expected a contiguous parameter and gradient")
-        };
-        let (p, g) = (&mut p[p0..p1], &g[g0..g1]);
-        let mut moments = self
-            .moments
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("adamw-step: moments poisoned".into()))?;
-        let (m, v) = &mut *moments;
         if g.len() != p.len() || m.len() != p.len() || v.len() != p.len() {
             bail!(
-                "adamw-step: {} parameters, {} gradients, {} + {} moments",
+                "{name}: {} parameters, {} gradients, {} + {} moments",
                 p.len(),
                 g.len(),
                 m.len(),
@@ -184,17 +176,9 @@ impl InplaceOp2 for HostStep<'_> {
 /// thread, in order and in `f32`, as the copy-and-loop it replaced summed them: a pass over
 /// memory either way, and runs stay bit for bit those of earlier builds.
 fn host_sum_of_squares(t: &Tensor) -> Result<f32> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
-        (&*storage, layout.contiguous_offsets())
-    else {
-        return Err(TrainError::Invalid(format!(
-            "gradient norm: expected a contiguous f32 CPU tensor, got {:?}",
-            t.dtype()
-        )));
-    };
-    Ok(data[start..end].iter().map(|x| x * x).sum())
+    Ok(with_data(t, "gradient norm", |g| {
+        Ok(g.iter().map(|x| x * x).sum())
+    })?)
 }
 
 impl AdamW {
@@ -379,7 +363,7 @@ mod tests {
 
     /// Against candle-nn's AdamW (an independent implementation of the same update) over
     /// several steps with weight decay: parameters of odd sizes, one spread over several
-    /// of the thread pool's chunks, a gradient that arrives transposed (not contiguous),
+    /// of the thread pool's chunks, a gradient in a transposed (not contiguous) layout,
     /// and a tensor sharing a parameter's storage (as the model's layers do) that sees
     /// the update.
     #[test]
@@ -427,18 +411,22 @@ mod tests {
             let mut total = Tensor::zeros((), DType::F32, &dev).unwrap();
             for (k, (v, t)) in vars.iter().zip(&targets).enumerate() {
                 let d = (v.as_tensor() - t).unwrap();
-                // The last parameter's gradient comes back through a transpose.
-                let d = if k == 2 { d.t().unwrap() } else { d };
                 let term = (&d * &d).unwrap().sum_all().unwrap();
                 total = (total + (term * (k + 1) as f64).unwrap()).unwrap();
             }
             total
         };
         for _ in 0..6 {
-            let (g_ours, g_theirs) = (
+            let (mut g_ours, g_theirs) = (
                 loss(&ours).backward().unwrap(),
                 loss(&theirs).backward().unwrap(),
             );
+            // Backward passes hand back contiguous gradients; the last one is swapped for
+            // the same values in a transposed layout.
+            let g = g_ours.get(ours[2].as_tensor()).expect("a gradient");
+            let strided = g.t().unwrap().contiguous().unwrap().t().unwrap();
+            assert!(!strided.is_contiguous());
+            g_ours.insert(ours[2].as_tensor(), strided);
             opt.update(&g_ours, lr, 1.0).unwrap();
             reference.step(&g_theirs).unwrap();
             for (a, b) in ours.iter().zip(&theirs) {
