@@ -1328,18 +1328,15 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// max |a - b| / max |b| over all elements (compared in f64).
-    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+    /// max |a - b| / max |b| over all elements.
+    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
         assert_eq!(a.dims(), b.dims());
-        let values = |t: &Tensor| -> Vec<f64> {
-            let t = t.to_dtype(DType::F64).unwrap();
-            t.flatten_all().unwrap().to_vec1().unwrap()
-        };
-        let (a, b) = (values(a), values(b));
-        let scale = b.iter().fold(1e-30f64, |m, v| m.max(v.abs()));
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
         a.iter()
             .zip(&b)
-            .fold(0f64, |m, (x, y)| m.max((x - y).abs()))
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
             / scale
     }
 
@@ -1702,6 +1699,25 @@ mod tests {
             let image = [lead[0], h + kernel, w + kernel, c];
             compare(&[&image], seed, |t| im2col(&t[0], kernel, pad), |t| reference::im2col(&t[0], kernel, pad));
         }
+    }
+
+    /// Off f32 the attention falls back to the composition, whose key bias (built in f32
+    /// by the model) is cast to the scores' dtype.
+    #[test]
+    fn attention_falls_back_with_an_f32_key_bias() {
+        let dev = Device::Cpu;
+        let t = |shape: &[usize], s: f64| {
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = (0..n).map(|i| ((i as f64 * s).sin()) as f32).collect();
+            Tensor::from_vec(v, shape, &dev).unwrap()
+        };
+        let (q, k, v) = (t(&[2, 5, 4], 0.7), t(&[2, 6, 4], 1.3), t(&[2, 6, 3], 0.4));
+        let bias = t(&[2, 1, 6], 2.1);
+        let f32_out = attention(&q, &k, &v, 0.5, Some(&bias)).unwrap();
+        let f64 = |x: &Tensor| x.to_dtype(DType::F64).unwrap();
+        let f64_out = attention(&f64(&q), &f64(&k), &f64(&v), 0.5, Some(&bias)).unwrap();
+        assert_eq!(f64_out.dtype(), DType::F64);
+        assert!(rel_err(&f64_out.to_dtype(DType::F32).unwrap(), &f32_out) <= 1e-5);
     }
 
     #[test]
