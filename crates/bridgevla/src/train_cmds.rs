@@ -523,24 +523,23 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     // Absolute, so that the runs' configs (and `train --resume`) work from any directory.
     let out = std::path::absolute(&args.out)
         .with_context(|| format!("cannot resolve {}", args.out.display()))?;
-    let data = out.join("demos");
     if args.demos == 0 {
         bail!("--demos must be at least 1");
     }
+    let (stage1, cfg) = quickstart_configs(args, &out, names);
     println!(
         "1/4 recording {} expert demos per task ({}) -> {}",
         args.demos,
-        names.join(", "),
-        data.display()
+        cfg.tasks.join(", "),
+        cfg.data.display()
     );
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
     pb.set_length((tasks.len() * args.demos) as u64);
-    let report = demos::generate(&tasks, args.demos, 0, 128, &data, &|_, _| pb.inc(1))?;
+    let report = demos::generate(&tasks, args.demos, 0, 128, &cfg.data, &|_, _| pb.inc(1))?;
     pb.finish_and_clear();
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
     }
-    let (stage1, cfg) = quickstart_configs(args, &out, names);
     match &stage1 {
         Some((stage1, grounding)) => {
             println!(
