@@ -8,13 +8,13 @@ use crate::{BridgeVlaConfig, ModelError, PaliGemmaConfig, Result, TextConfig, Vi
 pub const PRESETS: &[&str] = &["paligemma-3b-pt-224", "small", "tiny"];
 
 /// The small presets' attention bias towards the prompt (see
-/// [`crate::BridgeVlaConfig::text_attention_bias`]): stage-1 grounding after 1000 steps
-/// finds the named object 72 % of the time with it, 49 % without.
+/// [`crate::BridgeVlaConfig::text_attention_bias`]); docs/results.md has its effect on
+/// stage-1 grounding.
 const TEXT_ATTENTION_BIAS: f32 = 3.0;
 
 /// The small presets append the gripper state to prompts (see
-/// [`crate::BridgeVlaConfig::gripper_state_prompt`]): fine-tuned from stage 1 for 2400
-/// steps on six tasks, 55.8 % success against 40.7 % without (25 episodes x 3 seeds).
+/// [`crate::BridgeVlaConfig::gripper_state_prompt`]); docs/results.md has its effect on
+/// the pick-and-place tasks.
 const GRIPPER_STATE_PROMPT: bool = true;
 
 /// A small model with the instruction tokenizer, trained from scratch (nothing frozen).

@@ -1,10 +1,10 @@
 //! A branch-free `exp` and the loops that use it, compiled for the best instruction set
 //! the CPU has (AVX-512, AVX2 or the x86-64 baseline), chosen at run time.
 //!
-//! Why: the kernels' `f32::exp` calls went to libm one value at a time (`__expf_fma`:
-//! 9 % of a training step's samples on two cores, for the softmaxes of attention and
-//! the tanh of GELU). The polynomial below inlines, so LLVM vectorises the loops
-//! around it: 8 or 16 lanes per instruction instead of one call per value.
+//! Why: `f32::exp` calls libm one value at a time (a visible share of a training step's
+//! profile, for the softmaxes of attention and the tanh of GELU). The polynomial below
+//! inlines, so LLVM vectorises the loops around it: 8 or 16 lanes per instruction
+//! instead of one call per value.
 
 const LOG2_E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split in two so that `n * LN2_HI` is exact for the n that occur (Cody-Waite).

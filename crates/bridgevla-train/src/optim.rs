@@ -24,10 +24,8 @@ pub struct AdamW {
 
 /// Adam's first and second moments of one parameter. For `f32` parameters on the CPU
 /// they are plain vectors and an update is one fused loop, run in place on the thread
-/// pool ([`HostStep`]; the dozen tensor operations per parameter, each a pass over memory
-/// and a thread-pool dispatch, took 27 ms per step of the small preset against 12 ms for a
-/// copying one-thread loop: `bridgevla bench --training`); elsewhere they are tensors on
-/// the parameter's device.
+/// pool ([`HostStep`]: one pass over memory instead of a dozen tensor operations, each a
+/// pass and a thread-pool dispatch); elsewhere they are tensors on the parameter's device.
 enum Moments {
     Host { m: Vec<f32>, v: Vec<f32> },
     Tensors { m: Tensor, v: Tensor },

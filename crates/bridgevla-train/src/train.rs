@@ -61,8 +61,8 @@ pub struct TrainConfig {
     pub preset: String,
     pub steps: usize,
     /// Steps the learning-rate schedule spans, when longer than `steps`: the run stops
-    /// part-way down the cosine, at a still-high rate (as the README's `tb3`, a
-    /// stage-1 checkpoint a third of the way down a 3000-step schedule).
+    /// part-way down the cosine, at a still-high rate (a stage-1 checkpoint a third of
+    /// the way down a 3000-step schedule, say).
     #[serde(default)]
     pub schedule_steps: Option<usize>,
     pub batch: usize,
@@ -91,8 +91,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub init: Option<PathBuf>,
     /// In stage 2, make every `k`-th step a grounding step (as in stage 1), so that
-    /// fine-tuning keeps the grounding (without it, 800 steps at lr 1e-3 took the
-    /// grounding accuracy of a stage-1 model from 48.5 % right objects to chance).
+    /// fine-tuning keeps the grounding (without it, fine-tuning erases what stage 1
+    /// learnt: docs/results.md).
     #[serde(default)]
     pub grounding_every: Option<usize>,
     /// Whether prompts carry the gripper state
@@ -126,8 +126,7 @@ impl TrainConfig {
             preset: preset.to_string(),
             steps: 1000,
             schedule_steps: None,
-            // The recipe of the README's Results runs (other batch sizes and rates
-            // were not compared).
+            // The recipe of docs/results.md (other batch sizes were not compared).
             batch: 8,
             lr: 1e-3,
             warmup: 50,

@@ -18,8 +18,8 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Keeps freed memory mapped: a training step frees and reallocates the same large
 /// tensors, and mimalloc by default returns freed memory to the OS after its purge delay
-/// (1000 ms in this build), so steps kept paying the kernel to zero fresh pages again.
-/// Measured: the small preset's training step ~10 % faster (README, Benchmarks).
+/// (1000 ms in this build), so steps kept paying the kernel to zero fresh pages again
+/// (docs/results.md has the measurement).
 fn keep_freed_memory() {
     // SAFETY: sets a process-wide allocator option; called once at the start of main,
     // before any thread exists.

@@ -457,22 +457,18 @@ pub struct QuickstartArgs {
     /// Expert demos recorded per task (seconds to record; the first N of `gen --seed 0`).
     #[arg(long, default_value_t = 10)]
     demos: usize,
-    /// Stage-1 (grounding) steps of the small preset (batch 8, ~0.33 s each on two
-    /// cores); 0 fine-tunes from random weights. Grounding is what the quickstart's
-    /// tasks lack, and it keeps improving to 2500 steps (README, Results); 1500 is what
-    /// the 20 minutes leave beside the fine-tuning.
+    /// Stage-1 (grounding) steps of the small preset, batch 8; 0 fine-tunes from random
+    /// weights. Grounding is what the quickstart's tasks need most; more steps ground
+    /// better, and the default is what the time budget leaves beside the fine-tuning
+    /// (docs/results.md).
     #[arg(long, default_value_t = 1500)]
     pretrain_steps: usize,
-    /// Stage 1's peak learning rate. Half of `pretrain`'s 1e-3: over this short
-    /// schedule it grounds colours 5-15 points better (README, Results, "Stage 1 at
-    /// half the learning rate"), which is what push_buttons needs.
+    /// Stage 1's peak learning rate: half of `pretrain`'s, which grounds colours better
+    /// over this short schedule (docs/results.md), and colour is what push_buttons needs.
     #[arg(long, default_value_t = 5e-4)]
     pretrain_lr: f64,
-    /// Fine-tuning steps (batch 8, every 4th a grounding step; ~0.58 s each on two cores).
-    /// The defaults take about 20 minutes in all (18 min 16 s to 21 min 14 s over three
-    /// seeds on the 2-core dev VM, the slowest on a busy moment;
-    /// 700 steps after 2000 stage-1 steps did worse: turn_tap 74.7 % instead of 97.3 % on
-    /// 25 episodes x 3 seeds).
+    /// Fine-tuning steps (batch 8, every 4th a grounding step). The defaults take about
+    /// 20 minutes in all on a fast 2-core machine (docs/results.md).
     #[arg(long, default_value_t = 1100)]
     steps: usize,
     /// Seed of both stages' random weights and batches; the demos and the evaluation
@@ -482,12 +478,11 @@ pub struct QuickstartArgs {
 }
 
 /// The quickstart's tasks: what the small preset learns within its budget (a button
-/// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (README).
+/// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (docs/results.md).
 const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
 
-/// Evaluation episodes per task: the reference protocol's 25 (one seed; about 30 s
-/// for the three tasks), so that the printed rate is within a few points of what more
-/// seeds give.
+/// Evaluation episodes per task: the reference protocol's 25 (one seed), so that the
+/// printed rate is within a few points of what more seeds give.
 const QUICKSTART_EPISODES: usize = 25;
 
 /// The quickstart's two training configs for the folder `out`: stage 1 with its run
