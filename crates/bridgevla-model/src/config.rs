@@ -6,11 +6,13 @@
 
 use crate::{ModelError, Result};
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use std::path::Path;
 
-/// SigLIP vision tower (`vision_config`).
+/// SigLIP vision tower (`vision_config`). Fields left out of a `config.json` take
+/// [`VisionConfig::default`], SigLIP So400m/14 at 224 px (transformers' defaults for
+/// PaliGemma).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct VisionConfig {
     pub hidden_size: usize,
     pub intermediate_size: usize,
@@ -20,6 +22,21 @@ pub struct VisionConfig {
     pub image_size: usize,
     pub patch_size: usize,
     pub layer_norm_eps: f64,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        Self {
+            hidden_size: 1152,
+            intermediate_size: 4304,
+            num_hidden_layers: 27,
+            num_attention_heads: 16,
+            num_channels: 3,
+            image_size: 224,
+            patch_size: 14,
+            layer_norm_eps: 1e-6,
+        }
+    }
 }
 
 impl VisionConfig {
@@ -38,8 +55,11 @@ impl VisionConfig {
     }
 }
 
-/// Gemma decoder (`text_config`).
+/// Gemma decoder (`text_config`). Fields left out take [`TextConfig::default`], Gemma-2B.
+/// The RoPE base is read from `rope_parameters.rope_theta` (transformers 5.x) or
+/// `rope_theta` (older files) and written as the former.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(from = "TextConfigFile", into = "TextConfigFile")]
 pub struct TextConfig {
     pub hidden_size: usize,
     pub intermediate_size: usize,
@@ -52,8 +72,109 @@ pub struct TextConfig {
     pub rope_theta: f64,
 }
 
-/// BridgeVLA's settings beyond the backbone.
+impl Default for TextConfig {
+    fn default() -> Self {
+        Self {
+            hidden_size: 2048,
+            intermediate_size: 16384,
+            num_hidden_layers: 18,
+            num_attention_heads: 8,
+            num_key_value_heads: 1,
+            head_dim: 256,
+            vocab_size: 257216,
+            rms_norm_eps: 1e-6,
+            rope_theta: 10000.0,
+        }
+    }
+}
+
+/// `text_config` as the file has it.
+#[derive(Serialize, Deserialize)]
+#[serde(default)]
+struct TextConfigFile {
+    model_type: String,
+    hidden_size: usize,
+    intermediate_size: usize,
+    num_hidden_layers: usize,
+    num_attention_heads: usize,
+    num_key_value_heads: usize,
+    head_dim: usize,
+    vocab_size: usize,
+    rms_norm_eps: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rope_theta: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rope_parameters: Option<RopeParameters>,
+    hidden_activation: String,
+}
+
+impl Default for TextConfigFile {
+    fn default() -> Self {
+        TextConfig::default().into()
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct RopeParameters {
+    rope_theta: f64,
+    #[serde(default = "default_rope_type")]
+    rope_type: String,
+}
+
+fn default_rope_type() -> String {
+    "default".into()
+}
+
+impl From<TextConfigFile> for TextConfig {
+    fn from(f: TextConfigFile) -> Self {
+        let rope_theta = f
+            .rope_parameters
+            .map(|r| r.rope_theta)
+            .or(f.rope_theta)
+            .unwrap_or(TextConfig::default().rope_theta);
+        Self {
+            hidden_size: f.hidden_size,
+            intermediate_size: f.intermediate_size,
+            num_hidden_layers: f.num_hidden_layers,
+            num_attention_heads: f.num_attention_heads,
+            num_key_value_heads: f.num_key_value_heads,
+            head_dim: f.head_dim,
+            vocab_size: f.vocab_size,
+            rms_norm_eps: f.rms_norm_eps,
+            rope_theta,
+        }
+    }
+}
+
+impl From<TextConfig> for TextConfigFile {
+    fn from(t: TextConfig) -> Self {
+        Self {
+            model_type: "gemma".into(),
+            hidden_size: t.hidden_size,
+            intermediate_size: t.intermediate_size,
+            num_hidden_layers: t.num_hidden_layers,
+            num_attention_heads: t.num_attention_heads,
+            num_key_value_heads: t.num_key_value_heads,
+            head_dim: t.head_dim,
+            vocab_size: t.vocab_size,
+            rms_norm_eps: t.rms_norm_eps,
+            rope_theta: None,
+            rope_parameters: Some(RopeParameters {
+                rope_theta: t.rope_theta,
+                rope_type: default_rope_type(),
+            }),
+            hidden_activation: GELU_TANH.into(),
+        }
+    }
+}
+
+/// transformers' name of the tanh approximation of GELU, which both towers use.
+const GELU_TANH: &str = "gelu_pytorch_tanh";
+
+/// BridgeVLA's settings beyond the backbone; fields left out take
+/// [`BridgeVlaConfig::default`], the paper's settings for the 3B backbone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct BridgeVlaConfig {
     /// Hidden widths of each action head's MLP (the paper: 4096, 2048).
     pub head_hidden: [usize; 2],
@@ -65,7 +186,6 @@ pub struct BridgeVlaConfig {
     pub freeze_embeddings: bool,
     /// How the network predicts the translation (the paper's heatmaps, or the
     /// regression baseline of its table 1).
-    #[serde(default)]
     pub translation: TranslationHead,
     /// Added to every attention logit whose key is a prompt token, in every layer.
     /// Hundreds of image tokens against ten prompt tokens: a freshly initialised model
@@ -73,14 +193,12 @@ pub struct BridgeVlaConfig {
     /// reaches it, and grounding a colour word is learnt slowly. +3 gives the prompt
     /// about half of the attention at initialisation. 0 is PaliGemma exactly (the
     /// pre-trained backbone, which has learnt where to look).
-    #[serde(default)]
     pub text_attention_bias: f32,
     /// Append the gripper's current state to the prompt ("... . gripper open" or
     /// "... . gripper closed"; [`prompt_text`]). The reference feeds no robot state
     /// (false, the default): its pre-trained backbone reads the step of a task from the
     /// views. A small model trained on ten demos does not: with a block in the gripper it
     /// goes back for the block, and the held block is a few pixels in 112-px views.
-    #[serde(default)]
     pub gripper_state_prompt: bool,
 }
 
@@ -104,6 +222,22 @@ pub enum TranslationHead {
     /// The ablation: an MLP on the mean-pooled image tokens of each view regresses the
     /// target's cube coordinates (MSE loss).
     Regression,
+}
+
+impl TranslationHead {
+    /// The name `config.json` and `--translation` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Heatmap => "heatmap",
+            Self::Regression => "regression",
+        }
+    }
+}
+
+impl std::fmt::Display for TranslationHead {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl std::str::FromStr for TranslationHead {
@@ -134,8 +268,13 @@ impl Default for BridgeVlaConfig {
     }
 }
 
-/// The whole checkpoint configuration.
-#[derive(Debug, Clone, PartialEq)]
+/// The whole checkpoint configuration, `config.json` in Hugging Face transformers'
+/// `PaliGemmaConfig` schema. Reading takes both the original `google/paligemma-3b-pt-224`
+/// files (defaults left out, `torch_dtype`, `rope_theta`) and transformers 5.x's (`dtype`,
+/// `rope_parameters`); writing gives transformers 5.x's layout. [`PaliGemmaConfig::default`]
+/// is `google/paligemma-3b-pt-224`'s configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "ConfigIn", into = "ConfigOut")]
 pub struct PaliGemmaConfig {
     pub vision: VisionConfig,
     pub text: TextConfig,
@@ -148,52 +287,13 @@ pub struct PaliGemmaConfig {
     pub bridgevla: BridgeVlaConfig,
 }
 
-fn get_usize(v: &Value, key: &str, default: Option<usize>, ctx: &str) -> Result<usize> {
-    match v.get(key) {
-        Some(x) => x.as_u64().map(|x| x as usize).ok_or_else(|| {
-            ModelError::Config(format!(
-                "{ctx}.{key} must be a non-negative integer, got {x}"
-            ))
-        }),
-        None => default.ok_or_else(|| ModelError::Config(format!("{ctx}.{key} is missing"))),
-    }
-}
-
-fn get_f64(v: &Value, key: &str, default: f64, ctx: &str) -> Result<f64> {
-    match v.get(key) {
-        Some(x) => x
-            .as_f64()
-            .ok_or_else(|| ModelError::Config(format!("{ctx}.{key} must be a number, got {x}"))),
-        None => Ok(default),
-    }
-}
-
-impl PaliGemmaConfig {
-    /// `google/paligemma-3b-pt-224`'s configuration: SigLIP So400m/14 at 224 px and Gemma-2B.
-    pub fn paligemma_3b_pt_224() -> Self {
+impl Default for PaliGemmaConfig {
+    fn default() -> Self {
+        let text = TextConfig::default();
         Self {
-            vision: VisionConfig {
-                hidden_size: 1152,
-                intermediate_size: 4304,
-                num_hidden_layers: 27,
-                num_attention_heads: 16,
-                num_channels: 3,
-                image_size: 224,
-                patch_size: 14,
-                layer_norm_eps: 1e-6,
-            },
-            text: TextConfig {
-                hidden_size: 2048,
-                intermediate_size: 16384,
-                num_hidden_layers: 18,
-                num_attention_heads: 8,
-                num_key_value_heads: 1,
-                head_dim: 256,
-                vocab_size: 257216,
-                rms_norm_eps: 1e-6,
-                rope_theta: 10000.0,
-            },
-            projection_dim: 2048,
+            vision: VisionConfig::default(),
+            projection_dim: text.hidden_size,
+            text,
             image_token_index: 257152,
             bos_token_id: 2,
             eos_token_id: 1,
@@ -201,96 +301,137 @@ impl PaliGemmaConfig {
             bridgevla: BridgeVlaConfig::default(),
         }
     }
+}
 
-    /// Parses `config.json` text; defaults are transformers' for PaliGemma.
-    pub fn from_json(text: &str) -> Result<Self> {
-        let root: Value = serde_json::from_str(text)
-            .map_err(|e| ModelError::Config(format!("config.json is not valid JSON: {e}")))?;
-        let d = Self::paligemma_3b_pt_224();
-        let empty = Value::Object(Default::default());
-        let vc = root.get("vision_config").unwrap_or(&empty);
-        let tc = root.get("text_config").unwrap_or(&empty);
-        let vision = VisionConfig {
-            hidden_size: get_usize(
-                vc,
-                "hidden_size",
-                Some(d.vision.hidden_size),
-                "vision_config",
-            )?,
-            intermediate_size: get_usize(
-                vc,
-                "intermediate_size",
-                Some(d.vision.intermediate_size),
-                "vision_config",
-            )?,
-            num_hidden_layers: get_usize(
-                vc,
-                "num_hidden_layers",
-                Some(d.vision.num_hidden_layers),
-                "vision_config",
-            )?,
-            num_attention_heads: get_usize(
-                vc,
-                "num_attention_heads",
-                Some(d.vision.num_attention_heads),
-                "vision_config",
-            )?,
-            num_channels: get_usize(vc, "num_channels", Some(3), "vision_config")?,
-            image_size: get_usize(vc, "image_size", Some(224), "vision_config")?,
-            patch_size: get_usize(vc, "patch_size", Some(14), "vision_config")?,
-            layer_norm_eps: get_f64(vc, "layer_norm_eps", 1e-6, "vision_config")?,
-        };
-        let heads = get_usize(
-            tc,
-            "num_attention_heads",
-            Some(d.text.num_attention_heads),
-            "text_config",
-        )?;
-        let hidden = get_usize(tc, "hidden_size", Some(d.text.hidden_size), "text_config")?;
-        // transformers 5.x nests the RoPE base in `rope_parameters`.
-        let rope_theta = match tc.get("rope_parameters") {
-            Some(rp) => get_f64(rp, "rope_theta", 10000.0, "text_config.rope_parameters")?,
-            None => get_f64(tc, "rope_theta", 10000.0, "text_config")?,
-        };
-        let text = TextConfig {
-            hidden_size: hidden,
-            intermediate_size: get_usize(
-                tc,
-                "intermediate_size",
-                Some(d.text.intermediate_size),
-                "text_config",
-            )?,
-            num_hidden_layers: get_usize(
-                tc,
-                "num_hidden_layers",
-                Some(d.text.num_hidden_layers),
-                "text_config",
-            )?,
-            num_attention_heads: heads,
-            num_key_value_heads: get_usize(tc, "num_key_value_heads", Some(1), "text_config")?,
-            head_dim: get_usize(tc, "head_dim", Some(256), "text_config")?,
-            vocab_size: get_usize(tc, "vocab_size", Some(d.text.vocab_size), "text_config")?,
-            rms_norm_eps: get_f64(tc, "rms_norm_eps", 1e-6, "text_config")?,
-            rope_theta,
-        };
-        let bridgevla = match root.get("bridgevla") {
-            Some(b) => serde_json::from_value(b.clone())
-                .map_err(|e| ModelError::Config(format!("bridgevla section: {e}")))?,
-            None => BridgeVlaConfig::default(),
-        };
+/// `config.json` as read: left-out keys take transformers' defaults for PaliGemma.
+#[derive(Deserialize)]
+struct ConfigIn {
+    #[serde(default = "default_bos")]
+    bos_token_id: u32,
+    #[serde(default = "default_eos")]
+    eos_token_id: u32,
+    #[serde(default)]
+    pad_token_id: u32,
+    #[serde(default = "default_image_token")]
+    image_token_index: u32,
+    /// The text width when left out.
+    #[serde(default)]
+    projection_dim: Option<usize>,
+    #[serde(default)]
+    vision_config: VisionConfig,
+    #[serde(default)]
+    text_config: TextConfig,
+    #[serde(default)]
+    bridgevla: BridgeVlaConfig,
+}
+
+/// `config.json` as written: transformers 5.x's layout, with the keys it expects beside
+/// the typed sections.
+#[derive(Serialize)]
+struct ConfigOut {
+    architectures: [&'static str; 1],
+    model_type: &'static str,
+    bos_token_id: u32,
+    eos_token_id: u32,
+    pad_token_id: u32,
+    image_token_index: u32,
+    projection_dim: usize,
+    hidden_size: usize,
+    dtype: &'static str,
+    vision_config: VisionOut,
+    text_config: TextConfig,
+    bridgevla: BridgeVlaConfig,
+}
+
+#[derive(Serialize)]
+struct VisionOut {
+    #[serde(flatten)]
+    config: VisionConfig,
+    model_type: &'static str,
+    hidden_act: &'static str,
+    num_image_tokens: usize,
+    projection_dim: usize,
+    vision_use_head: bool,
+}
+
+fn default_bos() -> u32 {
+    PaliGemmaConfig::default().bos_token_id
+}
+fn default_eos() -> u32 {
+    PaliGemmaConfig::default().eos_token_id
+}
+fn default_image_token() -> u32 {
+    PaliGemmaConfig::default().image_token_index
+}
+
+impl TryFrom<ConfigIn> for PaliGemmaConfig {
+    type Error = String;
+    fn try_from(f: ConfigIn) -> std::result::Result<Self, String> {
         let config = Self {
-            projection_dim: get_usize(&root, "projection_dim", Some(text.hidden_size), "config")?,
-            image_token_index: get_usize(&root, "image_token_index", Some(257152), "config")?
-                as u32,
-            bos_token_id: get_usize(&root, "bos_token_id", Some(2), "config")? as u32,
-            eos_token_id: get_usize(&root, "eos_token_id", Some(1), "config")? as u32,
-            pad_token_id: get_usize(&root, "pad_token_id", Some(0), "config")? as u32,
-            vision,
-            text,
-            bridgevla,
+            projection_dim: f.projection_dim.unwrap_or(f.text_config.hidden_size),
+            vision: f.vision_config,
+            text: f.text_config,
+            image_token_index: f.image_token_index,
+            bos_token_id: f.bos_token_id,
+            eos_token_id: f.eos_token_id,
+            pad_token_id: f.pad_token_id,
+            bridgevla: f.bridgevla,
         };
-        config.validate()?;
+        config.validate().map_err(|e| match e {
+            ModelError::Config(message) => message,
+            other => other.to_string(),
+        })?;
         Ok(config)
+    }
+}
+
+impl From<PaliGemmaConfig> for ConfigOut {
+    fn from(c: PaliGemmaConfig) -> Self {
+        Self {
+            architectures: ["PaliGemmaForConditionalGeneration"],
+            model_type: "paligemma",
+            bos_token_id: c.bos_token_id,
+            eos_token_id: c.eos_token_id,
+            pad_token_id: c.pad_token_id,
+            image_token_index: c.image_token_index,
+            projection_dim: c.projection_dim,
+            hidden_size: c.text.hidden_size,
+            dtype: "float32",
+            vision_config: VisionOut {
+                model_type: "siglip_vision_model",
+                hidden_act: GELU_TANH,
+                num_image_tokens: c.vision.num_patches(),
+                projection_dim: c.projection_dim,
+                vision_use_head: false,
+                config: c.vision,
+            },
+            text_config: c.text,
+            bridgevla: c.bridgevla,
+        }
+    }
+}
+
+impl PaliGemmaConfig {
+    /// `google/paligemma-3b-pt-224`'s configuration: SigLIP So400m/14 at 224 px and Gemma-2B.
+    pub fn paligemma_3b_pt_224() -> Self {
+        Self::default()
+    }
+
+    /// Parses `config.json` text; left-out fields take transformers' defaults for
+    /// PaliGemma. An error names the field (`text_config.hidden_size`) and the problem.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let mut de = serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(&mut de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            if inner.is_syntax() || inner.is_eof() {
+                ModelError::Config(format!("config.json is not valid JSON: {inner}"))
+            } else if path == "." {
+                ModelError::Config(inner.to_string())
+            } else {
+                ModelError::Config(format!("{path}: {inner}"))
+            }
+        })
     }
 
     /// Reads `config.json` from a file.
@@ -364,50 +505,7 @@ impl PaliGemmaConfig {
 
     /// `config.json` in transformers 5.x's layout, plus the `bridgevla` section.
     pub fn to_json(&self) -> String {
-        let v = &self.vision;
-        let t = &self.text;
-        let value = serde_json::json!({
-            "architectures": ["PaliGemmaForConditionalGeneration"],
-            "model_type": "paligemma",
-            "bos_token_id": self.bos_token_id,
-            "eos_token_id": self.eos_token_id,
-            "pad_token_id": self.pad_token_id,
-            "image_token_index": self.image_token_index,
-            "projection_dim": self.projection_dim,
-            "hidden_size": t.hidden_size,
-            "dtype": "float32",
-            "vision_config": {
-                "model_type": "siglip_vision_model",
-                "hidden_size": v.hidden_size,
-                "intermediate_size": v.intermediate_size,
-                "num_hidden_layers": v.num_hidden_layers,
-                "num_attention_heads": v.num_attention_heads,
-                "num_channels": v.num_channels,
-                "image_size": v.image_size,
-                "patch_size": v.patch_size,
-                "layer_norm_eps": v.layer_norm_eps,
-                "hidden_act": "gelu_pytorch_tanh",
-                "num_image_tokens": v.num_patches(),
-                "projection_dim": self.projection_dim,
-                "vision_use_head": false,
-            },
-            "text_config": {
-                "model_type": "gemma",
-                "hidden_size": t.hidden_size,
-                "intermediate_size": t.intermediate_size,
-                "num_hidden_layers": t.num_hidden_layers,
-                "num_attention_heads": t.num_attention_heads,
-                "num_key_value_heads": t.num_key_value_heads,
-                "head_dim": t.head_dim,
-                "vocab_size": t.vocab_size,
-                "rms_norm_eps": t.rms_norm_eps,
-                "rope_parameters": {"rope_theta": t.rope_theta, "rope_type": "default"},
-                "hidden_activation": "gelu_pytorch_tanh",
-                "num_image_tokens": v.num_patches(),
-            },
-            "bridgevla": self.bridgevla,
-        });
-        serde_json::to_string_pretty(&value).unwrap_or_default()
+        serde_json::to_string_pretty(self).unwrap_or_default()
     }
 }
 

@@ -1,5 +1,5 @@
 //! Fused, multi-threaded CPU kernels with hand-written backward passes, as candle custom
-//! ops: softmax, GELU (tanh), GeGLU, RMSNorm, LayerNorm, convex upsampling, im2col and a
+//! ops: GELU (tanh), GeGLU, RMSNorm, LayerNorm, convex upsampling, im2col and a
 //! blocked attention that never holds more than one block of query rows' scores.
 //!
 //! Why: candle's CPU composition of these (one pass and one new tensor per elementary
@@ -11,7 +11,7 @@
 use crate::parallel::{GRAIN, chunk, for_each_chunk, for_each_row_block, map_chunks};
 use crate::simd;
 use candle_core::{
-    CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Shape, Storage, Tensor, bail,
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Storage, Tensor, bail,
 };
 
 type CResult<T> = candle_core::Result<T>;
@@ -110,57 +110,6 @@ fn map_rows(x: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> V
         }
     });
     out
-}
-
-fn softmax_row(x: &[f32], out: &mut [f32]) {
-    simd::softmax_into(x, out)
-}
-
-struct Softmax;
-
-impl CustomOp1 for Softmax {
-    fn name(&self) -> &'static str {
-        "bridgevla-softmax"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
-        let x = cpu_slice(storage, layout, self.name())?;
-        let d = last_dim(layout)?;
-        Ok((
-            CpuStorage::F32(map_rows(x, d, softmax_row)),
-            layout.shape().clone(),
-        ))
-    }
-
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
-        let d = res.dim(D::Minus1)?;
-        let dx = with_data(res, self.name(), |y| {
-            with_data(grad, self.name(), |g| {
-                let mut out = vec![0f32; y.len()];
-                let size = rows_per_task(d) * d;
-                for_each_chunk([&mut out], [size], |i, [o]| {
-                    let (y, g) = (chunk(y, size, i), chunk(g, size, i));
-                    for ((o, y), g) in o.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
-                        let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-                        for ((o, &y), &g) in o.iter_mut().zip(y).zip(g) {
-                            *o = y * (g - dot);
-                        }
-                    }
-                });
-                Ok(out)
-            })
-        })?;
-        Ok(Some(Tensor::from_vec(dx, res.shape(), res.device())?))
-    }
-}
-
-/// Softmax over the last dimension.
-pub fn softmax_last_dim(x: &Tensor) -> CResult<Tensor> {
-    if fused(x) {
-        x.contiguous()?.apply_op1(Softmax)
-    } else {
-        reference::softmax_last_dim(x)
-    }
 }
 
 const GELU_C: f32 = 0.797_884_6; // sqrt(2 / pi)
@@ -1389,21 +1338,6 @@ mod tests {
     }
 
     #[test]
-    fn softmax_matches_composition() {
-        for (seed, shape) in [&[1usize, 1][..], &[3, 9], &[2, 5, 17], &[7, 1000]]
-            .iter()
-            .enumerate()
-        {
-            compare(
-                &[shape],
-                seed as u64,
-                |t| softmax_last_dim(&t[0]),
-                |t| reference::softmax_last_dim(&t[0]),
-            );
-        }
-    }
-
-    #[test]
     fn soft_cross_entropy_matches_f64_and_the_composition() {
         // Against f64 rather than candle's composition for the gradients: on [5, 4099]
         // the composition's logit gradient was itself 1.1e-5 off the f64 one in a one-off
@@ -1654,7 +1588,6 @@ mod tests {
             (h, w, c, half, pad) in (1usize..9, 1usize..9, 1usize..4, 0usize..3, 0usize..3),
         ) {
             let x = [&lead[..], &[last]].concat();
-            compare(&[&x], seed, |t| softmax_last_dim(&t[0]), |t| reference::softmax_last_dim(&t[0]));
             compare(&[&x], seed, |t| gelu_tanh(&t[0]), |t| reference::gelu_tanh(&t[0]));
             compare(&[&x, &x], seed, |t| geglu(&t[0], &t[1]), |t| reference::geglu(&t[0], &t[1]));
             compare(&[&x, &[last]], seed, |t| add_bias(&t[0], &t[1]), |t| t[0].broadcast_add(&t[1]));

@@ -11,14 +11,15 @@ pub mod config;
 mod error;
 pub mod gemma;
 pub mod heads;
-pub mod kernels;
+pub mod host;
+mod kernels;
 pub mod loss;
 pub mod nn;
 pub mod paligemma;
-pub mod parallel;
+mod parallel;
 pub mod preset;
 pub mod siglip;
-pub mod simd;
+mod simd;
 pub mod tokenizer;
 pub mod weights;
 

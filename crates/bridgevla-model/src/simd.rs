@@ -180,14 +180,6 @@ pub fn softmax_rows(rows: &mut [f32], width: usize) {
     dispatch(|| rows.chunks_mut(width).for_each(softmax));
 }
 
-/// `out = softmax(x)` for one row (`out` and `x` of equal length).
-pub fn softmax_into(x: &[f32], out: &mut [f32]) {
-    dispatch(|| {
-        out.copy_from_slice(x);
-        softmax(out)
-    });
-}
-
 /// `out[i] = f(a[i], b[i])` over equal-length slices, vectorised where `f` allows.
 pub fn map2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
     dispatch(|| {
@@ -260,10 +252,6 @@ mod tests {
                     );
                 }
             }
-            // One row on its own: the same code, so the same bits.
-            let mut out = vec![0f32; width];
-            softmax_into(&rows[..width], &mut out);
-            assert_eq!(out, ours[..width], "width {width}");
         }
     }
 

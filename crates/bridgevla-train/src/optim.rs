@@ -3,8 +3,7 @@
 //! schedule and gradient clipping.
 
 use crate::{Result, TrainError};
-use bridgevla_model::kernels::{cpu_slice, cpu_slice_mut, with_data};
-use bridgevla_model::parallel::{GRAIN, chunk, for_each_chunk};
+use bridgevla_model::host::{GRAIN, chunk, cpu_slice, cpu_slice_mut, for_each_chunk, with_data};
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Tensor, Var, bail};
 use std::cell::Cell;

@@ -51,8 +51,10 @@ pub enum Stage {
 /// Camera size of the generated grounding scenes (the benchmark's).
 pub const GROUNDING_CAMERA_SIZE: usize = 128;
 
-/// Everything that defines a run.
+/// Everything that defines a run. Fields left out of a `config.json` take
+/// [`TrainConfig::default`], where every default lives (the command line reads them too).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct TrainConfig {
     pub data: PathBuf,
     pub tasks: Vec<String>,
@@ -63,12 +65,15 @@ pub struct TrainConfig {
     /// Steps the learning-rate schedule spans, when longer than `steps`: the run stops
     /// part-way down the cosine, at a still-high rate (a stage-1 checkpoint a third of
     /// the way down a 3000-step schedule, say).
-    #[serde(default)]
     pub schedule_steps: Option<usize>,
     pub batch: usize,
+    /// Peak learning rate.
     pub lr: f64,
+    /// Steps of linear warmup to `lr`, before the cosine decay to 10 % of it.
     pub warmup: usize,
+    /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
+    /// The gradient's global norm is clipped to this.
     pub clip: f64,
     pub seed: u64,
     pub save_every: usize,
@@ -76,34 +81,23 @@ pub struct TrainConfig {
     pub workers: usize,
     /// Evaluate the policy on the training tasks at every checkpoint whose step is a
     /// multiple of this (and at the end): `success.jsonl` and `success.png`.
-    #[serde(default)]
     pub eval_every: Option<usize>,
     /// Episodes per task of those evaluations (one seed).
-    #[serde(default = "default_eval_episodes")]
     pub eval_episodes: usize,
     /// Heatmaps (BridgeVLA) or the position-regression ablation.
-    #[serde(default)]
     pub translation: TranslationHead,
-    #[serde(default)]
     pub stage: Stage,
     /// Start from this run's (or checkpoint folder's) weights instead of random ones:
     /// stage 2 from stage 1. The optimiser starts fresh.
-    #[serde(default)]
     pub init: Option<PathBuf>,
     /// In stage 2, make every `k`-th step a grounding step (as in stage 1), so that
     /// fine-tuning keeps the grounding (without it, fine-tuning erases what stage 1
     /// learnt: docs/results.md).
-    #[serde(default)]
     pub grounding_every: Option<usize>,
     /// Whether prompts carry the gripper state
     /// ([`bridgevla_model::BridgeVlaConfig::gripper_state_prompt`]); `None` keeps the
     /// preset's (or the `init` checkpoint's) choice.
-    #[serde(default)]
     pub gripper_state_prompt: Option<bool>,
-}
-
-fn default_eval_episodes() -> usize {
-    10
 }
 
 /// One line of `success.jsonl`: the evaluation at a training step.
@@ -116,17 +110,16 @@ pub struct SuccessPoint {
     pub mean: f64,
 }
 
-impl TrainConfig {
-    /// Defaults for `preset` on the data in `data`.
-    pub fn new(data: PathBuf, tasks: Vec<String>, preset: &str) -> Self {
+impl Default for TrainConfig {
+    /// The recipe of docs/results.md, on no data yet (other batch sizes were not compared).
+    fn default() -> Self {
         Self {
-            data,
-            tasks,
+            data: PathBuf::new(),
+            tasks: Vec::new(),
             demos: None,
-            preset: preset.to_string(),
+            preset: "small".into(),
             steps: 1000,
             schedule_steps: None,
-            // The recipe of docs/results.md (other batch sizes were not compared).
             batch: 8,
             lr: 1e-3,
             warmup: 50,
@@ -136,7 +129,7 @@ impl TrainConfig {
             save_every: 100,
             workers: 2,
             eval_every: None,
-            eval_episodes: default_eval_episodes(),
+            eval_episodes: 10,
             translation: TranslationHead::Heatmap,
             stage: Stage::Actions,
             init: None,
@@ -144,12 +137,27 @@ impl TrainConfig {
             gripper_state_prompt: None,
         }
     }
+}
 
-    /// Defaults for a stage-1 (grounding) run of `preset`.
+impl TrainConfig {
+    /// Defaults for `preset` on the data in `data`.
+    pub fn new(data: PathBuf, tasks: Vec<String>, preset: &str) -> Self {
+        Self {
+            data,
+            tasks,
+            preset: preset.to_string(),
+            ..Self::default()
+        }
+    }
+
+    /// Defaults for a stage-1 (grounding) run of `preset`: its evaluations are held-out
+    /// scenes, cheaper than episodes, so there are more of them.
     pub fn grounding(preset: &str) -> Self {
         Self {
             stage: Stage::Grounding,
-            ..Self::new(PathBuf::new(), Vec::new(), preset)
+            eval_episodes: 100,
+            preset: preset.to_string(),
+            ..Self::default()
         }
     }
 
@@ -162,6 +170,7 @@ impl TrainConfig {
                 .is_some_and(|k| (step + 1).is_multiple_of(k))
     }
 
+    /// Refuses settings no run can use, naming each by its command-line flag.
     fn check(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Invalid(m));
         if self.tasks.is_empty() && self.stage == Stage::Actions {
@@ -169,25 +178,40 @@ impl TrainConfig {
         }
         if self.grounding_every.is_some_and(|k| k < 2) {
             return bad(
-                "grounding_every must be at least 2 (every step would be grounding: use pretrain)"
+                "--grounding-every must be at least 2 (every step would be grounding: use pretrain)"
                     .into(),
             );
         }
         if self.eval_every == Some(0) || self.eval_episodes == 0 {
-            return bad("eval_every and eval_episodes must be at least 1".into());
+            return bad(
+                "--eval-every and --eval-episodes (--eval-scenes) must be at least 1".into(),
+            );
         }
-        if self.batch == 0 || self.steps == 0 || self.save_every == 0 {
-            return bad(format!(
-                "batch ({}), steps ({}) and save_every ({}) must be at least 1",
-                self.batch, self.steps, self.save_every
-            ));
+        for (flag, value) in [
+            ("--batch", self.batch),
+            ("--steps", self.steps),
+            ("--save-every", self.save_every),
+            ("--workers", self.workers),
+        ] {
+            if value == 0 {
+                return bad(format!("{flag} must be at least 1"));
+            }
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad(format!("learning rate must be positive, got {}", self.lr));
+            return bad(format!("--lr must be positive, got {}", self.lr));
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad(format!(
+                "--weight-decay must be 0 or more, got {}",
+                self.weight_decay
+            ));
+        }
+        if !(self.clip.is_finite() && self.clip > 0.0) {
+            return bad(format!("--clip must be positive, got {}", self.clip));
         }
         if let Some(span) = self.schedule_steps.filter(|&span| span < self.steps) {
             return bad(format!(
-                "schedule_steps ({span}) must be at least steps ({})",
+                "--schedule-steps ({span}) must be at least --steps ({})",
                 self.steps
             ));
         }
@@ -199,45 +223,85 @@ impl TrainConfig {
     /// rate, stage, init, ...) must match. `steps` may change (to extend a run or
     /// stop it sooner), as may what only decides how it is run and watched (save_every,
     /// workers, eval_every, eval_episodes). Without this a resumed run would report
-    /// the stored policy under a config that did not make it.
+    /// the stored policy under a config that did not make it. The error names the
+    /// field by its command-line flag.
     pub fn check_continues(&self, stored: &TrainConfig) -> Result<()> {
-        const FREE: [&str; 5] = [
-            "steps",
-            "save_every",
-            "workers",
-            "eval_every",
-            "eval_episodes",
+        // Destructured without `..`: a new field must be sorted here, learned or free.
+        let TrainConfig {
+            data,
+            tasks,
+            demos,
+            preset,
+            steps: _,
+            schedule_steps,
+            batch,
+            lr,
+            warmup,
+            weight_decay,
+            clip,
+            seed,
+            save_every: _,
+            workers: _,
+            eval_every: _,
+            eval_episodes: _,
+            translation,
+            stage,
+            init,
+            grounding_every,
+            gripper_state_prompt,
+        } = self;
+        let s = stored;
+        let found = [
+            differs("--data", data, &s.data),
+            differs("--tasks", tasks, &s.tasks),
+            differs("--demos", demos, &s.demos),
+            differs("--preset", preset, &s.preset),
+            differs("--schedule-steps", schedule_steps, &s.schedule_steps),
+            differs("--batch", batch, &s.batch),
+            differs("--lr", lr, &s.lr),
+            differs("--warmup", warmup, &s.warmup),
+            differs("--weight-decay", weight_decay, &s.weight_decay),
+            differs("--clip", clip, &s.clip),
+            differs("--seed", seed, &s.seed),
+            differs("--translation", translation, &s.translation),
+            differs("the stage (train or pretrain)", stage, &s.stage),
+            differs("--init", init, &s.init),
+            differs("--grounding-every", grounding_every, &s.grounding_every),
+            differs(
+                "--gripper-state-prompt",
+                gripper_state_prompt,
+                &s.gripper_state_prompt,
+            ),
         ];
-        let as_map = |c: &TrainConfig| match serde_json::to_value(c) {
-            Ok(serde_json::Value::Object(m)) => Ok(m),
-            _ => Err(TrainError::Invalid(
-                "a config that is not a JSON object".into(),
-            )),
-        };
-        let (new, old) = (as_map(self)?, as_map(stored)?);
-        let null = serde_json::Value::Null;
-        let shown = |v: &serde_json::Value| match v {
-            serde_json::Value::Null => "none".to_string(),
-            v => v.to_string(),
-        };
-        for (field, value) in &new {
-            let before = old.get(field).unwrap_or(&null);
-            if !FREE.contains(&field.as_str()) && value != before {
-                return Err(TrainError::Invalid(format!(
-                    "the run was started with {field} = {}, not {} \
-                     (resuming it would mix two runs)",
-                    shown(before),
-                    shown(value)
-                )));
-            }
+        match found.into_iter().flatten().next() {
+            Some(message) => Err(TrainError::Invalid(format!(
+                "{message} (resuming it would mix two runs)"
+            ))),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     /// Steps the learning-rate schedule spans.
     pub fn schedule_span(&self) -> usize {
         self.schedule_steps.unwrap_or(self.steps)
     }
+}
+
+/// "the run was started with FLAG = stored, not new" when the two differ.
+fn differs<T: PartialEq + Serialize>(flag: &str, new: &T, stored: &T) -> Option<String> {
+    let shown = |v: &T| match serde_json::to_value(v) {
+        Ok(serde_json::Value::Null) => "none".to_string(),
+        Ok(serde_json::Value::String(text)) => text,
+        Ok(value) => value.to_string(),
+        Err(_) => "?".to_string(),
+    };
+    (new != stored).then(|| {
+        format!(
+            "the run was started with {flag} = {}, not {}",
+            shown(stored),
+            shown(new)
+        )
+    })
 }
 
 /// One line of `metrics.jsonl`.
@@ -917,6 +981,21 @@ mod tests {
     }
 
     #[test]
+    fn a_config_file_takes_the_defaults_it_leaves_out() {
+        let cfg: TrainConfig =
+            serde_json::from_str(r#"{"data": "/d", "tasks": ["push_buttons"], "lr": 0.002}"#)
+                .unwrap();
+        let expected = TrainConfig {
+            lr: 0.002,
+            ..TrainConfig::new("/d".into(), vec!["push_buttons".into()], "small")
+        };
+        assert_eq!(cfg, expected);
+        let back: TrainConfig =
+            serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
     fn a_run_continues_only_under_the_config_that_made_it() {
         let stored = started();
         let mut longer = started();
@@ -926,13 +1005,17 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 6] = [
-            ("seed", |c| c.seed = 1),
-            ("batch", |c| c.batch = 4),
-            ("tasks", |c| c.tasks.push("turn_tap".into())),
-            ("lr", |c| c.lr = 2e-3),
-            ("init", |c| c.init = Some("/stage1".into())),
-            ("grounding_every", |c| c.grounding_every = Some(4)),
+        let changes: [(&str, Change); 8] = [
+            ("--seed", |c| c.seed = 1),
+            ("--batch", |c| c.batch = 4),
+            ("--tasks", |c| c.tasks.push("turn_tap".into())),
+            ("--lr", |c| c.lr = 2e-3),
+            ("--init", |c| c.init = Some("/stage1".into())),
+            ("--grounding-every", |c| c.grounding_every = Some(4)),
+            ("--warmup", |c| c.warmup = 10),
+            ("--translation", |c| {
+                c.translation = TranslationHead::Regression
+            }),
         ];
         for (field, change) in changes {
             let mut other = started();
@@ -943,10 +1026,17 @@ mod tests {
         let mut seeded = started();
         seeded.seed = 1;
         let err = seeded.check_continues(&stored).unwrap_err().to_string();
-        assert!(err.contains("seed = 0, not 1"), "{err}");
+        assert!(err.contains("--seed = 0, not 1"), "{err}");
         let mut capped = started();
         capped.demos = Some(10);
         let err = capped.check_continues(&stored).unwrap_err().to_string();
-        assert!(err.contains("demos = none, not 10"), "{err}");
+        assert!(err.contains("--demos = none, not 10"), "{err}");
+        let mut regressing = started();
+        regressing.translation = TranslationHead::Regression;
+        let err = regressing.check_continues(&stored).unwrap_err().to_string();
+        assert!(
+            err.contains("--translation = heatmap, not regression"),
+            "{err}"
+        );
     }
 }

@@ -103,7 +103,7 @@ fn train_checkpoint_resume_evaluate() {
     let mut other = cfg.clone();
     other.seed = 7;
     let err = train(&part, &other, true, &device, &mut run_on()).unwrap_err();
-    assert!(err.to_string().contains("seed = 0, not 7"), "{err}");
+    assert!(err.to_string().contains("--seed = 0, not 7"), "{err}");
     // A finished run is not passed off as a shorter one.
     let mut shorter = cfg.clone();
     shorter.steps = 3;
@@ -289,7 +289,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
         &mut run_on(),
     );
     let message = short.err().map(|e| e.to_string()).unwrap_or_default();
-    assert!(message.contains("schedule_steps (3)"), "{message}");
+    assert!(message.contains("--schedule-steps (3)"), "{message}");
     stage2.schedule_steps = None;
     stage2.grounding_every = Some(1);
     assert!(

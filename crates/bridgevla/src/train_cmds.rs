@@ -16,34 +16,51 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
+/// The defaults of every training flag: [`TrainConfig::default`], the one place they live.
+fn defaults() -> TrainConfig {
+    TrainConfig::default()
+}
+
 /// The model and schedule every training run takes (`train` and `pretrain`).
 #[derive(Debug, clap::Args)]
 pub struct ScheduleArgs {
     /// Model preset (`bridgevla preset --help` lists them).
-    #[arg(long, default_value = "small")]
+    #[arg(long, default_value_t = defaults().preset)]
     preset: String,
     /// `heatmap` (BridgeVLA) or `regression`: the paper's table-1 ablation, an MLP on
     /// the pooled image tokens regressing the position (MSE loss).
-    #[arg(long, default_value = "heatmap")]
+    #[arg(long, default_value_t = defaults().translation)]
     translation: TranslationHead,
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = defaults().steps)]
     steps: usize,
     /// Let the learning-rate schedule span this many steps (at least --steps): the run
     /// stops part-way down the cosine, at a still-high rate.
     #[arg(long, value_name = "STEPS")]
     schedule_steps: Option<usize>,
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = defaults().batch)]
     batch: usize,
     /// Peak learning rate (linear warmup, then cosine decay to 10 %).
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = defaults().lr)]
     lr: f64,
+    /// Steps of linear warmup to the peak learning rate.
+    #[arg(long, value_name = "STEPS", default_value_t = defaults().warmup)]
+    warmup: usize,
+    /// AdamW's decoupled weight decay.
+    #[arg(long, default_value_t = defaults().weight_decay)]
+    weight_decay: f64,
+    /// Clip the gradient's global norm to this.
+    #[arg(long, value_name = "NORM", default_value_t = defaults().clip)]
+    clip: f64,
     /// Seed of the random weights and of every batch (samples, augmentation, generated
     /// scenes): the same seed gives the same batches, another one measures the spread.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = defaults().seed)]
     seed: u64,
     /// Steps between checkpoints.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = defaults().save_every)]
     save_every: usize,
+    /// Threads preparing batches (rendering the views) beside the training step.
+    #[arg(long, default_value_t = defaults().workers)]
+    workers: usize,
 }
 
 impl ScheduleArgs {
@@ -54,8 +71,12 @@ impl ScheduleArgs {
         cfg.schedule_steps = self.schedule_steps;
         cfg.batch = self.batch;
         cfg.lr = self.lr;
+        cfg.warmup = self.warmup;
+        cfg.weight_decay = self.weight_decay;
+        cfg.clip = self.clip;
         cfg.seed = self.seed;
         cfg.save_every = self.save_every;
+        cfg.workers = self.workers;
     }
 }
 
@@ -77,7 +98,7 @@ pub struct TrainArgs {
     #[arg(long)]
     eval_every: Option<usize>,
     /// Episodes per task of each of those evaluations.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = defaults().eval_episodes)]
     eval_episodes: usize,
     /// Start from the weights of this run (e.g. a `bridgevla pretrain` run) instead of random ones.
     #[arg(long, value_name = "RUN")]
@@ -223,7 +244,7 @@ pub struct PretrainArgs {
     #[arg(long)]
     eval_every: Option<usize>,
     /// Held-out scenes per measurement.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = TrainConfig::grounding(&defaults().preset).eval_episodes)]
     eval_scenes: usize,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
