@@ -5,17 +5,24 @@
 //! - [`inputs`]: one sample -> the two passes' views, target heatmaps and labels
 //!   (joint rigid augmentation, zoom around the target plus noise).
 //! - [`optim`]: AdamW with a saveable state, warmup + cosine schedule, clipping.
-//! - [`train`]: the training loop, run folders, checkpoints and resume.
+//! - [`config`]: what defines a run, its defaults and checks.
+//! - [`run`]: the run folder (config, checkpoints, metrics, evaluations).
+//! - [`learner`]: model + optimiser, how a run gets one, the training steps.
+//! - [`train`]: the training loop (batches from a private loader, in step order).
 //! - [`policy`]: coarse-to-fine inference, observation -> action.
 //! - [`eval`]: the evaluation protocol against `bridgevla-sim`.
 //! - [`validate`]: per-keyframe errors on held-out demos, without the simulator.
 
+pub mod config;
 mod error;
 pub mod eval;
 pub mod inputs;
+pub mod learner;
+mod loader;
 pub mod optim;
 pub mod plot;
 pub mod policy;
+pub mod run;
 pub mod samples;
 pub mod train;
 pub mod validate;

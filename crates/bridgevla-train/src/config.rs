@@ -1,0 +1,338 @@
+//! What defines a training run ([`TrainConfig`]), its one set of defaults, and the checks
+//! of a config on its own and against the run it would continue.
+
+use crate::{Result, TrainError};
+use bridgevla_model::TranslationHead;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// What a run learns.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Stage 1 of the paper: heatmaps of named objects in labelled random scenes
+    /// ([`bridgevla_sim::grounding`]); pass 1 only, the translation loss alone.
+    Grounding,
+    /// Stage 2: keyframe actions from demos (both passes, every head).
+    #[default]
+    Actions,
+}
+
+/// Camera size of the generated grounding scenes (the benchmark's).
+pub const GROUNDING_CAMERA_SIZE: usize = 128;
+
+/// Everything that defines a run. Fields left out of a `config.json` take
+/// [`TrainConfig::default`], where every default lives (the command line reads them too).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct TrainConfig {
+    pub data: PathBuf,
+    pub tasks: Vec<String>,
+    /// Demos per task to use (all when `None`).
+    pub demos: Option<usize>,
+    pub preset: String,
+    pub steps: usize,
+    /// Steps the learning-rate schedule spans, when longer than `steps`: the run stops
+    /// part-way down the cosine, at a still-high rate (a stage-1 checkpoint a third of
+    /// the way down a 3000-step schedule, say).
+    pub schedule_steps: Option<usize>,
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Steps of linear warmup to `lr`, before the cosine decay to 10 % of it.
+    pub warmup: usize,
+    /// AdamW's decoupled weight decay.
+    pub weight_decay: f64,
+    /// The gradient's global norm is clipped to this.
+    pub clip: f64,
+    pub seed: u64,
+    pub save_every: usize,
+    /// Data-loading threads.
+    pub workers: usize,
+    /// Evaluate the policy on the training tasks at every checkpoint whose step is a
+    /// multiple of this (and at the end): `success.jsonl` and `success.png`.
+    pub eval_every: Option<usize>,
+    /// Episodes per task of those evaluations (one seed).
+    pub eval_episodes: usize,
+    /// Heatmaps (BridgeVLA) or the position-regression ablation.
+    pub translation: TranslationHead,
+    pub stage: Stage,
+    /// Start from this run's (or checkpoint folder's) weights instead of random ones:
+    /// stage 2 from stage 1. The optimiser starts fresh.
+    pub init: Option<PathBuf>,
+    /// In stage 2, make every `k`-th step a grounding step (as in stage 1), so that
+    /// fine-tuning keeps the grounding (without it, fine-tuning erases what stage 1
+    /// learnt: docs/results.md).
+    pub grounding_every: Option<usize>,
+    /// Whether prompts carry the gripper state
+    /// ([`bridgevla_model::BridgeVlaConfig::gripper_state_prompt`]); `None` keeps the
+    /// preset's (or the `init` checkpoint's) choice.
+    pub gripper_state_prompt: Option<bool>,
+}
+
+impl Default for TrainConfig {
+    /// The recipe of docs/results.md, on no data yet (other batch sizes were not compared).
+    fn default() -> Self {
+        Self {
+            data: PathBuf::new(),
+            tasks: Vec::new(),
+            demos: None,
+            preset: "small".into(),
+            steps: 1000,
+            schedule_steps: None,
+            batch: 8,
+            lr: 1e-3,
+            warmup: 50,
+            weight_decay: 1e-4,
+            clip: 1.0,
+            seed: 0,
+            save_every: 100,
+            workers: 2,
+            eval_every: None,
+            eval_episodes: 10,
+            translation: TranslationHead::Heatmap,
+            stage: Stage::Actions,
+            init: None,
+            grounding_every: None,
+            gripper_state_prompt: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Defaults for `preset` on the data in `data`.
+    pub fn new(data: PathBuf, tasks: Vec<String>, preset: &str) -> Self {
+        Self {
+            data,
+            tasks,
+            preset: preset.to_string(),
+            ..Self::default()
+        }
+    }
+
+    /// Defaults for a stage-1 (grounding) run of `preset`: its evaluations are held-out
+    /// scenes, cheaper than episodes, so there are more of them.
+    pub fn grounding(preset: &str) -> Self {
+        Self {
+            stage: Stage::Grounding,
+            eval_episodes: 100,
+            preset: preset.to_string(),
+            ..Self::default()
+        }
+    }
+
+    /// Whether step `step` trains grounding (every step of stage 1; every
+    /// `grounding_every`-th of stage 2).
+    pub(crate) fn is_grounding_step(&self, step: usize) -> bool {
+        self.stage == Stage::Grounding
+            || self
+                .grounding_every
+                .is_some_and(|k| (step + 1).is_multiple_of(k))
+    }
+
+    /// Refuses settings no run can use, naming each by its command-line flag.
+    pub(crate) fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Invalid(m));
+        if self.tasks.is_empty() && self.stage == Stage::Actions {
+            return bad("no tasks to train on".into());
+        }
+        if self.grounding_every.is_some_and(|k| k < 2) {
+            return bad(
+                "--grounding-every must be at least 2 (every step would be grounding: use pretrain)"
+                    .into(),
+            );
+        }
+        if self.eval_every == Some(0) || self.eval_episodes == 0 {
+            return bad(
+                "--eval-every and --eval-episodes (--eval-scenes) must be at least 1".into(),
+            );
+        }
+        for (flag, value) in [
+            ("--batch", self.batch),
+            ("--steps", self.steps),
+            ("--save-every", self.save_every),
+            ("--workers", self.workers),
+        ] {
+            if value == 0 {
+                return bad(format!("{flag} must be at least 1"));
+            }
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad(format!("--lr must be positive, got {}", self.lr));
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad(format!(
+                "--weight-decay must be 0 or more, got {}",
+                self.weight_decay
+            ));
+        }
+        if !(self.clip.is_finite() && self.clip > 0.0) {
+            return bad(format!("--clip must be positive, got {}", self.clip));
+        }
+        if let Some(span) = self.schedule_steps.filter(|&span| span < self.steps) {
+            return bad(format!(
+                "--schedule-steps ({span}) must be at least --steps ({})",
+                self.steps
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that `self` may continue the run that was started with `stored`: every
+    /// field that decides what the run learns (data, tasks, seed, batch, learning
+    /// rate, stage, init, ...) must match. `steps` may change (to extend a run or
+    /// stop it sooner), as may what only decides how it is run and watched (save_every,
+    /// workers, eval_every, eval_episodes). Without this a resumed run would report
+    /// the stored policy under a config that did not make it. The error names the
+    /// field by its command-line flag.
+    pub fn check_continues(&self, stored: &TrainConfig) -> Result<()> {
+        // Destructured without `..`: a new field must be sorted here, learned or free.
+        let TrainConfig {
+            data,
+            tasks,
+            demos,
+            preset,
+            steps: _,
+            schedule_steps,
+            batch,
+            lr,
+            warmup,
+            weight_decay,
+            clip,
+            seed,
+            save_every: _,
+            workers: _,
+            eval_every: _,
+            eval_episodes: _,
+            translation,
+            stage,
+            init,
+            grounding_every,
+            gripper_state_prompt,
+        } = self;
+        let s = stored;
+        let found = [
+            differs("--data", data, &s.data),
+            differs("--tasks", tasks, &s.tasks),
+            differs("--demos", demos, &s.demos),
+            differs("--preset", preset, &s.preset),
+            differs("--schedule-steps", schedule_steps, &s.schedule_steps),
+            differs("--batch", batch, &s.batch),
+            differs("--lr", lr, &s.lr),
+            differs("--warmup", warmup, &s.warmup),
+            differs("--weight-decay", weight_decay, &s.weight_decay),
+            differs("--clip", clip, &s.clip),
+            differs("--seed", seed, &s.seed),
+            differs("--translation", translation, &s.translation),
+            differs("the stage (train or pretrain)", stage, &s.stage),
+            differs("--init", init, &s.init),
+            differs("--grounding-every", grounding_every, &s.grounding_every),
+            differs(
+                "--gripper-state-prompt",
+                gripper_state_prompt,
+                &s.gripper_state_prompt,
+            ),
+        ];
+        match found.into_iter().flatten().next() {
+            Some(message) => Err(TrainError::Invalid(format!(
+                "{message} (resuming it would mix two runs)"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    /// Steps the learning-rate schedule spans.
+    pub fn schedule_span(&self) -> usize {
+        self.schedule_steps.unwrap_or(self.steps)
+    }
+}
+
+/// "the run was started with FLAG = stored, not new" when the two differ.
+fn differs<T: PartialEq + Serialize>(flag: &str, new: &T, stored: &T) -> Option<String> {
+    let shown = |v: &T| match serde_json::to_value(v) {
+        Ok(serde_json::Value::Null) => "none".to_string(),
+        Ok(serde_json::Value::String(text)) => text,
+        Ok(value) => value.to_string(),
+        Err(_) => "?".to_string(),
+    };
+    (new != stored).then(|| {
+        format!(
+            "the run was started with {flag} = {}, not {}",
+            shown(stored),
+            shown(new)
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn started() -> TrainConfig {
+        TrainConfig::new(
+            PathBuf::from("/demos"),
+            vec!["push_buttons".into()],
+            "small",
+        )
+    }
+
+    #[test]
+    fn a_config_file_takes_the_defaults_it_leaves_out() {
+        let cfg: TrainConfig =
+            serde_json::from_str(r#"{"data": "/d", "tasks": ["push_buttons"], "lr": 0.002}"#)
+                .unwrap();
+        let expected = TrainConfig {
+            lr: 0.002,
+            ..TrainConfig::new("/d".into(), vec!["push_buttons".into()], "small")
+        };
+        assert_eq!(cfg, expected);
+        let back: TrainConfig =
+            serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn a_run_continues_only_under_the_config_that_made_it() {
+        let stored = started();
+        let mut longer = started();
+        longer.steps *= 2;
+        longer.save_every = 7;
+        longer.workers = 1;
+        longer.eval_every = Some(50);
+        assert!(longer.check_continues(&stored).is_ok());
+        type Change = fn(&mut TrainConfig);
+        let changes: [(&str, Change); 8] = [
+            ("--seed", |c| c.seed = 1),
+            ("--batch", |c| c.batch = 4),
+            ("--tasks", |c| c.tasks.push("turn_tap".into())),
+            ("--lr", |c| c.lr = 2e-3),
+            ("--init", |c| c.init = Some("/stage1".into())),
+            ("--grounding-every", |c| c.grounding_every = Some(4)),
+            ("--warmup", |c| c.warmup = 10),
+            ("--translation", |c| {
+                c.translation = TranslationHead::Regression
+            }),
+        ];
+        for (field, change) in changes {
+            let mut other = started();
+            change(&mut other);
+            let err = other.check_continues(&stored).unwrap_err().to_string();
+            assert!(err.contains(field), "{field}: {err}");
+        }
+        let mut seeded = started();
+        seeded.seed = 1;
+        let err = seeded.check_continues(&stored).unwrap_err().to_string();
+        assert!(err.contains("--seed = 0, not 1"), "{err}");
+        let mut capped = started();
+        capped.demos = Some(10);
+        let err = capped.check_continues(&stored).unwrap_err().to_string();
+        assert!(err.contains("--demos = none, not 10"), "{err}");
+        let mut regressing = started();
+        regressing.translation = TranslationHead::Regression;
+        let err = regressing.check_continues(&stored).unwrap_err().to_string();
+        assert!(
+            err.contains("--translation = heatmap, not regression"),
+            "{err}"
+        );
+    }
+}

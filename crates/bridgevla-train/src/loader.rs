@@ -1,0 +1,153 @@
+//! The data loader: the batch of each step, made on worker threads and handed to the
+//! training loop in step order. The batch of step `s` depends only on the run seed and
+//! `s`, so a resumed run sees exactly the data the uninterrupted run would have, whatever
+//! the number of workers.
+
+use crate::config::{GROUNDING_CAMERA_SIZE, TrainConfig};
+use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer};
+use crate::samples::Dataset;
+use crate::{Result, TrainError};
+use bridgevla_data::fused_cloud;
+use bridgevla_geom::WorldPoint;
+use bridgevla_sim::grounding::grounding_scene;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::thread::Scope;
+
+fn mix(seed: u64, step: usize, item: usize) -> u64 {
+    let mut z = seed
+        ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (item as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The inputs of item `item` of step `step`: a task drawn uniformly, then a pair of it.
+fn make_item(
+    data: &Dataset,
+    prep: &Preparer,
+    seed: u64,
+    step: usize,
+    item: usize,
+) -> Result<Inputs> {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, step, item));
+    let task = rng.random_range(0..data.by_task.len());
+    let pairs = &data.by_task[task];
+    let pair = pairs[rng.random_range(0..pairs.len())];
+    let sample = data.sample(pair, rng.random_range(0..16), &prep.bounds)?;
+    prep.training(&sample, rng.random())
+}
+
+/// Objects asked about per grounding scene in one batch: the same views with different
+/// phrases and targets make the words matter (and a scene costs more to make than a
+/// sample).
+const OBJECTS_PER_SCENE: usize = 4;
+
+/// The grounding items of step `step`: fresh labelled scenes, up to
+/// [`OBJECTS_PER_SCENE`] of each one's objects, each with its own augmentation.
+fn grounding_items(
+    prep: &Preparer,
+    cfg: &TrainConfig,
+    step: usize,
+) -> Result<Vec<GroundingInputs>> {
+    let mut items = Vec::with_capacity(cfg.batch);
+    let mut scene_index = 0;
+    while items.len() < cfg.batch {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, scene_index));
+        scene_index += 1;
+        let scene = grounding_scene(rng.random(), GROUNDING_CAMERA_SIZE)?;
+        let cloud = fused_cloud(&scene.cameras)?;
+        let mut objects: Vec<_> = scene.objects.iter().collect();
+        objects.shuffle(&mut rng);
+        let take = OBJECTS_PER_SCENE.min(cfg.batch - items.len());
+        for object in objects.into_iter().take(take) {
+            items.push(prep.grounding(
+                &cloud,
+                WorldPoint(object.centre),
+                &object.phrase,
+                rng.random(),
+            )?);
+        }
+    }
+    Ok(items)
+}
+
+/// One step's batch.
+pub(crate) enum Work {
+    Actions(Batch),
+    Grounding(GroundingBatch),
+}
+
+/// The batch of step `step`; `demos` is `None` only in stage 1, which never reads it.
+fn make_batch(
+    demos: Option<&Dataset>,
+    prep: &Preparer,
+    cfg: &TrainConfig,
+    step: usize,
+) -> Result<Work> {
+    match demos {
+        Some(data) if !cfg.is_grounding_step(step) => {
+            let items = (0..cfg.batch)
+                .map(|i| make_item(data, prep, cfg.seed, step, i))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Work::Actions(Batch::stack(&items)?))
+        }
+        _ => Ok(Work::Grounding(GroundingBatch::stack(&grounding_items(
+            prep, cfg, step,
+        )?)?)),
+    }
+}
+
+/// Batches of steps `first..cfg.steps`, made by `cfg.workers` threads of `scope` and
+/// returned in step order.
+pub(crate) struct Loader {
+    rx: Receiver<(usize, Result<Work>)>,
+    /// Batches that arrived before their turn.
+    waiting: BTreeMap<usize, Result<Work>>,
+}
+
+impl Loader {
+    /// Starts the workers; they stop when the loader is dropped.
+    pub(crate) fn spawn<'scope>(
+        scope: &'scope Scope<'scope, '_>,
+        demos: Option<&'scope Dataset>,
+        prep: &'scope Preparer,
+        cfg: &'scope TrainConfig,
+        first: usize,
+    ) -> Self {
+        let workers = cfg.workers.max(1);
+        let (tx, rx) = sync_channel::<(usize, Result<Work>)>(2 * workers);
+        for w in 0..workers {
+            let tx = tx.clone();
+            scope.spawn(move || {
+                for step in (first + w..cfg.steps).step_by(workers) {
+                    if tx.send((step, make_batch(demos, prep, cfg, step))).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        Self {
+            rx,
+            waiting: BTreeMap::new(),
+        }
+    }
+
+    /// The batch of `step` (the next one the loop needs).
+    pub(crate) fn batch(&mut self, step: usize) -> Result<Work> {
+        loop {
+            if let Some(batch) = self.waiting.remove(&step) {
+                return batch;
+            }
+            let (s, batch) = self
+                .rx
+                .recv()
+                .map_err(|_| TrainError::Invalid("the data loaders stopped early".into()))?;
+            self.waiting.insert(s, batch);
+        }
+    }
+}

@@ -1,0 +1,187 @@
+//! A run folder on disk: its config, checkpoints, metrics and evaluations.
+//!
+//! ```text
+//! RUN/config.json         the TrainConfig (what `--resume` reads back, and what a resumed
+//!                         run's config must match: [`TrainConfig::check_continues`])
+//! RUN/metrics.jsonl       one line per step: losses, learning rate, gradient norm, samples/s
+//! RUN/loss.png            loss curves
+//! RUN/success.jsonl       with `eval_every`: success (or grounding accuracy) per evaluation
+//! RUN/success.png         its curves
+//! RUN/checkpoint/         config.json, model.safetensors, tokenizer.json,
+//!                         optimizer.safetensors, state.json (written to a temporary
+//!                         folder, then swapped in: a kill -9 leaves the last whole one)
+//! ```
+
+use crate::learner::Learner;
+use crate::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One line of `success.jsonl`: the evaluation at a training step.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SuccessPoint {
+    /// Steps trained.
+    pub step: usize,
+    /// Success rate per task.
+    pub tasks: BTreeMap<String, f64>,
+    pub mean: f64,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StepMetrics {
+    pub step: usize,
+    pub loss: f32,
+    /// Heatmap cross-entropy (or, for the regression ablation, the position MSE),
+    /// summed over both passes.
+    #[serde(alias = "heatmap")]
+    pub translation: f32,
+    /// The pass-1 (whole workspace) part of `translation`; the rest is pass 2's.
+    #[serde(default)]
+    pub translation_coarse: f32,
+    pub rotation: f32,
+    pub gripper: f32,
+    pub collision: f32,
+    pub lr: f64,
+    pub grad_norm: f32,
+    pub samples_per_s: f32,
+    /// A grounding step (stage 1, or interleaved by `grounding_every`): only the
+    /// translation term is trained, the other terms read 0.
+    #[serde(default)]
+    pub grounding: bool,
+}
+
+/// The checkpoint folder of a run.
+pub fn checkpoint_dir(run: &Path) -> PathBuf {
+    run.join("checkpoint")
+}
+
+/// `path`'s checkpoint folder when `path` is a run folder, else `path` itself (the
+/// commands take either).
+pub fn resolve_checkpoint(path: &Path) -> PathBuf {
+    if checkpoint_dir(path).is_dir() {
+        checkpoint_dir(path)
+    } else {
+        path.to_path_buf()
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+pub(crate) struct CheckpointState {
+    pub(crate) step: usize,
+}
+
+pub(crate) fn save_checkpoint(run: &Path, state: &Learner) -> Result<()> {
+    let dir = checkpoint_dir(run);
+    let tmp = run.join("checkpoint.tmp");
+    let old = run.join("checkpoint.old");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    state.model.save(&state.params, &tmp)?;
+    let tok = tmp.join("tokenizer.json");
+    state
+        .tokenizer
+        .tokenizer()
+        .save(&tok, false)
+        .map_err(|e| TrainError::io(&tok, e))?;
+    state.opt.save(&tmp.join("optimizer.safetensors"))?;
+    let s = tmp.join("state.json");
+    std::fs::write(
+        &s,
+        serde_json::to_string(&CheckpointState { step: state.step }).unwrap_or_default(),
+    )
+    .map_err(|e| TrainError::io(&s, e))?;
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+        }
+        std::fs::rename(&dir, &old).map_err(|e| TrainError::io(&dir, e))?;
+    }
+    std::fs::rename(&tmp, &dir).map_err(|e| TrainError::io(&tmp, e))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Reads `metrics.jsonl`, keeping only steps before `before` (a resumed run redoes the rest).
+pub fn read_metrics(run: &Path, before: usize) -> Result<Vec<StepMetrics>> {
+    let path = run.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(Vec::new());
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<StepMetrics>(l).ok())
+        .filter(|m| m.step < before)
+        .collect())
+}
+
+pub(crate) fn write_metrics(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
+    write_lines(&run.join("metrics.jsonl"), metrics)
+}
+
+pub(crate) fn write_lines<T: Serialize>(path: &Path, items: &[T]) -> Result<()> {
+    let mut text = String::new();
+    for m in items {
+        text.push_str(&serde_json::to_string(m).unwrap_or_default());
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(|e| TrainError::io(path, e))
+}
+
+/// Reads `success.jsonl`, keeping evaluations at steps up to `upto`.
+pub fn read_successes(run: &Path, upto: usize) -> Result<Vec<SuccessPoint>> {
+    let Ok(text) = std::fs::read_to_string(run.join("success.jsonl")) else {
+        return Ok(Vec::new());
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<SuccessPoint>(l).ok())
+        .filter(|p| p.step <= upto)
+        .collect())
+}
+
+pub(crate) fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
+    // Grounding steps are drawn as their own curve (gaps elsewhere: the plot skips NaN).
+    let get = |grounding: bool, f: fn(&StepMetrics) -> f32| {
+        metrics
+            .iter()
+            .map(|m| {
+                if m.grounding == grounding {
+                    f(m)
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect::<Vec<_>>()
+    };
+    let mut series = vec![
+        ("total", [0, 0, 0], get(false, |m| m.loss)),
+        ("translation", [200, 30, 30], get(false, |m| m.translation)),
+        (
+            "translation, pass 1",
+            [230, 130, 130],
+            get(false, |m| m.translation_coarse),
+        ),
+        ("rotation", [30, 90, 200], get(false, |m| m.rotation)),
+        ("gripper", [30, 160, 60], get(false, |m| m.gripper)),
+        ("collision", [200, 140, 0], get(false, |m| m.collision)),
+    ];
+    if metrics.iter().any(|m| m.grounding) {
+        series.push(("grounding", [140, 40, 160], get(true, |m| m.translation)));
+    }
+    crate::plot::loss_curves(&run.join("loss.png"), &series)
+}
+
+pub(crate) fn append_line(path: &Path, line: &str) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| TrainError::io(path, e))?;
+    writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
+}
