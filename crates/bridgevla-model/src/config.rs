@@ -339,8 +339,15 @@ struct ConfigOut {
     hidden_size: usize,
     dtype: &'static str,
     vision_config: VisionOut,
-    text_config: TextConfig,
+    text_config: TextOut,
     bridgevla: BridgeVlaConfig,
+}
+
+#[derive(Serialize)]
+struct TextOut {
+    #[serde(flatten)]
+    config: TextConfig,
+    num_image_tokens: usize,
 }
 
 #[derive(Serialize)]
@@ -387,6 +394,7 @@ impl TryFrom<ConfigIn> for PaliGemmaConfig {
 
 impl From<PaliGemmaConfig> for ConfigOut {
     fn from(c: PaliGemmaConfig) -> Self {
+        let num_image_tokens = c.vision.num_patches();
         Self {
             architectures: ["PaliGemmaForConditionalGeneration"],
             model_type: "paligemma",
@@ -400,12 +408,15 @@ impl From<PaliGemmaConfig> for ConfigOut {
             vision_config: VisionOut {
                 model_type: "siglip_vision_model",
                 hidden_act: GELU_TANH,
-                num_image_tokens: c.vision.num_patches(),
+                num_image_tokens,
                 projection_dim: c.projection_dim,
                 vision_use_head: false,
                 config: c.vision,
             },
-            text_config: c.text,
+            text_config: TextOut {
+                config: c.text,
+                num_image_tokens,
+            },
             bridgevla: c.bridgevla,
         }
     }
