@@ -2,8 +2,10 @@
 //! at most 25 keyframe actions each, binary success; mean and standard deviation of
 //! the per-seed success rates. Episodes run in parallel.
 
+use crate::plot::PassPanels;
 use crate::policy::{Policy, Prediction};
 use crate::{Result, TrainError};
+use bridgevla_geom::{WorldPoint, Zoom};
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::{Action, Env, Task};
 use rand::SeedableRng;
@@ -48,6 +50,14 @@ pub fn eval_seed(seed: usize, episode: usize) -> u64 {
     0x00e7_a100_0000_0000 | ((seed as u64) << 20) | episode as u64
 }
 
+/// A model's first prediction of an episode, with what a picture of it names.
+pub struct FirstPrediction {
+    pub instruction: String,
+    pub prediction: Prediction,
+    /// Where the expert's first keyframe put the gripper (world frame).
+    pub target: Option<WorldPoint>,
+}
+
 /// One episode; `first_prediction` receives the model's first prediction (for pictures).
 pub fn run_episode(
     agent: &Agent,
@@ -55,7 +65,7 @@ pub fn run_episode(
     variation: usize,
     sim_seed: u64,
     camera_size: usize,
-    first_prediction: Option<&mut Option<Prediction>>,
+    first_prediction: Option<&mut Option<FirstPrediction>>,
 ) -> Result<bool> {
     let mut env = Env::new(task.name(), variation, sim_seed, camera_size)?;
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
@@ -68,7 +78,11 @@ pub fn run_episode(
                 let prediction = policy.act(&env.observe(), &instruction)?;
                 let action = prediction.action;
                 if let Some(slot) = keep.take() {
-                    *slot = Some(prediction);
+                    *slot = Some(FirstPrediction {
+                        instruction: instruction.clone(),
+                        prediction,
+                        target: expert.first().map(|a| WorldPoint(a.pose.translation)),
+                    });
                 }
                 action
             }
@@ -84,6 +98,30 @@ pub fn run_episode(
         }
     }
     Ok(env.success())
+}
+
+/// Both passes' views and heatmaps of `first`, with the predicted point and the
+/// expert's target marked in each view.
+fn picture(path: &Path, task: &str, policy: &Policy, first: &FirstPrediction) -> Result<()> {
+    let p = &first.prediction;
+    let zoom = Zoom::around(policy.preparer.bounds.to_cube(p.coarse));
+    let project = |point: WorldPoint, pass: usize| {
+        let cube = policy.preparer.bounds.to_cube(point);
+        let cube = if pass == 0 { cube } else { zoom.apply(cube) };
+        policy.preparer.renderer.project(cube)
+    };
+    let predicted = [p.coarse, WorldPoint(p.action.pose.translation)];
+    let rows: Vec<PassPanels> = (0..2)
+        .map(|pass| PassPanels {
+            label: if pass == 0 { "pass 1" } else { "pass 2 (4x)" },
+            views: &p.views[pass],
+            maps: &p.heatmaps[pass],
+            predicted: project(predicted[pass], pass),
+            target: first.target.map(|t| project(t, pass)),
+        })
+        .collect();
+    let title = format!("{task}: \"{}\"", first.instruction);
+    crate::plot::views_with_heatmaps(path, &title, &rows)
 }
 
 /// Evaluates `agent` on `tasks`. Writes `<task>.png` (views and heatmaps of the first
@@ -114,11 +152,9 @@ pub fn evaluate(
             let want_picture = pictures.is_some() && s == 0 && e == 0;
             let slot = if want_picture { Some(&mut first) } else { None };
             let ok = run_episode(agent, task, variation, eval_seed(s, e), camera_size, slot)?;
-            if let (Some(dir), Some(p)) = (pictures, first) {
-                crate::plot::views_with_heatmaps(
-                    &dir.join(format!("{}.png", task.name())),
-                    &[(&p.views[0], &p.heatmaps[0]), (&p.views[1], &p.heatmaps[1])],
-                )?;
+            if let (Some(dir), Some(first), Agent::Model(policy)) = (pictures, first, agent) {
+                let path = dir.join(format!("{}.png", task.name()));
+                picture(&path, task.name(), policy, &first)?;
             }
             progress();
             Ok((t, s, ok))

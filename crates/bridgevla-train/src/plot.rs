@@ -1,8 +1,8 @@
-//! Small PNG pictures without a plotting dependency: loss curves, success curves (with
-//! numbered axes in a built-in 3x5 digit font), views with heatmaps.
+//! Small PNG pictures: loss curves, success curves (with numbered axes in a built-in 3x5
+//! digit font), and the evaluation's views with heatmaps (labelled in an 8x8 bitmap font).
 
 use crate::{Result, TrainError};
-use bridgevla_geom::{Heatmap, ViewImage};
+use bridgevla_geom::{Heatmap, PixelCoord, ViewImage};
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
@@ -245,31 +245,152 @@ pub fn success_curve(
     canvas.save(path)
 }
 
-/// One row per pass: each view with its predicted heatmap blended in red.
-pub fn views_with_heatmaps(path: &Path, rows: &[(&[ViewImage; 3], &[Heatmap; 3])]) -> Result<()> {
-    let s = rows.first().map_or(1, |r| r.0[0].size) as u32;
-    let gap = 3;
-    let mut img = RgbImage::from_pixel(
-        3 * s + 2 * gap,
-        rows.len() as u32 * (s + gap),
-        Rgb([40, 40, 40]),
-    );
-    for (r, (views, maps)) in rows.iter().enumerate() {
-        for (c, (view, map)) in views.iter().zip(maps.iter()).enumerate() {
-            let peak = map.values().iter().copied().fold(0f32, f32::max).max(1e-12);
-            for (i, (rgb, p)) in view.rgb.iter().zip(map.values()).enumerate() {
-                let a = (p / peak).clamp(0.0, 1.0);
-                let px = [
-                    (rgb[0] as f32 * (1.0 - a) + 255.0 * a) as u8,
-                    (rgb[1] as f32 * (1.0 - a)) as u8,
-                    (rgb[2] as f32 * (1.0 - a)) as u8,
-                ];
-                let (x, y) = ((i as u32) % s, (i as u32) / s);
-                img.put_pixel(c as u32 * (s + gap) + x, r as u32 * (s + gap) + y, Rgb(px));
+/// One row of [`views_with_heatmaps`]: a pass's three views, its predicted maps, and
+/// in each view the predicted point and (where known) the target.
+pub struct PassPanels<'a> {
+    pub label: &'a str,
+    pub views: &'a [ViewImage; 3],
+    pub maps: &'a [Heatmap; 3],
+    pub predicted: [PixelCoord; 3],
+    pub target: Option<[PixelCoord; 3]>,
+}
+
+/// Each view is drawn this many times its size, so that a 112 px view is readable.
+const PANEL_SCALE: u32 = 3;
+/// Text: the 8x8 font at twice its size.
+const TEXT_SCALE: u32 = 2;
+const LINE: u32 = 8 * TEXT_SCALE + 8;
+const PREDICTED: Rgb<u8> = Rgb([255, 255, 0]);
+const TARGET: Rgb<u8> = Rgb([0, 230, 255]);
+const LIGHT: Rgb<u8> = Rgb([235, 235, 235]);
+
+/// The views of both passes with the predicted heatmaps blended in red, a title, a
+/// label per panel (pass and view), the predicted point (yellow cross) and the target
+/// (cyan circle) where known, and a legend.
+pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Result<()> {
+    let size = rows.first().map_or(1, |r| r.views[0].size) as u32;
+    let panel = size * PANEL_SCALE;
+    let gap = 6;
+    let width = 3 * panel + 4 * gap;
+    let height = LINE + rows.len() as u32 * (LINE + panel + gap) + LINE;
+    let mut img = RgbImage::from_pixel(width, height, Rgb([30, 30, 30]));
+    draw_text(&mut img, title, gap, 4, LIGHT);
+    for (r, row) in rows.iter().enumerate() {
+        let top = LINE + r as u32 * (LINE + panel + gap);
+        for (c, view) in bridgevla_geom::View::ALL.iter().enumerate() {
+            let left = gap + c as u32 * (panel + gap);
+            let label = format!("{}: {}", row.label, view.name());
+            draw_text(&mut img, &label, left, top + 4, LIGHT);
+            let origin = (left, top + LINE);
+            blend_panel(&mut img, origin, &row.views[c], &row.maps[c]);
+            // A point outside this view (the target, zoomed out of pass 2) is not drawn.
+            let at = |p: PixelCoord| {
+                let inside = (0.0..size as f32).contains(&p.u) && (0.0..size as f32).contains(&p.v);
+                inside.then(|| {
+                    (
+                        origin.0 as f32 + p.u * PANEL_SCALE as f32,
+                        origin.1 as f32 + p.v * PANEL_SCALE as f32,
+                    )
+                })
+            };
+            if let Some(centre) = row.target.and_then(|t| at(t[c])) {
+                ring(&mut img, centre, 9.0, TARGET);
+            }
+            if let Some(centre) = at(row.predicted[c]) {
+                cross(&mut img, centre, 8, PREDICTED);
             }
         }
     }
+    let legend_top = height - LINE + 4;
+    draw_text(&mut img, "red: predicted heatmap", gap, legend_top, LIGHT);
+    draw_text(
+        &mut img,
+        "+ predicted point",
+        gap + 24 * 8 * TEXT_SCALE,
+        legend_top,
+        PREDICTED,
+    );
+    draw_text(
+        &mut img,
+        "o target",
+        gap + 43 * 8 * TEXT_SCALE,
+        legend_top,
+        TARGET,
+    );
     img.save(path).map_err(|e| TrainError::io(path, e))
+}
+
+/// One view, scaled up, with its map blended in red (opacity = value / the map's peak).
+fn blend_panel(img: &mut RgbImage, (left, top): (u32, u32), view: &ViewImage, map: &Heatmap) {
+    let s = view.size as u32;
+    let peak = map.values().iter().copied().fold(0f32, f32::max).max(1e-12);
+    for (i, (rgb, p)) in view.rgb.iter().zip(map.values()).enumerate() {
+        let a = (p / peak).clamp(0.0, 1.0);
+        let px = Rgb([
+            (rgb[0] as f32 * (1.0 - a) + 255.0 * a) as u8,
+            (rgb[1] as f32 * (1.0 - a)) as u8,
+            (rgb[2] as f32 * (1.0 - a)) as u8,
+        ]);
+        let (x, y) = ((i as u32) % s, (i as u32) / s);
+        for dy in 0..PANEL_SCALE {
+            for dx in 0..PANEL_SCALE {
+                img.put_pixel(left + x * PANEL_SCALE + dx, top + y * PANEL_SCALE + dy, px);
+            }
+        }
+    }
+}
+
+fn put_checked(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, c);
+    }
+}
+
+/// A plus sign of arm `arm` px, 3 px thick, centred on `(x, y)`.
+fn cross(img: &mut RgbImage, (x, y): (f32, f32), arm: i64, c: Rgb<u8>) {
+    let (x, y) = (x as i64, y as i64);
+    for d in -arm..=arm {
+        for t in -1..=1 {
+            put_checked(img, x + d, y + t, c);
+            put_checked(img, x + t, y + d, c);
+        }
+    }
+}
+
+/// A circle of radius `r` px, 2 px thick.
+fn ring(img: &mut RgbImage, (x, y): (f32, f32), r: f32, c: Rgb<u8>) {
+    for k in 0..96 {
+        let a = k as f32 / 96.0 * std::f32::consts::TAU;
+        for rr in [r, r + 1.0] {
+            put_checked(img, (x + rr * a.cos()) as i64, (y + rr * a.sin()) as i64, c);
+        }
+    }
+}
+
+/// `text` in the 8x8 bitmap font at [`TEXT_SCALE`], top-left at `(left, top)`;
+/// characters the font lacks are drawn as '?'.
+fn draw_text(img: &mut RgbImage, text: &str, left: u32, top: u32, c: Rgb<u8>) {
+    use font8x8::UnicodeFonts;
+    for (i, ch) in text.chars().enumerate() {
+        let glyph = font8x8::BASIC_FONTS
+            .get(ch)
+            .or_else(|| font8x8::BASIC_FONTS.get('?'))
+            .unwrap_or([0; 8]);
+        let x0 = left as i64 + (i as u32 * 8 * TEXT_SCALE) as i64;
+        for (row, bits) in glyph.iter().enumerate() {
+            for col in 0..8 {
+                if bits >> col & 1 == 1 {
+                    for dy in 0..TEXT_SCALE as i64 {
+                        for dx in 0..TEXT_SCALE as i64 {
+                            let x = x0 + col as i64 * TEXT_SCALE as i64 + dx;
+                            let y = top as i64 + row as i64 * TEXT_SCALE as i64 + dy;
+                            put_checked(img, x, y, c);
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

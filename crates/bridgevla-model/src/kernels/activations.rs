@@ -48,7 +48,7 @@ impl CustomOp1 for Gelu {
         "bridgevla-gelu"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Forward {
         let x = cpu_slice(storage, layout, self.name())?;
         Ok((
             CpuStorage::F32(zip_map(x, x, |x, _| gelu(x))),
@@ -82,13 +82,7 @@ impl CustomOp2 for GeGlu {
         "bridgevla-geglu"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Forward {
         let gate = cpu_slice(s1, l1, self.name())?;
         let up = cpu_slice(s2, l2, self.name())?;
         if l1.shape() != l2.shape() {

@@ -175,7 +175,7 @@ impl CustomOp3 for Attention {
         l2: &Layout,
         s3: &CpuStorage,
         l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    ) -> Forward {
         let (g, n, m, d, e) = attention_dims(l1.dims(), l2.dims(), l3.dims())?;
         self.check_bias(g, m)?;
         let q = cpu_slice(s1, l1, self.name())?;

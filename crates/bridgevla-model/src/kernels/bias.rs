@@ -23,13 +23,7 @@ impl CustomOp2 for AddBias {
         "bridgevla-add-bias"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Forward {
         let c = Self::width(l1.dims(), l2.dims())?;
         let y = cpu_slice(s1, l1, self.name())?;
         let b = cpu_slice(s2, l2, self.name())?;

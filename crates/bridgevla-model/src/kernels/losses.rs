@@ -20,13 +20,7 @@ impl CustomOp2 for SoftCrossEntropy {
         "bridgevla-soft-cross-entropy"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Forward {
         let (n, l) = Self::dims(l1.dims(), l2.dims())?;
         let x = cpu_slice(s1, l1, self.name())?;
         let t = cpu_slice(s2, l2, self.name())?;

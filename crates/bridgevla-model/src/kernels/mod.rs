@@ -17,6 +17,9 @@ use candle_core::{
 
 type CResult<T> = candle_core::Result<T>;
 
+/// What a custom op's CPU forward pass returns: its output and the output's shape.
+type Forward = CResult<(CpuStorage, Shape)>;
+
 mod activations;
 mod attention;
 mod bias;

@@ -84,13 +84,7 @@ impl CustomOp2 for Norm {
         Self::RMS
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Forward {
         self.check(l1, l2)?;
         let x = cpu_slice(s1, l1, Self::RMS)?;
         let w = cpu_slice(s2, l2, Self::RMS)?;
@@ -132,7 +126,7 @@ impl CustomOp3 for Norm {
         l2: &Layout,
         s3: &CpuStorage,
         l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    ) -> Forward {
         self.check(l1, l2)?;
         self.check(l1, l3)?;
         let x = cpu_slice(s1, l1, Self::LAYER)?;

@@ -56,13 +56,7 @@ impl CustomOp2 for ConvexUpsample {
         "bridgevla-convex-upsample"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Forward {
         let (_, s, k) = Self::dims(l1.dims(), l2.dims())?;
         let logits = cpu_slice(s1, l1, self.name())?;
         let nb = cpu_slice(s2, l2, self.name())?;
@@ -180,7 +174,7 @@ impl CustomOp1 for Im2Col {
         "bridgevla-im2col"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Forward {
         let x = cpu_slice(storage, layout, self.name())?;
         let (n, h, w, c) = layout.shape().dims4()?;
         let (oh, ow) = self.output(h, w);
