@@ -286,12 +286,10 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
             // A point outside this view (the target, zoomed out of pass 2) is not drawn.
             let at = |p: PixelCoord| {
                 let inside = (0.0..size as f32).contains(&p.u) && (0.0..size as f32).contains(&p.v);
-                inside.then(|| {
-                    (
-                        origin.0 as f32 + p.u * PANEL_SCALE as f32,
-                        origin.1 as f32 + p.v * PANEL_SCALE as f32,
-                    )
-                })
+                inside.then_some((
+                    origin.0 as f32 + p.u * PANEL_SCALE as f32,
+                    origin.1 as f32 + p.v * PANEL_SCALE as f32,
+                ))
             };
             if let Some(centre) = row.target.and_then(|t| at(t[c])) {
                 ring(&mut img, centre, 9.0, TARGET);
