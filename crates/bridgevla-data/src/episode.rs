@@ -147,21 +147,33 @@ pub fn decode_depth(rgb: [u8; 3], near: f32, far: f32) -> f32 {
     (near as f64 + v as f64 / DEPTH_SCALE * (far - near) as f64) as f32
 }
 
-fn io_err(path: &Path, e: impl std::fmt::Display) -> DataError {
+fn io_err(path: &Path, source: std::io::Error) -> DataError {
     DataError::Io {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        source,
+    }
+}
+
+fn image_err(path: &Path, source: image::ImageError) -> DataError {
+    DataError::Image {
+        path: path.to_path_buf(),
+        source: Box::new(source),
     }
 }
 
 fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
-    let img = image::RgbImage::from_raw(w as u32, h as u32, bytes)
-        .ok_or_else(|| io_err(path, "image buffer does not match its size"))?;
-    img.save(path).map_err(|e| io_err(path, e))
+    let len = bytes.len();
+    let img = image::RgbImage::from_raw(w as u32, h as u32, bytes).ok_or_else(|| {
+        DataError::Inconsistent {
+            path: path.to_path_buf(),
+            message: format!("{len} bytes are not a {w}x{h} RGB image"),
+        }
+    })?;
+    img.save(path).map_err(|e| image_err(path, e))
 }
 
 fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
-    let img = image::open(path).map_err(|e| io_err(path, e))?.to_rgb8();
+    let img = image::open(path).map_err(|e| image_err(path, e))?.to_rgb8();
     if img.dimensions() != (w as u32, h as u32) {
         return Err(DataError::Inconsistent {
             path: path.to_path_buf(),
@@ -253,7 +265,10 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
         frames,
     };
     let path = dir.join("episode.json");
-    let text = serde_json::to_string(&meta).map_err(|e| io_err(&path, e))?;
+    let text = serde_json::to_string(&meta).map_err(|source| DataError::Json {
+        path: path.clone(),
+        source,
+    })?;
     // Written last and atomically: an episode folder with an episode.json is complete.
     let tmp = dir.join("episode.json.tmp");
     std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;

@@ -157,15 +157,9 @@ impl BridgeVla {
 
     /// Writes `config.json` and `model.safetensors` into `dir`.
     pub fn save(&self, params: &LoadedParams, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| ModelError::Io {
-            path: dir.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
         let cfg = dir.join("config.json");
-        std::fs::write(&cfg, self.config.to_json()).map_err(|e| ModelError::Io {
-            path: cfg.clone(),
-            message: e.to_string(),
-        })?;
+        std::fs::write(&cfg, self.config.to_json()).map_err(|e| ModelError::io(&cfg, e))?;
         params.save(&dir.join("model.safetensors"))
     }
 

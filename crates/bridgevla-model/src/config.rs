@@ -447,10 +447,7 @@ impl PaliGemmaConfig {
 
     /// Reads `config.json` from a file.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::Io {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
         Self::from_json(&text).map_err(|e| match e {
             ModelError::Config(m) => ModelError::Config(format!("{}: {m}", path.display())),
             other => other,

@@ -1,12 +1,28 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong in the model crate; each variant names the offending value.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("invalid model configuration: {0}")]
     Config(String),
-    #[error("{path}: {message}")]
-    Io { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    TensorFile {
+        path: PathBuf,
+        #[source]
+        source: Box<candle_core::Error>,
+    },
+    #[error("{path}: {source}")]
+    TokenizerFile {
+        path: PathBuf,
+        #[source]
+        source: tokenizers::Error,
+    },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("tensor {name}: expected shape {expected:?}, the checkpoint has {actual:?}")]
@@ -25,4 +41,13 @@ pub enum ModelError {
     Input(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+}
+
+impl ModelError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }

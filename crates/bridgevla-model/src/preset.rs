@@ -110,19 +110,18 @@ pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
 /// `tokenizer.json` into `dir`. Returns the files written.
 pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
     let config = preset(name)?;
-    let io = |path: &std::path::Path, e: &dyn std::fmt::Display| ModelError::Io {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, &e))?;
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
     let config_path = dir.join("config.json");
-    std::fs::write(&config_path, config.to_json()).map_err(|e| io(&config_path, &e))?;
+    std::fs::write(&config_path, config.to_json()).map_err(|e| ModelError::io(&config_path, e))?;
     let mut written = vec![config_path];
     if config.image_token_index == BYTE_IMAGE {
         let tok_path = dir.join("tokenizer.json");
         crate::tokenizer::instruction_tokenizer()?
             .save(&tok_path, true)
-            .map_err(|e| io(&tok_path, &e))?;
+            .map_err(|source| ModelError::TokenizerFile {
+                path: tok_path.clone(),
+                source,
+            })?;
         written.push(tok_path);
     }
     Ok(written)

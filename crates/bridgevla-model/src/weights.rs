@@ -305,9 +305,9 @@ impl LoadedParams {
     pub fn save(&self, path: &Path) -> Result<()> {
         let map: BTreeMap<String, Tensor> = self.all.iter().cloned().collect();
         let map: HashMap<String, Tensor> = map.into_iter().collect();
-        candle_core::safetensors::save(&map, path).map_err(|e| ModelError::Io {
+        candle_core::safetensors::save(&map, path).map_err(|source| ModelError::TensorFile {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source: Box::new(source),
         })
     }
 }

@@ -1,6 +1,7 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-/// Errors of training and evaluation.
+/// Errors of training and evaluation; those about a file name it and keep the error
+/// that caused them as their source.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error(transparent)]
@@ -13,17 +14,93 @@ pub enum TrainError {
     Geom(#[from] bridgevla_geom::GeomError),
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
-    #[error("{path}: {message}")]
-    Io { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} is not valid JSON of the kind expected: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {source}")]
+    Image {
+        path: PathBuf,
+        #[source]
+        source: Box<image::ImageError>,
+    },
+    #[error("{path}: {source}")]
+    Tensors {
+        path: PathBuf,
+        #[source]
+        source: Box<candle_core::Error>,
+    },
+    #[error("{path}: {source}")]
+    Tokenizer {
+        path: PathBuf,
+        #[source]
+        source: tokenizers::Error,
+    },
     #[error("{0}")]
     Invalid(String),
 }
 
 impl TrainError {
-    pub(crate) fn io(path: &std::path::Path, e: impl std::fmt::Display) -> Self {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         Self::Io {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         }
+    }
+
+    pub(crate) fn json(path: &Path, source: serde_json::Error) -> Self {
+        Self::Json {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn image(path: &Path, source: image::ImageError) -> Self {
+        Self::Image {
+            path: path.to_path_buf(),
+            source: Box::new(source),
+        }
+    }
+
+    pub(crate) fn tensors(path: &Path, source: candle_core::Error) -> Self {
+        Self::Tensors {
+            path: path.to_path_buf(),
+            source: Box::new(source),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error;
+
+    #[test]
+    fn file_errors_name_the_file_and_keep_their_source() {
+        let path = Path::new("/nonexistent/config.json");
+        let e = TrainError::io(path, std::fs::read_to_string(path).unwrap_err());
+        assert!(e.to_string().contains("/nonexistent/config.json"), "{e}");
+        let io = e.source().and_then(|s| s.downcast_ref::<std::io::Error>());
+        assert_eq!(io.map(|s| s.kind()), Some(std::io::ErrorKind::NotFound));
+        let e = TrainError::json(path, serde_json::from_str::<u32>("x").unwrap_err());
+        assert!(
+            e.source()
+                .and_then(|s| s.downcast_ref::<serde_json::Error>())
+                .is_some()
+        );
+        let e = TrainError::image(path, image::open(path).unwrap_err());
+        assert!(
+            e.source()
+                .and_then(|s| s.downcast_ref::<image::ImageError>())
+                .is_some()
+        );
     }
 }

@@ -102,7 +102,7 @@ pub(crate) fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<
     let state_path = dir.join("state.json");
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
     let saved: CheckpointState =
-        serde_json::from_str(&text).map_err(|e| TrainError::io(&state_path, e))?;
+        serde_json::from_str(&text).map_err(|e| TrainError::json(&state_path, e))?;
     let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;

@@ -248,7 +248,7 @@ impl AdamW {
             map.insert(format!("m.{name}"), m);
             map.insert(format!("v.{name}"), v);
         }
-        candle_core::safetensors::save(&map, path).map_err(|e| TrainError::io(path, e))
+        candle_core::safetensors::save(&map, path).map_err(|e| TrainError::tensors(path, e))
     }
 
     /// Restores moments written by [`AdamW::save`] for the same parameters.
@@ -258,8 +258,8 @@ impl AdamW {
             .first()
             .map(|(_, var)| var.device().clone())
             .unwrap_or(candle_core::Device::Cpu);
-        let map =
-            candle_core::safetensors::load(path, &device).map_err(|e| TrainError::io(path, e))?;
+        let map = candle_core::safetensors::load(path, &device)
+            .map_err(|e| TrainError::tensors(path, e))?;
         for ((name, var), moments) in self.params.iter().zip(&mut self.moments) {
             let get = |prefix: &str| {
                 let key = format!("{prefix}.{name}");

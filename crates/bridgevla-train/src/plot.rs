@@ -132,7 +132,7 @@ impl Canvas {
     }
 
     fn save(self, path: &Path) -> Result<()> {
-        self.img.save(path).map_err(|e| TrainError::io(path, e))
+        self.img.save(path).map_err(|e| TrainError::image(path, e))
     }
 }
 
@@ -315,7 +315,7 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
         legend_top,
         TARGET,
     );
-    img.save(path).map_err(|e| TrainError::io(path, e))
+    img.save(path).map_err(|e| TrainError::image(path, e))
 }
 
 /// One view, scaled up, with its map blended in red (opacity = value / the map's peak).

@@ -85,7 +85,10 @@ pub(crate) fn save_checkpoint(run: &Path, state: &Learner) -> Result<()> {
         .tokenizer
         .tokenizer()
         .save(&tok, false)
-        .map_err(|e| TrainError::io(&tok, e))?;
+        .map_err(|source| TrainError::Tokenizer {
+            path: tok.clone(),
+            source,
+        })?;
     state.opt.save(&tmp.join("optimizer.safetensors"))?;
     let s = tmp.join("state.json");
     std::fs::write(

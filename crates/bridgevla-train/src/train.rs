@@ -107,7 +107,7 @@ fn open_learner(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) ->
     if cfg_path.is_file() {
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| TrainError::io(&cfg_path, e))?;
         let stored: TrainConfig =
-            serde_json::from_str(&text).map_err(|e| TrainError::io(&cfg_path, e))?;
+            serde_json::from_str(&text).map_err(|e| TrainError::json(&cfg_path, e))?;
         cfg.check_continues(&stored).map_err(|e| {
             TrainError::Invalid(format!("{}: {e}; choose another folder", run.display()))
         })?;
