@@ -96,11 +96,11 @@ mod tests {
                 .and_then(|s| s.downcast_ref::<serde_json::Error>())
                 .is_some()
         );
+        // Boxed, to keep the error small.
         let e = TrainError::image(path, image::open(path).unwrap_err());
-        assert!(
-            e.source()
-                .and_then(|s| s.downcast_ref::<image::ImageError>())
-                .is_some()
-        );
+        let boxed = e
+            .source()
+            .and_then(|s| s.downcast_ref::<Box<image::ImageError>>());
+        assert!(boxed.is_some(), "{e:?}");
     }
 }
