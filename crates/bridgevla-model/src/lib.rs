@@ -28,6 +28,7 @@ pub use config::{
     BridgeVlaConfig, PaliGemmaConfig, TextConfig, TranslationHead, VisionConfig, prompt_text,
 };
 pub use error::ModelError;
+pub use nn::max_abs_diff;
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;
 pub use weights::Weights;

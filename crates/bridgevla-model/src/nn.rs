@@ -3,6 +3,16 @@
 use crate::{Result, kernels};
 use candle_core::{DType, Tensor};
 
+/// The largest element-wise `|a - b|` of two tensors of one shape: how far two
+/// implementations (or two runs) of the same computation disagree.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+    Ok((a - b)?
+        .abs()?
+        .max_all()?
+        .to_dtype(DType::F32)?
+        .to_scalar()?)
+}
+
 /// `y = x W^T + b` with `W` of shape `[out, in]` (PyTorch's layout).
 #[derive(Debug, Clone)]
 pub struct Linear {

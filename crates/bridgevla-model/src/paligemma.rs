@@ -176,9 +176,7 @@ mod tests {
             let h = model.backbone().forward(&pixels, &prompt).unwrap();
             h.narrow(1, 0, image_tokens).unwrap()
         };
-        let diff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f32> {
-            (a - b)?.abs()?.max_all()?.to_scalar()
-        };
+        let diff = crate::max_abs_diff;
         let (none, again, biased) = (hidden(0.0), hidden(0.0), hidden(3.0));
         assert_eq!(diff(&none, &again).unwrap(), 0.0);
         let changed = diff(&none, &biased).unwrap();

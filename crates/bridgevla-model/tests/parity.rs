@@ -90,14 +90,7 @@ fn padded_prompts_do_not_change_the_unpadded_sample() {
     let alone = model.forward(&pixels, &[short]).unwrap();
     let n = alone.dim(1).unwrap();
     let a = batch.get(1).unwrap().narrow(0, 0, n).unwrap();
-    let diff: f32 = (a - alone.get(0).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = bridgevla_model::max_abs_diff(&a, &alone.get(0).unwrap()).unwrap();
     assert!(diff < 1e-4, "padding leaked into attention: {diff}");
 }
 

@@ -175,14 +175,7 @@ fn checkpoints_round_trip() {
             .clone()
     };
     let (a, c) = (heatmaps(&model), heatmaps(&back));
-    let diff: f32 = (a - c)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = bridgevla_model::max_abs_diff(&a, &c).unwrap();
     assert_eq!(diff, 0.0);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -322,16 +322,7 @@ mod tests {
             m: init.zeros_like().unwrap(),
             v: init.zeros_like().unwrap(),
         };
-        let max_diff = |x: &Tensor, y: &Tensor| {
-            (x - y)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let max_diff = |x: &Tensor, y: &Tensor| bridgevla_model::max_abs_diff(x, y).unwrap();
         for _ in 0..5 {
             let target = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
             let loss = |x: &Var| {

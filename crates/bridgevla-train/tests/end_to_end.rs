@@ -230,16 +230,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     let (model, saved) =
         BridgeVla::from_dir(&checkpoint_dir(&pre), &Device::Cpu, false, 0).unwrap();
     let (_, random) = BridgeVla::random(model.config(), 0, &Device::Cpu, false).unwrap();
-    let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    };
+    let max_diff = |a: &Tensor, b: &Tensor| -> f32 { bridgevla_model::max_abs_diff(a, b).unwrap() };
     let saved: std::collections::HashMap<_, _> = saved.all.into_iter().collect();
     assert_eq!(start.params.all.len(), saved.len());
     for (name, tensor) in &start.params.all {

@@ -1,39 +1,65 @@
 //! The `bridgevla` program as a user runs it.
 
 use std::path::PathBuf;
-use std::process::Command;
+use std::process::{Command, Output};
 
 fn bridgevla() -> Command {
     Command::new(env!("CARGO_BIN_EXE_bridgevla"))
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bridgevla-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A fresh folder, removed with its contents when the returned guard drops.
+fn temp_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("bridgevla-cli-{name}-"))
+        .tempdir()
+        .expect("a temporary folder")
+}
+
+/// Running the program as a test expects it to go.
+trait Run {
+    /// Runs it; fails the test, showing stderr, unless it succeeds.
+    fn succeeds(&mut self) -> Output;
+    /// Runs it; fails the test unless it exits with status 1 (a reported error, not a
+    /// usage error or a panic). Returns stderr.
+    fn fails(&mut self) -> String {
+        self.fails_with(1)
+    }
+    /// The same with exit status `code` (2: a usage error clap reports).
+    fn fails_with(&mut self, code: i32) -> String;
+}
+
+impl Run for Command {
+    fn succeeds(&mut self) -> Output {
+        let out = self.output().expect("the program starts");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{self:?} failed: {err}");
+        out
+    }
+
+    fn fails_with(&mut self, code: i32) -> String {
+        let out = self.output().expect("the program starts");
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(code), "{self:?} should fail: {err}");
+        assert!(!err.contains("panicked"), "{self:?} panicked: {err}");
+        err
+    }
 }
 
 #[test]
 fn help_lists_only_built_commands() {
-    let out = bridgevla().arg("--help").output().unwrap();
-    assert!(out.status.success());
+    let out = bridgevla().arg("--help").succeeds();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("render"), "{text}");
 }
 
 #[test]
 fn render_example_writes_views() {
-    let dir = temp_dir("example");
-    let out = bridgevla()
+    let tmp = temp_dir("example");
+    let dir = tmp.path();
+    bridgevla()
         .args(["render", "--example", "--size", "64", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .arg(dir)
+        .succeeds();
     for name in ["top", "front", "right"] {
         let img = image::open(dir.join(format!("{name}.png")))
             .unwrap()
@@ -47,12 +73,12 @@ fn render_example_writes_views() {
         assert!(dir.join(format!("{name}_depth.png")).exists());
     }
     assert!(dir.join("views.png").exists());
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn render_ply_and_bad_inputs() {
-    let dir = temp_dir("ply");
+    let tmp = temp_dir("ply");
+    let dir = tmp.path();
     let good = dir.join("good.ply");
     std::fs::write(
         &good,
@@ -66,13 +92,7 @@ fn render_ply_and_bad_inputs() {
         .arg(&good)
         .arg("--out")
         .arg(dir.join("views"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .succeeds();
     assert!(String::from_utf8_lossy(&out.stdout).contains("2 points, 1 inside"));
 
     let nan = dir.join("nan.ply");
@@ -94,14 +114,17 @@ fn render_ply_and_bad_inputs() {
                 dir.join("missing.ply").display().to_string(),
             ],
             "missing.ply",
+            1,
         ),
         (
             vec!["--ply".to_string(), nan.display().to_string()],
             "point 1",
+            1,
         ),
         (
             vec!["--ply".to_string(), truncated.display().to_string()],
             "truncated",
+            1,
         ),
         (
             vec![
@@ -110,22 +133,18 @@ fn render_ply_and_bad_inputs() {
                 "0,0,0,1".to_string(),
             ],
             "six numbers",
+            2, // clap's value parser: a usage error
         ),
     ];
-    for (args, expect) in cases {
-        let out = bridgevla()
+    for (args, expect, code) in cases {
+        let err = bridgevla()
             .arg("render")
             .args(&args)
             .arg("--out")
             .arg(dir.join("bad"))
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{args:?} should fail");
+            .fails_with(code);
         assert!(err.contains(expect), "{args:?}: {err}");
-        assert!(!err.contains("panicked"), "{err}");
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 fn fixture() -> PathBuf {
@@ -135,39 +154,27 @@ fn fixture() -> PathBuf {
 
 #[test]
 fn vlm_hidden_reproduces_the_transformers_fixture() {
-    let dir = temp_dir("vlm");
+    let tmp = temp_dir("vlm");
+    let dir = tmp.path();
     let out_file = dir.join("hidden.safetensors");
     let images: Vec<String> = (0..3)
         .map(|i| fixture().join(format!("view{i}.png")).display().to_string())
         .collect();
     let prompt = std::fs::read_to_string(fixture().join("prompt.txt")).unwrap();
-    let out = bridgevla()
+    bridgevla()
         .args(["vlm-hidden", "--model"])
         .arg(fixture())
         .args(["--images", &images.join(","), "--prompt", &prompt, "--out"])
         .arg(&out_file)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .succeeds();
     let dev = candle_core::Device::Cpu;
     let got = candle_core::safetensors::load(&out_file, &dev).unwrap();
     let want =
         candle_core::safetensors::load(fixture().join("expected.safetensors"), &dev).unwrap();
-    let diff: f32 = (&got["hidden"] - &want["hidden"])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = bridgevla_model::max_abs_diff(&got["hidden"], &want["hidden"]).unwrap();
     assert!(diff < 1e-3, "{diff}");
     // A wrong image size is refused with the file's name.
-    let out = bridgevla()
+    let err = bridgevla()
         .args(["vlm-hidden", "--model"])
         .arg(fixture())
         .args([
@@ -181,38 +188,27 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
         ])
         .args(["--prompt", "x", "--out"])
         .arg(&out_file)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("nope.png"));
-    std::fs::remove_dir_all(&dir).ok();
+        .fails();
+    assert!(err.contains("nope.png"), "{err}");
 }
 
 #[test]
 fn preset_writes_config_and_tokenizer() {
-    let dir = temp_dir("preset");
-    let out = bridgevla()
+    let tmp = temp_dir("preset");
+    let dir = tmp.path();
+    bridgevla()
         .args(["preset", "small", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .arg(dir)
+        .succeeds();
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["vision_config"]["image_size"], 112);
     assert!(dir.join("tokenizer.json").exists());
-    let out = bridgevla()
+    let err = bridgevla()
         .args(["preset", "huge", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset 'huge'"));
-    std::fs::remove_dir_all(&dir).ok();
+        .arg(dir)
+        .fails();
+    assert!(err.contains("unknown preset 'huge'"), "{err}");
 }
 
 #[test]
@@ -257,8 +253,9 @@ fn render_an_episode_frame() {
         camera_names: vec!["front".into()],
         frames: vec![frame],
     };
-    let root = temp_dir("episode");
-    let dir = Episode::dir(&root, "reach_target", 0);
+    let tmp = temp_dir("episode");
+    let root = tmp.path();
+    let dir = Episode::dir(root, "reach_target", 0);
     std::fs::create_dir_all(&dir).unwrap();
     write_episode(&dir, &ep).unwrap();
     let out = bridgevla()
@@ -266,31 +263,21 @@ fn render_an_episode_frame() {
         .arg(&dir)
         .arg("--out")
         .arg(root.join("views"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .succeeds();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("192 points"), "{stdout}");
-    let out = bridgevla()
+    let err = bridgevla()
         .args(["render", "--frame", "3", "--episode"])
-        .arg(&dir)
+        .arg(dir)
         .arg("--out")
         .arg(root.join("views"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("frame 3"));
-    std::fs::remove_dir_all(&root).ok();
+        .fails();
+    assert!(err.contains("frame 3"), "{err}");
 }
 
 #[test]
 fn tasks_gen_show_and_resume() {
-    let out = bridgevla().args(["tasks", "--json"]).output().unwrap();
-    assert!(out.status.success());
+    let out = bridgevla().args(["tasks", "--json"]).succeeds();
     let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let names: Vec<&str> = list
         .as_array()
@@ -303,7 +290,8 @@ fn tasks_gen_show_and_resume() {
         "{names:?}"
     );
 
-    let dir = temp_dir("gen");
+    let tmp = temp_dir("gen");
+    let dir = tmp.path();
     let report = dir.join("report.json");
     let gen_demos = || {
         bridgevla()
@@ -318,15 +306,9 @@ fn tasks_gen_show_and_resume() {
             .arg(dir.join("data"))
             .arg("--report")
             .arg(&report)
-            .output()
-            .unwrap()
+            .succeeds()
     };
-    let out = gen_demos();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    gen_demos();
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     for task in ["push_buttons", "stack_blocks"] {
@@ -339,8 +321,7 @@ fn tasks_gen_show_and_resume() {
         .modified()
         .unwrap();
     // A second run keeps what is there.
-    let out = gen_demos();
-    assert!(out.status.success());
+    gen_demos();
     let kept = std::fs::metadata(episode.join("episode.json"))
         .unwrap()
         .modified()
@@ -348,42 +329,33 @@ fn tasks_gen_show_and_resume() {
     assert_eq!(written, kept);
 
     let sheet = dir.join("sheet.png");
-    let out = bridgevla()
+    bridgevla()
         .args(["show", "--episode"])
         .arg(&episode)
         .arg("--out")
         .arg(&sheet)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .succeeds();
     let img = image::open(&sheet).unwrap().to_rgb8();
     // Four camera columns; frame 0 plus the expert's keyframes as rows.
     assert_eq!(img.width(), 4 * 32 + 3 * 3);
     assert!(img.height() >= 3 * 32, "{}", img.height());
 
-    let out = bridgevla()
+    let err = bridgevla()
         .args(["gen", "--tasks", "fold_laundry", "--out"])
         .arg(dir.join("bad"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+        .fails();
     assert!(
         err.contains("fold_laundry") && err.contains("open_drawer"),
         "{err}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn bench_training_writes_the_peer_schema() {
-    let dir = temp_dir("bench-training");
+    let tmp = temp_dir("bench-training");
+    let dir = tmp.path();
     let json = dir.join("train.json");
-    let out = bridgevla()
+    bridgevla()
         .args([
             "bench",
             "--training",
@@ -398,13 +370,7 @@ fn bench_training_writes_the_peer_schema() {
             "--json",
         ])
         .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .succeeds();
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["preset"], "tiny");
@@ -416,5 +382,4 @@ fn bench_training_writes_the_peer_schema() {
     ] {
         assert!(v[key].as_f64().is_some_and(|t| t > 0.0), "{key}: {v}");
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
