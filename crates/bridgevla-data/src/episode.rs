@@ -187,6 +187,49 @@ fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
     Ok(img.pixels().map(|p| p.0).collect())
 }
 
+/// Writes frame `i` of camera `name` (RGB, 24-bit depth and mask PNGs, each in its
+/// `<name>_<kind>/` folder) and returns what `episode.json` records of the camera.
+fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Result<CameraMeta> {
+    let (w, h) = (c.camera.width, c.camera.height);
+    let n = w * h;
+    if c.rgb.data.len() != n || c.depth.data.len() != n || c.mask.len() != n {
+        return Err(DataError::Invalid(format!(
+            "frame {i} camera {name}: images must have {w}x{h} pixels"
+        )));
+    }
+    let rgb = c.rgb.data.iter().flatten().copied().collect::<Vec<u8>>();
+    let depth = c
+        .depth
+        .data
+        .iter()
+        .flat_map(|&d| encode_depth(d, c.camera.near, c.camera.far))
+        .collect();
+    let mask = c
+        .mask
+        .iter()
+        .flat_map(|&m| [m as u8, (m >> 8) as u8, (m >> 16) as u8])
+        .collect();
+    for (kind, bytes) in [("rgb", rgb), ("depth", depth), ("mask", mask)] {
+        let folder = dir.join(format!("{name}_{kind}"));
+        std::fs::create_dir_all(&folder).map_err(|e| io_err(&folder, e))?;
+        save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
+    }
+    let extrinsics = c
+        .camera
+        .extrinsics
+        .to_matrix()
+        .transpose()
+        .to_cols_array_2d();
+    Ok(CameraMeta {
+        width: w,
+        height: h,
+        intrinsics: c.camera.intrinsics.to_matrix(),
+        extrinsics,
+        near: c.camera.near,
+        far: c.camera.far,
+    })
+}
+
 /// Writes an episode into `dir` (created if missing).
 pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
     let mut frames = Vec::with_capacity(episode.frames.len());
@@ -198,55 +241,12 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
                 episode.camera_names.len()
             )));
         }
-        let mut cams = Vec::new();
-        for (name, c) in episode.camera_names.iter().zip(&f.cameras) {
-            let (w, h) = (c.camera.width, c.camera.height);
-            let n = w * h;
-            if c.rgb.data.len() != n || c.depth.data.len() != n || c.mask.len() != n {
-                return Err(DataError::Invalid(format!(
-                    "frame {i} camera {name}: images must have {w}x{h} pixels"
-                )));
-            }
-            for (kind, bytes) in [
-                (
-                    "rgb",
-                    c.rgb.data.iter().flatten().copied().collect::<Vec<u8>>(),
-                ),
-                (
-                    "depth",
-                    c.depth
-                        .data
-                        .iter()
-                        .flat_map(|&d| encode_depth(d, c.camera.near, c.camera.far))
-                        .collect(),
-                ),
-                (
-                    "mask",
-                    c.mask
-                        .iter()
-                        .flat_map(|&m| [m as u8, (m >> 8) as u8, (m >> 16) as u8])
-                        .collect(),
-                ),
-            ] {
-                let folder = dir.join(format!("{name}_{kind}"));
-                std::fs::create_dir_all(&folder).map_err(|e| io_err(&folder, e))?;
-                save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
-            }
-            let m = c
-                .camera
-                .extrinsics
-                .to_matrix()
-                .transpose()
-                .to_cols_array_2d();
-            cams.push(CameraMeta {
-                width: w,
-                height: h,
-                intrinsics: c.camera.intrinsics.to_matrix(),
-                extrinsics: m,
-                near: c.camera.near,
-                far: c.camera.far,
-            });
-        }
+        let cams = episode
+            .camera_names
+            .iter()
+            .zip(&f.cameras)
+            .map(|(name, c)| write_camera_frame(dir, i, name, c))
+            .collect::<Result<Vec<_>>>()?;
         frames.push(FrameMeta {
             gripper_pose: f.gripper_pose.to_xyz_quat(),
             gripper_open: f.gripper_open,

@@ -53,16 +53,11 @@ fn median_ms(calls: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(times[times.len() / 2])
 }
 
-/// Training-step timings on real inputs: the benchmark's first observation of `--task`
-/// through the training data path (fused cloud, augmentation, both passes' views).
-fn run_training_bench(args: &BenchArgs) -> Result<()> {
-    let device = Device::Cpu;
-    let data = PathBuf::from("(synthetic)");
-    let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
-    cfg.batch = args.batch;
-    let mut learner = Learner::new(&cfg, &device)?;
-    let prep = Preparer::new(learner.model.config(), learner.tokenizer.clone(), &device)?;
-    let env = Env::new(&args.task, 0, 0, 128)?;
+/// A training batch of `batch` copies of the task's first observation, each with its
+/// own augmentation, through the training data path (fused cloud, augmentation, both
+/// passes' views).
+fn first_observation_batch(task: &str, batch: usize, prep: &Preparer) -> Result<Batch> {
+    let env = Env::new(task, 0, 0, 128)?;
     let observation = env.observe();
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
     let mut cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
@@ -82,17 +77,27 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
             ignore_collisions: target.ignore_collisions,
         },
     };
-    let items = (0..args.batch)
+    let items = (0..batch)
         .map(|i| prep.training(&sample, i as u64))
         .collect::<bridgevla_train::Result<Vec<_>>>()?;
-    let batch = Batch::stack(&items)?;
-    let calls = args.calls;
-    let model = learner.model.clone();
-    let backbone_forward_ms = median_ms(calls, || {
-        model.backbone().forward(&batch.pixels[0], &batch.prompts)?;
-        Ok(())
-    })?;
-    // Backbone only: forward, a loss on its last hidden state, backward, AdamW.
+    Ok(Batch::stack(&items)?)
+}
+
+/// The medians of [`run_training_bench`], in the PyTorch peer's schema.
+struct TrainingTimes {
+    backbone_forward_ms: f64,
+    backbone_train_step_ms: f64,
+    full_train_step_ms: f64,
+    optimizer_update_ms: f64,
+}
+
+/// Backbone only: forward, a loss on its last hidden state, backward, AdamW.
+fn backbone_step_ms(
+    learner: &Learner,
+    cfg: &TrainConfig,
+    batch: &Batch,
+    calls: usize,
+) -> Result<f64> {
     let backbone_vars: Vec<_> = learner
         .params
         .trainable
@@ -101,46 +106,96 @@ fn run_training_bench(args: &BenchArgs) -> Result<()> {
         .cloned()
         .collect();
     let mut opt = AdamW::new(backbone_vars, cfg.weight_decay)?;
-    let backbone_train_step_ms = median_ms(calls, || {
-        let hidden = model.backbone().forward(&batch.pixels[0], &batch.prompts)?;
+    median_ms(calls, || {
+        let hidden = learner
+            .model
+            .backbone()
+            .forward(&batch.pixels[0], &batch.prompts)?;
         let grads = hidden.sqr()?.mean_all()?.backward()?;
         opt.update(&grads, cfg.lr, 1.0)?;
         Ok(())
-    })?;
-    let full_train_step_ms = median_ms(calls, || {
-        learner.step_on(&cfg, &batch)?;
-        Ok(())
-    })?;
-    // The optimiser alone: gradient norm and AdamW over every trainable parameter, on
-    // gradients of a cheap loss (their values do not change the cost).
+    })
+}
+
+/// The optimiser alone: gradient norm and AdamW over every trainable parameter, on
+/// gradients of a cheap loss (their values do not change the cost).
+fn optimizer_ms(learner: &Learner, cfg: &TrainConfig, calls: usize) -> Result<f64> {
     let trainable = learner.params.trainable.clone();
-    let mut total = Tensor::zeros((), DType::F32, &device)?;
+    let mut total = Tensor::zeros((), DType::F32, &Device::Cpu)?;
     for (_, var) in &trainable {
         total = (total + var.as_tensor().sqr()?.sum_all()?)?;
     }
     let grads = total.backward()?;
     let mut opt = AdamW::new(trainable, cfg.weight_decay)?;
-    let optimizer_update_ms = median_ms(calls, || {
+    median_ms(calls, || {
         let norm = opt.grad_norm(&grads)?;
         opt.update(&grads, cfg.lr, 1.0 / norm.max(1.0) as f64)?;
         Ok(())
+    })
+}
+
+/// Training-step timings on real inputs: the benchmark's first observation of `--task`
+/// through the training data path.
+fn run_training_bench(args: &BenchArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let data = PathBuf::from("(synthetic)");
+    let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
+    cfg.batch = args.batch;
+    let mut learner = Learner::new(&cfg, &device)?;
+    let prep = Preparer::new(learner.model.config(), learner.tokenizer.clone(), &device)?;
+    let batch = first_observation_batch(&args.task, args.batch, &prep)?;
+    let calls = args.calls;
+    let model = learner.model.clone();
+    let backbone_forward_ms = median_ms(calls, || {
+        model.backbone().forward(&batch.pixels[0], &batch.prompts)?;
+        Ok(())
     })?;
+    let backbone_train_step_ms = backbone_step_ms(&learner, &cfg, &batch, calls)?;
+    let full_train_step_ms = median_ms(calls, || {
+        learner.step_on(&cfg, &batch)?;
+        Ok(())
+    })?;
+    let optimizer_update_ms = optimizer_ms(&learner, &cfg, calls)?;
+    let times = TrainingTimes {
+        backbone_forward_ms,
+        backbone_train_step_ms,
+        full_train_step_ms,
+        optimizer_update_ms,
+    };
+    report_training(args, &times)
+}
+
+/// Prints the table and writes the JSON of `bench --training`.
+fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
+    let calls = args.calls;
     println!(
         "training, preset {}, batch {} (two-pass samples), median of {calls}:",
         args.preset, args.batch
     );
-    println!("  backbone forward          {backbone_forward_ms:9.1} ms");
-    println!("  backbone train step       {backbone_train_step_ms:9.1} ms");
-    println!("  full two-pass train step  {full_train_step_ms:9.1} ms");
-    println!("  AdamW + norm alone        {optimizer_update_ms:9.1} ms");
+    println!(
+        "  backbone forward          {:9.1} ms",
+        t.backbone_forward_ms
+    );
+    println!(
+        "  backbone train step       {:9.1} ms",
+        t.backbone_train_step_ms
+    );
+    println!(
+        "  full two-pass train step  {:9.1} ms",
+        t.full_train_step_ms
+    );
+    println!(
+        "  AdamW + norm alone        {:9.1} ms",
+        t.optimizer_update_ms
+    );
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "preset": args.preset,
             "batch": args.batch,
-            "backbone_forward_ms": backbone_forward_ms,
-            "backbone_train_step_ms": backbone_train_step_ms,
-            "full_train_step_ms": full_train_step_ms,
-            "optimizer_update_ms": optimizer_update_ms,
+            "backbone_forward_ms": t.backbone_forward_ms,
+            "backbone_train_step_ms": t.backbone_train_step_ms,
+            "full_train_step_ms": t.full_train_step_ms,
+            "optimizer_update_ms": t.optimizer_update_ms,
             "calls": calls,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
         });
