@@ -1,39 +1,24 @@
-//! Small PNG pictures: loss curves, success curves (with numbered axes in a built-in 3x5
-//! digit font), and the evaluation's views with heatmaps (labelled in an 8x8 bitmap font).
+//! Small PNG pictures, labelled in an 8x8 bitmap font (font8x8): loss curves and success
+//! curves (title, numbered axes, a legend naming each line), and the evaluation's views
+//! with heatmaps.
 
 use crate::{Result, TrainError};
 use bridgevla_geom::{Heatmap, PixelCoord, ViewImage};
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
-const WIDTH: u32 = 640;
-const HEIGHT: u32 = 360;
-/// Margins: left and bottom hold the tick labels.
-const LEFT: u32 = 48;
-const BOTTOM: u32 = 22;
-const TOP: u32 = 12;
-const RIGHT: u32 = 16;
+const WIDTH: u32 = 900;
+const HEIGHT: u32 = 450;
+/// Margins: the title above, tick labels left and below, the x axis's name under them,
+/// the legend on the right.
+const LEFT: u32 = 64;
+const BOTTOM: u32 = 40;
+const TOP: u32 = 36;
+const RIGHT: u32 = 204;
 const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
 const GRID: Rgb<u8> = Rgb([215, 215, 215]);
-
-/// 3x5 glyphs, one row of three bits per line (MSB left): 0-9, '.', '-', 'e', '%', 'k'.
-const GLYPHS: [(char, [u8; 5]); 15] = [
-    ('0', [7, 5, 5, 5, 7]),
-    ('1', [2, 6, 2, 2, 7]),
-    ('2', [7, 1, 7, 4, 7]),
-    ('3', [7, 1, 7, 1, 7]),
-    ('4', [5, 5, 7, 1, 1]),
-    ('5', [7, 4, 7, 1, 7]),
-    ('6', [7, 4, 7, 5, 7]),
-    ('7', [7, 1, 1, 1, 1]),
-    ('8', [7, 5, 7, 5, 7]),
-    ('9', [7, 5, 7, 1, 7]),
-    ('.', [0, 0, 0, 0, 2]),
-    ('-', [0, 0, 7, 0, 0]),
-    ('e', [0, 7, 7, 4, 7]),
-    ('%', [5, 1, 2, 4, 5]),
-    ('k', [4, 5, 6, 5, 5]),
-];
+/// Tick labels and legend entries: the 8x8 font at its size.
+const SMALL: u32 = 1;
 
 /// A white picture with a plot area and its two axes.
 struct Canvas {
@@ -41,7 +26,8 @@ struct Canvas {
 }
 
 impl Canvas {
-    fn new() -> Self {
+    /// The frame of a plot titled `title`, its y axis named `y_name`, its x axis "steps".
+    fn new(title: &str, y_name: &str) -> Self {
         let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
         for x in LEFT..WIDTH - RIGHT {
             img.put_pixel(x, HEIGHT - BOTTOM, BLACK);
@@ -49,7 +35,40 @@ impl Canvas {
         for y in TOP..=HEIGHT - BOTTOM {
             img.put_pixel(LEFT, y, BLACK);
         }
+        draw_text(&mut img, title, LEFT, 4, TEXT_SCALE, BLACK);
+        draw_text(&mut img, y_name, 4, TOP - 16, SMALL, BLACK);
+        let x_name = "steps";
+        let centre = (LEFT + WIDTH - RIGHT) / 2 - 4 * x_name.len() as u32;
+        draw_text(&mut img, x_name, centre, HEIGHT - 12, SMALL, BLACK);
         Self { img }
+    }
+
+    /// A legend naming each line, right of the plot area.
+    fn legend<'a>(&mut self, entries: impl Iterator<Item = (&'a str, [u8; 3])>) {
+        let entries: Vec<_> = entries.collect();
+        let longest = entries
+            .iter()
+            .map(|(n, _)| n.chars().count())
+            .max()
+            .unwrap_or(0) as u32;
+        let (w, h) = (longest * 8 + 36, entries.len() as u32 * 12 + 8);
+        let (x0, y0) = (WIDTH - RIGHT + 8, TOP);
+        for x in x0..x0 + w {
+            for y in y0..y0 + h {
+                let edge = x == x0 || y == y0 || x == x0 + w - 1 || y == y0 + h - 1;
+                self.img
+                    .put_pixel(x, y, if edge { GRID } else { Rgb([255, 255, 255]) });
+            }
+        }
+        for (i, (name, colour)) in entries.iter().enumerate() {
+            let y = y0 + 4 + i as u32 * 12;
+            for x in x0 + 4..x0 + 24 {
+                for t in 3..5 {
+                    self.img.put_pixel(x, y + t, Rgb(*colour));
+                }
+            }
+            draw_text(&mut self.img, name, x0 + 30, y, SMALL, BLACK);
+        }
     }
 
     /// Plot-area pixel of fractions `(fx, fy)` in [0, 1] (fy = 0 at the bottom).
@@ -74,10 +93,10 @@ impl Canvas {
         }
     }
 
-    /// `text` in 2x-scaled glyphs, its right end at `right` and vertical centre at `cy`.
+    /// `text`, its right end at `right` and vertical centre at `cy`.
     fn text_right(&mut self, text: &str, right: f32, cy: f32) {
         let w = text.chars().count() as f32 * 8.0;
-        self.text(text, right - w, cy - 5.0);
+        self.text(text, right - w, cy - 4.0);
     }
 
     fn text_centred(&mut self, text: &str, cx: f32, top: f32) {
@@ -86,21 +105,14 @@ impl Canvas {
     }
 
     fn text(&mut self, text: &str, left: f32, top: f32) {
-        for (i, ch) in text.chars().enumerate() {
-            let Some((_, rows)) = GLYPHS.iter().find(|(g, _)| *g == ch) else {
-                continue;
-            };
-            for (r, bits) in rows.iter().enumerate() {
-                for col in 0..3 {
-                    if bits & (4 >> col) != 0 {
-                        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                            let x = left as i64 + i as i64 * 8 + col * 2 + dx;
-                            self.put(x, top as i64 + r as i64 * 2 + dy, BLACK);
-                        }
-                    }
-                }
-            }
-        }
+        draw_text(
+            &mut self.img,
+            text,
+            left.max(0.0) as u32,
+            top.max(0.0) as u32,
+            SMALL,
+            BLACK,
+        );
     }
 
     /// A horizontal grid line at `fy` labelled `label` on the left.
@@ -170,9 +182,10 @@ fn trim(s: String) -> String {
 }
 
 /// Curves of `series` (name, colour, values per step) on a log scale with labelled
-/// decades (and 2x, 5x lines when the range is narrow), steps on the x axis.
+/// decades (and 2x, 5x lines when the range is narrow), steps on the x axis, and a
+/// legend naming each curve.
 pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<()> {
-    let mut canvas = Canvas::new();
+    let mut canvas = Canvas::new("training loss", "loss (log)");
     let values = series
         .iter()
         .flat_map(|s| s.2.iter().copied())
@@ -210,16 +223,19 @@ pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<
             }
         }
     }
+    canvas.legend(series.iter().map(|(name, colour, _)| (*name, *colour)));
     canvas.save(path)
 }
 
-/// Success rates (0..1, linear axis in %) against training steps, one line per series.
+/// Success rates (0..1, linear axis in %) against training steps, one line per series,
+/// under `title`, with a legend.
 pub fn success_curve(
     path: &Path,
+    title: &str,
     steps: &[f32],
     series: &[(String, [u8; 3], Vec<f32>)],
 ) -> Result<()> {
-    let mut canvas = Canvas::new();
+    let mut canvas = Canvas::new(title, "success");
     for k in 0..=5 {
         canvas.y_tick(k as f32 / 5.0, &format!("{}%", 20 * k));
     }
@@ -242,6 +258,11 @@ pub fn success_curve(
             canvas.segment(pair[0], pair[1], Rgb(*colour));
         }
     }
+    canvas.legend(
+        series
+            .iter()
+            .map(|(name, colour, _)| (name.as_str(), *colour)),
+    );
     canvas.save(path)
 }
 
@@ -274,13 +295,13 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
     let width = 3 * panel + 4 * gap;
     let height = LINE + rows.len() as u32 * (LINE + panel + gap) + LINE;
     let mut img = RgbImage::from_pixel(width, height, Rgb([30, 30, 30]));
-    draw_text(&mut img, title, gap, 4, LIGHT);
+    draw_text(&mut img, title, gap, 4, TEXT_SCALE, LIGHT);
     for (r, row) in rows.iter().enumerate() {
         let top = LINE + r as u32 * (LINE + panel + gap);
         for (c, view) in bridgevla_geom::View::ALL.iter().enumerate() {
             let left = gap + c as u32 * (panel + gap);
             let label = format!("{}: {}", row.label, view.name());
-            draw_text(&mut img, &label, left, top + 4, LIGHT);
+            draw_text(&mut img, &label, left, top + 4, TEXT_SCALE, LIGHT);
             let origin = (left, top + LINE);
             blend_panel(&mut img, origin, &row.views[c], &row.maps[c]);
             // A point outside this view (the target, zoomed out of pass 2) is not drawn.
@@ -300,12 +321,20 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
         }
     }
     let legend_top = height - LINE + 4;
-    draw_text(&mut img, "red: predicted heatmap", gap, legend_top, LIGHT);
+    draw_text(
+        &mut img,
+        "red: predicted heatmap",
+        gap,
+        legend_top,
+        TEXT_SCALE,
+        LIGHT,
+    );
     draw_text(
         &mut img,
         "+ predicted point",
         gap + 24 * 8 * TEXT_SCALE,
         legend_top,
+        TEXT_SCALE,
         PREDICTED,
     );
     draw_text(
@@ -313,6 +342,7 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
         "o target",
         gap + 43 * 8 * TEXT_SCALE,
         legend_top,
+        TEXT_SCALE,
         TARGET,
     );
     img.save(path).map_err(|e| TrainError::image(path, e))
@@ -365,23 +395,23 @@ fn ring(img: &mut RgbImage, (x, y): (f32, f32), r: f32, c: Rgb<u8>) {
     }
 }
 
-/// `text` in the 8x8 bitmap font at [`TEXT_SCALE`], top-left at `(left, top)`;
+/// `text` in the 8x8 bitmap font scaled by `scale`, top-left at `(left, top)`;
 /// characters the font lacks are drawn as '?'.
-fn draw_text(img: &mut RgbImage, text: &str, left: u32, top: u32, c: Rgb<u8>) {
+fn draw_text(img: &mut RgbImage, text: &str, left: u32, top: u32, scale: u32, c: Rgb<u8>) {
     use font8x8::UnicodeFonts;
     for (i, ch) in text.chars().enumerate() {
         let glyph = font8x8::BASIC_FONTS
             .get(ch)
             .or_else(|| font8x8::BASIC_FONTS.get('?'))
             .unwrap_or([0; 8]);
-        let x0 = left as i64 + (i as u32 * 8 * TEXT_SCALE) as i64;
+        let x0 = left as i64 + (i as u32 * 8 * scale) as i64;
         for (row, bits) in glyph.iter().enumerate() {
             for col in 0..8 {
                 if bits >> col & 1 == 1 {
-                    for dy in 0..TEXT_SCALE as i64 {
-                        for dx in 0..TEXT_SCALE as i64 {
-                            let x = x0 + col as i64 * TEXT_SCALE as i64 + dx;
-                            let y = top as i64 + row as i64 * TEXT_SCALE as i64 + dy;
+                    for dy in 0..scale as i64 {
+                        for dx in 0..scale as i64 {
+                            let x = x0 + col as i64 * scale as i64 + dx;
+                            let y = top as i64 + row as i64 * scale as i64 + dy;
                             put_checked(img, x, y, c);
                         }
                     }
@@ -406,13 +436,6 @@ mod tests {
         assert_eq!(compact(0.02), "0.02");
         assert_eq!(compact(0.0), "0");
         assert_eq!(compact(0.00003), "3e-5");
-        // Every label character has a glyph.
-        for s in ["1.5k", "3e-5", "-0.5", "100%"] {
-            assert!(
-                s.chars().all(|c| GLYPHS.iter().any(|(g, _)| *g == c)),
-                "{s}"
-            );
-        }
     }
 
     #[test]
@@ -424,7 +447,7 @@ mod tests {
         loss_curves(&losses, &[("total", [0, 0, 0], falling)]).unwrap();
         let success = dir.join("success.png");
         let s = [("mean".to_string(), [0, 0, 0], vec![0.0, 0.25, 0.5])];
-        success_curve(&success, &[100.0, 200.0, 300.0], &s).unwrap();
+        success_curve(&success, "success", &[100.0, 200.0, 300.0], &s).unwrap();
         for path in [losses, success] {
             let img = image::open(&path).unwrap().to_rgb8();
             assert_eq!(img.dimensions(), (WIDTH, HEIGHT));

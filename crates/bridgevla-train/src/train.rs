@@ -241,6 +241,10 @@ fn evaluate_now(
             .collect();
         series.push((task.clone(), palette[i % palette.len()], values));
     }
-    crate::plot::success_curve(&run.join("success.png"), &steps, &series)?;
+    let title = match cfg.stage {
+        Stage::Actions => "success on the training tasks",
+        Stage::Grounding => "grounding on held-out scenes",
+    };
+    crate::plot::success_curve(&run.join("success.png"), title, &steps, &series)?;
     Ok(point)
 }
