@@ -33,48 +33,11 @@ impl Cabinet {
     /// A chest whose front face is centred at `(front_x, y)` on the table.
     pub fn spawn(scene: &mut Scene, front_x: f32, y: f32) -> Self {
         let centre = Vec3::new(front_x + HALF.x, y, TABLE_TOP + HALF.z);
-        let mut shell = vec![
-            // back, sides, top, plinth
-            Part::cuboid(
-                Vec3::new(WALL, HALF.y, HALF.z),
-                Vec3::new(HALF.x - WALL, 0.0, 0.0),
-                WOOD,
-            ),
-            Part::cuboid(
-                Vec3::new(HALF.x, WALL, HALF.z),
-                Vec3::new(0.0, HALF.y - WALL, 0.0),
-                WOOD,
-            ),
-            Part::cuboid(
-                Vec3::new(HALF.x, WALL, HALF.z),
-                Vec3::new(0.0, -HALF.y + WALL, 0.0),
-                WOOD,
-            ),
-            Part::cuboid(
-                Vec3::new(HALF.x, HALF.y, WALL),
-                Vec3::new(0.0, 0.0, HALF.z - WALL),
-                WOOD,
-            ),
-            Part::cuboid(
-                Vec3::new(HALF.x, HALF.y, PLINTH / 2.0),
-                Vec3::new(0.0, 0.0, -HALF.z + PLINTH / 2.0),
-                WOOD,
-            ),
-        ];
-        // Runners between the slots.
-        for k in 1..3 {
-            let z = -HALF.z + PLINTH + k as f32 * SLOT;
-            shell.push(Part::cuboid(
-                Vec3::new(HALF.x, HALF.y, WALL),
-                Vec3::new(0.0, 0.0, z),
-                WOOD,
-            ));
-        }
         let chest = scene.add_object(
             "chest",
             BodyKind::Fixed,
             Pose::from_translation(centre),
-            &shell,
+            &shell_parts(),
         );
         let mut drawers = [0; 3];
         let mut closed = [Pose::IDENTITY; 3];
@@ -85,50 +48,13 @@ impl Cabinet {
                 0.0,
                 -HALF.z + PLINTH + k as f32 * SLOT + 2.0 * WALL + 0.002,
             );
-            let t = TRAY_HALF;
-            let parts = [
-                Part::cuboid(Vec3::new(t.x, t.y, WALL), Vec3::new(0.0, 0.0, -WALL), WOOD),
-                Part::cuboid(
-                    Vec3::new(t.x, WALL, t.z),
-                    Vec3::new(0.0, t.y + WALL, t.z),
-                    WOOD,
-                ),
-                Part::cuboid(
-                    Vec3::new(t.x, WALL, t.z),
-                    Vec3::new(0.0, -t.y - WALL, t.z),
-                    WOOD,
-                ),
-                Part::cuboid(
-                    Vec3::new(WALL, t.y, t.z),
-                    Vec3::new(t.x + WALL, 0.0, t.z),
-                    WOOD,
-                ),
-                // Front panel, flush with the chest's front.
-                Part::cuboid(
-                    Vec3::new(WALL, HALF.y - 2.0 * WALL, SLOT / 2.0 - 2.0 * WALL),
-                    Vec3::new(-HALF.x + WALL, 0.0, SLOT / 2.0 - 3.0 * WALL),
-                    FRONT,
-                ),
-                // Handle: a vertical bar on two stand-offs.
-                Part::cuboid(
-                    Vec3::new(0.01, 0.01, 0.035),
-                    handle_local() + Vec3::ZERO,
-                    HANDLE,
-                ),
-                Part::cuboid(
-                    Vec3::new(0.01, 0.008, 0.006),
-                    handle_local() + Vec3::new(0.02, 0.0, 0.029),
-                    HANDLE,
-                ),
-                Part::cuboid(
-                    Vec3::new(0.01, 0.008, 0.006),
-                    handle_local() + Vec3::new(0.02, 0.0, -0.029),
-                    HANDLE,
-                ),
-            ];
             let pose = Pose::from_translation(centre + local);
-            drawers[k] =
-                scene.add_object(&format!("{name}_drawer"), BodyKind::Dynamic, pose, &parts);
+            drawers[k] = scene.add_object(
+                &format!("{name}_drawer"),
+                BodyKind::Dynamic,
+                pose,
+                &drawer_parts(),
+            );
             closed[k] = pose;
             scene.slide(chest, drawers[k], Vec3::NEG_X, local, [0.0, TRAVEL], None);
         }
@@ -161,4 +87,90 @@ impl Cabinet {
 /// halfway up it.
 fn handle_local() -> Vec3 {
     Vec3::new(-HALF.x - 0.03 + WALL, 0.0, SLOT / 2.0 - 3.0 * WALL)
+}
+
+/// The chest's shell, relative to its centre: back, sides, top, plinth, and the runners
+/// between the three slots.
+fn shell_parts() -> Vec<Part> {
+    let mut shell = vec![
+        Part::cuboid(
+            Vec3::new(WALL, HALF.y, HALF.z),
+            Vec3::new(HALF.x - WALL, 0.0, 0.0),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(HALF.x, WALL, HALF.z),
+            Vec3::new(0.0, HALF.y - WALL, 0.0),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(HALF.x, WALL, HALF.z),
+            Vec3::new(0.0, -HALF.y + WALL, 0.0),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(HALF.x, HALF.y, WALL),
+            Vec3::new(0.0, 0.0, HALF.z - WALL),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(HALF.x, HALF.y, PLINTH / 2.0),
+            Vec3::new(0.0, 0.0, -HALF.z + PLINTH / 2.0),
+            WOOD,
+        ),
+    ];
+    for k in 1..3 {
+        let z = -HALF.z + PLINTH + k as f32 * SLOT;
+        shell.push(Part::cuboid(
+            Vec3::new(HALF.x, HALF.y, WALL),
+            Vec3::new(0.0, 0.0, z),
+            WOOD,
+        ));
+    }
+    shell
+}
+
+/// One drawer, relative to the centre of its floor's top face: floor, sides, back, a
+/// front panel flush with the chest's front, and a handle (a vertical bar on two
+/// stand-offs).
+fn drawer_parts() -> [Part; 8] {
+    let t = TRAY_HALF;
+    [
+        Part::cuboid(Vec3::new(t.x, t.y, WALL), Vec3::new(0.0, 0.0, -WALL), WOOD),
+        Part::cuboid(
+            Vec3::new(t.x, WALL, t.z),
+            Vec3::new(0.0, t.y + WALL, t.z),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(t.x, WALL, t.z),
+            Vec3::new(0.0, -t.y - WALL, t.z),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(WALL, t.y, t.z),
+            Vec3::new(t.x + WALL, 0.0, t.z),
+            WOOD,
+        ),
+        Part::cuboid(
+            Vec3::new(WALL, HALF.y - 2.0 * WALL, SLOT / 2.0 - 2.0 * WALL),
+            Vec3::new(-HALF.x + WALL, 0.0, SLOT / 2.0 - 3.0 * WALL),
+            FRONT,
+        ),
+        Part::cuboid(
+            Vec3::new(0.01, 0.01, 0.035),
+            handle_local() + Vec3::ZERO,
+            HANDLE,
+        ),
+        Part::cuboid(
+            Vec3::new(0.01, 0.008, 0.006),
+            handle_local() + Vec3::new(0.02, 0.0, 0.029),
+            HANDLE,
+        ),
+        Part::cuboid(
+            Vec3::new(0.01, 0.008, 0.006),
+            handle_local() + Vec3::new(0.02, 0.0, -0.029),
+            HANDLE,
+        ),
+    ]
 }

@@ -52,95 +52,18 @@ impl Task for PutGroceriesInCupboard {
         variation: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<TaskInstance> {
-        // Cupboard: floor (the shelf), roof, back and sides, raised on legs.
         let front_x = rng.random_range(0.4..0.48);
         let y = rng.random_range(-0.15..0.15);
         let shelf = Vec3::new(front_x + INNER.x, y, TABLE_TOP + SHELF_HEIGHT);
-        let white = [0.85, 0.85, 0.8];
-        let parts = [
-            Part::cuboid(
-                Vec3::new(INNER.x, INNER.y + WALL, WALL),
-                Vec3::new(0.0, 0.0, -WALL),
-                white,
-            ),
-            Part::cuboid(
-                Vec3::new(INNER.x, INNER.y + WALL, WALL),
-                Vec3::new(0.0, 0.0, 2.0 * INNER.z + WALL),
-                white,
-            ),
-            Part::cuboid(
-                Vec3::new(WALL, INNER.y + WALL, INNER.z + WALL),
-                Vec3::new(INNER.x + WALL, 0.0, INNER.z),
-                white,
-            ),
-            Part::cuboid(
-                Vec3::new(INNER.x, WALL, INNER.z),
-                Vec3::new(0.0, INNER.y + WALL, INNER.z),
-                white,
-            ),
-            Part::cuboid(
-                Vec3::new(INNER.x, WALL, INNER.z),
-                Vec3::new(0.0, -INNER.y - WALL, INNER.z),
-                white,
-            ),
-            // A solid stand under the shelf.
-            Part::cuboid(
-                Vec3::new(INNER.x, INNER.y, SHELF_HEIGHT / 2.0 - WALL),
-                Vec3::new(0.0, 0.0, -SHELF_HEIGHT / 2.0 - WALL),
-                [0.5, 0.5, 0.48],
-            ),
-        ];
         scene.add_object(
             "cupboard",
             BodyKind::Fixed,
             Pose::from_translation(shelf),
-            &parts,
+            &cupboard_parts(),
         );
-        // The named item and two others stand in a row on the table in front of it,
-        // 20 cm apart so that the palm passes between them.
-        let mut names: Vec<usize> = (0..GROCERIES.len()).filter(|&g| g != variation).collect();
-        names.shuffle(rng);
-        names.truncate(2);
-        names.insert(rng.random_range(0..=2), variation);
-        let y0 = rng.random_range(-0.1..0.1);
-        let mut item = 0;
-        for (slot, &g) in names.iter().enumerate() {
-            let (name, colour, half) = GROCERIES[g];
-            let at = Vec3::new(
-                rng.random_range(0.0..0.2),
-                y0 + (slot as f32 - 1.0) * 0.2,
-                TABLE_TOP + half.z,
-            );
-            let part = if name == "soup" || name == "coffee" {
-                Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
-            } else {
-                Part::cuboid(half, Vec3::ZERO, colour)
-            };
-            let index =
-                scene.add_object(name, BodyKind::Dynamic, Pose::from_translation(at), &[part]);
-            if g == variation {
-                item = index;
-            }
-        }
-        let half = GROCERIES[variation].2;
+        let item = add_groceries(scene, variation, rng);
         let at = scene.pose(item).translation;
-        // Side grasp 1 cm below the top, so the palm clears the table.
-        let grasp = at.with_z((at.z + half.z - 0.02).max(TABLE_TOP + 0.045));
-        let lift_z = shelf.z + (grasp.z - (at.z - half.z)) + 0.015;
-        let inside = Vec3::new(shelf.x - 0.01, shelf.y, lift_z);
-        let front = Vec3::new(front_x - 0.12, shelf.y, lift_z);
-        let expert = vec![
-            Action::new(side_on(grasp - Vec3::X * 0.1, 0.0, false), true, false),
-            Action::new(side_on(grasp, 0.0, false), false, false),
-            Action::new(
-                side_on(grasp.with_z(lift_z + 0.05), 0.0, false),
-                false,
-                false,
-            ),
-            Action::new(side_on(front, 0.0, false), false, false),
-            Action::new(side_on(inside, 0.0, false), true, false),
-            Action::new(side_on(front, 0.0, false), true, false),
-        ];
+        let expert = expert_actions(at, GROCERIES[variation].2, shelf, front_x);
         Ok(TaskInstance {
             expert,
             success: Box::new(move |scene, gripper| {
@@ -153,4 +76,93 @@ impl Task for PutGroceriesInCupboard {
             }),
         })
     }
+}
+
+/// The cupboard, relative to the centre of its shelf: floor (the shelf), roof, back and
+/// sides, raised on a solid stand.
+fn cupboard_parts() -> [Part; 6] {
+    let white = [0.85, 0.85, 0.8];
+    [
+        Part::cuboid(
+            Vec3::new(INNER.x, INNER.y + WALL, WALL),
+            Vec3::new(0.0, 0.0, -WALL),
+            white,
+        ),
+        Part::cuboid(
+            Vec3::new(INNER.x, INNER.y + WALL, WALL),
+            Vec3::new(0.0, 0.0, 2.0 * INNER.z + WALL),
+            white,
+        ),
+        Part::cuboid(
+            Vec3::new(WALL, INNER.y + WALL, INNER.z + WALL),
+            Vec3::new(INNER.x + WALL, 0.0, INNER.z),
+            white,
+        ),
+        Part::cuboid(
+            Vec3::new(INNER.x, WALL, INNER.z),
+            Vec3::new(0.0, INNER.y + WALL, INNER.z),
+            white,
+        ),
+        Part::cuboid(
+            Vec3::new(INNER.x, WALL, INNER.z),
+            Vec3::new(0.0, -INNER.y - WALL, INNER.z),
+            white,
+        ),
+        Part::cuboid(
+            Vec3::new(INNER.x, INNER.y, SHELF_HEIGHT / 2.0 - WALL),
+            Vec3::new(0.0, 0.0, -SHELF_HEIGHT / 2.0 - WALL),
+            [0.5, 0.5, 0.48],
+        ),
+    ]
+}
+
+/// The named item and two others, standing in a row on the table in front of the
+/// cupboard, 20 cm apart so that the palm passes between them; the named one's index.
+fn add_groceries(scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> usize {
+    let mut names: Vec<usize> = (0..GROCERIES.len()).filter(|&g| g != variation).collect();
+    names.shuffle(rng);
+    names.truncate(2);
+    names.insert(rng.random_range(0..=2), variation);
+    let y0 = rng.random_range(-0.1..0.1);
+    let mut item = 0;
+    for (slot, &g) in names.iter().enumerate() {
+        let (name, colour, half) = GROCERIES[g];
+        let at = Vec3::new(
+            rng.random_range(0.0..0.2),
+            y0 + (slot as f32 - 1.0) * 0.2,
+            TABLE_TOP + half.z,
+        );
+        let part = if name == "soup" || name == "coffee" {
+            Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
+        } else {
+            Part::cuboid(half, Vec3::ZERO, colour)
+        };
+        let index = scene.add_object(name, BodyKind::Dynamic, Pose::from_translation(at), &[part]);
+        if g == variation {
+            item = index;
+        }
+    }
+    item
+}
+
+/// The expert: a side grasp of the item at `at` (half-extents `half`) 1 cm below its
+/// top (so that the palm clears the table), lifted to the shelf's height, through the
+/// cupboard's front (at `front_x`) onto the shelf, released, and back out.
+fn expert_actions(at: Vec3, half: Vec3, shelf: Vec3, front_x: f32) -> Vec<Action> {
+    let grasp = at.with_z((at.z + half.z - 0.02).max(TABLE_TOP + 0.045));
+    let lift_z = shelf.z + (grasp.z - (at.z - half.z)) + 0.015;
+    let inside = Vec3::new(shelf.x - 0.01, shelf.y, lift_z);
+    let front = Vec3::new(front_x - 0.12, shelf.y, lift_z);
+    vec![
+        Action::new(side_on(grasp - Vec3::X * 0.1, 0.0, false), true, false),
+        Action::new(side_on(grasp, 0.0, false), false, false),
+        Action::new(
+            side_on(grasp.with_z(lift_z + 0.05), 0.0, false),
+            false,
+            false,
+        ),
+        Action::new(side_on(front, 0.0, false), false, false),
+        Action::new(side_on(inside, 0.0, false), true, false),
+        Action::new(side_on(front, 0.0, false), true, false),
+    ]
 }
