@@ -109,8 +109,14 @@ struct TextConfigFile {
 }
 
 impl Default for TextConfigFile {
+    /// Gemma-2B's fields, with neither RoPE key: a file's `rope_theta` is only read when
+    /// its `rope_parameters` is missing, so the default must not supply the latter.
     fn default() -> Self {
-        TextConfig::default().into()
+        Self {
+            rope_theta: None,
+            rope_parameters: None,
+            ..TextConfig::default().into()
+        }
     }
 }
 
@@ -564,6 +570,22 @@ mod tests {
         assert!(fields.remove("gripper_state_prompt").is_some());
         let back = PaliGemmaConfig::from_json(&old.to_string()).unwrap();
         assert!(!back.bridgevla.gripper_state_prompt);
+    }
+
+    #[test]
+    fn the_rope_base_is_read_from_either_layout() {
+        let older = r#"{"text_config": {"rope_theta": 50000.0}}"#;
+        assert_eq!(
+            PaliGemmaConfig::from_json(older).unwrap().text.rope_theta,
+            50000.0
+        );
+        let newer = r#"{"text_config": {"rope_parameters": {"rope_theta": 20000.0}}}"#;
+        assert_eq!(
+            PaliGemmaConfig::from_json(newer).unwrap().text.rope_theta,
+            20000.0
+        );
+        let neither = PaliGemmaConfig::from_json("{}").unwrap();
+        assert_eq!(neither.text.rope_theta, 10000.0);
     }
 
     #[test]
