@@ -309,26 +309,36 @@ impl Default for PaliGemmaConfig {
     }
 }
 
-/// `config.json` as read: left-out keys take transformers' defaults for PaliGemma.
+/// `config.json` as read: left-out keys take transformers' defaults for PaliGemma
+/// ([`PaliGemmaConfig::default`]).
 #[derive(Deserialize)]
+#[serde(default)]
 struct ConfigIn {
-    #[serde(default = "default_bos")]
     bos_token_id: u32,
-    #[serde(default = "default_eos")]
     eos_token_id: u32,
-    #[serde(default)]
     pad_token_id: u32,
-    #[serde(default = "default_image_token")]
     image_token_index: u32,
     /// The text width when left out.
-    #[serde(default)]
     projection_dim: Option<usize>,
-    #[serde(default)]
     vision_config: VisionConfig,
-    #[serde(default)]
     text_config: TextConfig,
-    #[serde(default)]
     bridgevla: BridgeVlaConfig,
+}
+
+impl Default for ConfigIn {
+    fn default() -> Self {
+        let d = PaliGemmaConfig::default();
+        Self {
+            bos_token_id: d.bos_token_id,
+            eos_token_id: d.eos_token_id,
+            pad_token_id: d.pad_token_id,
+            image_token_index: d.image_token_index,
+            projection_dim: None,
+            vision_config: d.vision,
+            text_config: d.text,
+            bridgevla: d.bridgevla,
+        }
+    }
 }
 
 /// `config.json` as written: transformers 5.x's layout, with the keys it expects beside
@@ -365,16 +375,6 @@ struct VisionOut {
     num_image_tokens: usize,
     projection_dim: usize,
     vision_use_head: bool,
-}
-
-fn default_bos() -> u32 {
-    PaliGemmaConfig::default().bos_token_id
-}
-fn default_eos() -> u32 {
-    PaliGemmaConfig::default().eos_token_id
-}
-fn default_image_token() -> u32 {
-    PaliGemmaConfig::default().image_token_index
 }
 
 impl TryFrom<ConfigIn> for PaliGemmaConfig {
