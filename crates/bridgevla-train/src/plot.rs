@@ -80,9 +80,7 @@ impl Canvas {
     }
 
     fn put(&mut self, x: i64, y: i64, c: Rgb<u8>) {
-        if x >= 0 && y >= 0 && (x as u32) < WIDTH && (y as u32) < HEIGHT {
-            self.img.put_pixel(x as u32, y as u32, c);
-        }
+        put_checked(&mut self.img, x, y, c);
     }
 
     fn segment(&mut self, (x0, y0): (f32, f32), (x1, y1): (f32, f32), c: Rgb<u8>) {
@@ -368,6 +366,7 @@ fn blend_panel(img: &mut RgbImage, (left, top): (u32, u32), view: &ViewImage, ma
     }
 }
 
+/// Sets pixel `(x, y)` when it lies inside `img`; points outside are dropped.
 fn put_checked(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
     if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
         img.put_pixel(x as u32, y as u32, c);
