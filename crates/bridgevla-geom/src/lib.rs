@@ -7,8 +7,10 @@
 //! and decode predictions back to 3D, [`rotation`] discretises orientations into
 //! the bins the rotation head predicts, and [`augment`] perturbs clouds and actions
 //! jointly for training. [`pose`] holds rigid transforms, [`ply`] reads and writes
-//! point-cloud files, and [`example`] builds a small tabletop scene.
+//! point-cloud files, [`example`] builds a small tabletop scene,
+//! and [`atomic`] replaces files and folders so that a kill never loses the last whole one.
 
+pub mod atomic;
 pub mod augment;
 pub mod camera;
 pub mod cloud;

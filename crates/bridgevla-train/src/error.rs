@@ -44,6 +44,10 @@ pub enum TrainError {
         #[source]
         source: tokenizers::Error,
     },
+    /// A step of a crash-safe file or folder replacement ([`bridgevla_geom::atomic`]);
+    /// its message names the path.
+    #[error("{0}")]
+    Files(#[from] std::io::Error),
     #[error("{0}")]
     Invalid(String),
 }

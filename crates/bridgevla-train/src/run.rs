@@ -8,14 +8,17 @@
 //! RUN/success.jsonl       with `eval_every`: success (or grounding accuracy) per evaluation
 //! RUN/success.png         its curves
 //! RUN/checkpoint/         config.json, model.safetensors, tokenizer.json,
-//!                         optimizer.safetensors, state.json (written to a temporary
-//!                         folder, then swapped in: a kill -9 leaves the last whole one)
+//!                         optimizer.safetensors, state.json (written aside, then
+//!                         swapped in by bridgevla_geom::atomic: a kill -9 at any step
+//!                         leaves the last whole one, which a resume finds)
 //! ```
 
 use crate::learner::Learner;
 use crate::{Result, TrainError};
+use bridgevla_geom::atomic;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// One line of `success.jsonl`: the evaluation at a training step.
@@ -73,40 +76,53 @@ pub(crate) struct CheckpointState {
 }
 
 pub(crate) fn save_checkpoint(run: &Path, state: &Learner) -> Result<()> {
+    save_checkpoint_with_hook(run, state, &mut atomic::no_faults)
+}
+
+/// Writes the checkpoint folder and swaps it in ([`atomic::replace_dir`]): a kill at any
+/// step leaves the previous checkpoint or this one, which [`open_checkpoint`] finds.
+pub(crate) fn save_checkpoint_with_hook(
+    run: &Path,
+    state: &Learner,
+    hook: atomic::Hook,
+) -> Result<()> {
+    let fill = |tmp: &Path| -> Result<()> {
+        state.model.save(&state.params, tmp)?;
+        let tok = tmp.join("tokenizer.json");
+        state
+            .tokenizer
+            .tokenizer()
+            .save(&tok, false)
+            .map_err(|source| TrainError::Tokenizer {
+                path: tok.clone(),
+                source,
+            })?;
+        state.opt.save(&tmp.join("optimizer.safetensors"))?;
+        let s = tmp.join("state.json");
+        let json = serde_json::to_string(&CheckpointState { step: state.step })
+            .map_err(|e| TrainError::json(&s, e))?;
+        std::fs::write(&s, json).map_err(|e| TrainError::io(&s, e))
+    };
+    atomic::replace_dir_with_hook(&checkpoint_dir(run), fill, hook)
+}
+
+/// Finishes a checkpoint swap that a kill interrupted (keeping the newest whole
+/// checkpoint) and says whether the run has a checkpoint. A checkpoint folder without its
+/// `state.json` is an error, not a fresh start.
+pub(crate) fn open_checkpoint(run: &Path) -> Result<bool> {
     let dir = checkpoint_dir(run);
-    let tmp = run.join("checkpoint.tmp");
-    let old = run.join("checkpoint.old");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    if !atomic::recover_dir(&dir)? {
+        return Ok(false);
     }
-    state.model.save(&state.params, &tmp)?;
-    let tok = tmp.join("tokenizer.json");
-    state
-        .tokenizer
-        .tokenizer()
-        .save(&tok, false)
-        .map_err(|source| TrainError::Tokenizer {
-            path: tok.clone(),
-            source,
-        })?;
-    state.opt.save(&tmp.join("optimizer.safetensors"))?;
-    let s = tmp.join("state.json");
-    std::fs::write(
-        &s,
-        serde_json::to_string(&CheckpointState { step: state.step }).unwrap_or_default(),
-    )
-    .map_err(|e| TrainError::io(&s, e))?;
-    if dir.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
-        }
-        std::fs::rename(&dir, &old).map_err(|e| TrainError::io(&dir, e))?;
+    let state = dir.join("state.json");
+    if !state.is_file() {
+        return Err(TrainError::Invalid(format!(
+            "{} is not a whole checkpoint: {} is missing (was it copied in part?)",
+            dir.display(),
+            state.display()
+        )));
     }
-    std::fs::rename(&tmp, &dir).map_err(|e| TrainError::io(&tmp, e))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
-    }
-    Ok(())
+    Ok(true)
 }
 
 /// Reads `metrics.jsonl`, keeping only steps before `before` (a resumed run redoes the rest).
@@ -126,13 +142,27 @@ pub(crate) fn write_metrics(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
     write_lines(&run.join("metrics.jsonl"), metrics)
 }
 
+/// Replaces `path` with one JSON line per item, crash-safely (a resumed run cuts its logs
+/// back this way: a kill there keeps the whole old file, which the next resume cuts again).
 pub(crate) fn write_lines<T: Serialize>(path: &Path, items: &[T]) -> Result<()> {
+    write_lines_with_hook(path, items, &mut atomic::no_faults)
+}
+
+pub(crate) fn write_lines_with_hook<T: Serialize>(
+    path: &Path,
+    items: &[T],
+    hook: atomic::Hook,
+) -> Result<()> {
     let mut text = String::new();
     for m in items {
-        text.push_str(&serde_json::to_string(m).unwrap_or_default());
+        text.push_str(&serde_json::to_string(m).map_err(|e| TrainError::json(path, e))?);
         text.push('\n');
     }
-    std::fs::write(path, text).map_err(|e| TrainError::io(path, e))
+    Ok(atomic::write_with_hook(
+        path,
+        |w| w.write_all(text.as_bytes()),
+        hook,
+    )?)
 }
 
 /// Reads `success.jsonl`, keeping evaluations at steps up to `upto`.
@@ -180,7 +210,6 @@ pub(crate) fn plot(run: &Path, metrics: &[StepMetrics]) -> Result<()> {
 }
 
 pub(crate) fn append_line(path: &Path, line: &str) -> Result<()> {
-    use std::io::Write;
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)

@@ -11,7 +11,7 @@ pub use crate::run::{
 use crate::inputs::Preparer;
 use crate::learner::{actions_step, fresh, grounding_step, restore};
 use crate::loader::{Loader, Work};
-use crate::run::{append_line, plot, save_checkpoint, write_lines, write_metrics};
+use crate::run::{append_line, open_checkpoint, plot, save_checkpoint, write_lines, write_metrics};
 use crate::samples::Dataset;
 use crate::validate::{GROUNDING_SERIES, grounding_accuracy};
 use crate::{Result, TrainError};
@@ -43,11 +43,8 @@ pub fn train(
     std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
     let mut state = open_learner(run, cfg, resume, device)?;
     let cfg_path = run.join("config.json");
-    std::fs::write(
-        &cfg_path,
-        serde_json::to_string_pretty(cfg).unwrap_or_default(),
-    )
-    .map_err(|e| TrainError::io(&cfg_path, e))?;
+    let json = serde_json::to_string_pretty(cfg).map_err(|e| TrainError::json(&cfg_path, e))?;
+    bridgevla_geom::atomic::write(&cfg_path, json.as_bytes())?;
     let demos = match cfg.stage {
         Stage::Actions => Some(Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?),
         Stage::Grounding => None,
@@ -92,25 +89,30 @@ pub fn train(
 
 /// The learner a run starts from: its last checkpoint when resuming one (under the config
 /// that made it), else fresh weights (random or `cfg.init`). Refuses to start a new run
-/// over an existing one.
+/// over an existing one, or in a folder that holds other files.
 fn open_learner(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) -> Result<Learner> {
-    if !(resume && checkpoint_dir(run).join("state.json").is_file()) {
-        if checkpoint_dir(run).exists() && !resume {
+    let has_checkpoint = open_checkpoint(run)?;
+    let stored = stored_config(run)?;
+    if !resume {
+        if has_checkpoint || stored.is_some() {
             return Err(TrainError::Invalid(format!(
                 "{} already holds a run; pass --resume to continue it or choose another folder",
                 run.display()
             )));
         }
+        refuse_foreign_files(run)?;
         return fresh(cfg, device);
     }
-    let cfg_path = run.join("config.json");
-    if cfg_path.is_file() {
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| TrainError::io(&cfg_path, e))?;
-        let stored: TrainConfig =
-            serde_json::from_str(&text).map_err(|e| TrainError::json(&cfg_path, e))?;
-        cfg.check_continues(&stored).map_err(|e| {
+    if let Some(stored) = &stored {
+        cfg.check_continues(stored).map_err(|e| {
             TrainError::Invalid(format!("{}: {e}; choose another folder", run.display()))
         })?;
+    } else if !has_checkpoint {
+        refuse_foreign_files(run)?;
+    }
+    if !has_checkpoint {
+        // Stopped before its first checkpoint: nothing was kept, so it starts again.
+        return fresh(cfg, device);
     }
     let state = restore(run, cfg, device)?;
     if state.step > cfg.steps {
@@ -122,6 +124,43 @@ fn open_learner(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) ->
         )));
     }
     Ok(state)
+}
+
+/// The config of the run in `run`, when its `config.json` is a run's (a model folder's
+/// `config.json` is not: it has no `save_every`).
+fn stored_config(run: &Path) -> Result<Option<TrainConfig>> {
+    let path = run.join("config.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| TrainError::json(&path, e))?;
+    if value.get("save_every").is_none() {
+        return Ok(None);
+    }
+    serde_json::from_value(value)
+        .map(Some)
+        .map_err(|e| TrainError::json(&path, e))
+}
+
+/// A new run goes into a new or empty folder: never over files that are not a run's.
+fn refuse_foreign_files(run: &Path) -> Result<()> {
+    let entries = std::fs::read_dir(run).map_err(|e| TrainError::io(run, e))?;
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Ok(());
+    }
+    let shown = names.iter().take(3).cloned().collect::<Vec<_>>().join(", ");
+    Err(TrainError::Invalid(format!(
+        "{} holds files that are not a bridgevla run ({shown}{}); choose a new or empty folder",
+        run.display(),
+        if names.len() > 3 { ", ..." } else { "" }
+    )))
 }
 
 /// What a run has logged so far (`metrics.jsonl`, `success.jsonl`), cut back to the
@@ -247,4 +286,130 @@ fn evaluate_now(
     };
     crate::plot::success_curve(&run.join("success.png"), title, &steps, &series)?;
     Ok(point)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::{save_checkpoint_with_hook, write_lines_with_hook};
+    use bridgevla_geom::atomic::Step;
+    use std::path::PathBuf;
+
+    fn temp(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("bridgevla-train-{name}"));
+        std::fs::remove_dir_all(&dir).ok();
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// A hook that fails at its `n`-th call, as a `kill -9` there would.
+    fn kill_at(n: usize) -> impl FnMut(Step) -> std::io::Result<()> {
+        let mut calls = 0;
+        move |_| {
+            calls += 1;
+            if calls == n {
+                Err(std::io::Error::other("killed"))
+            } else {
+                Ok(())
+            }
+        }
+    }
+
+    fn tiny() -> TrainConfig {
+        TrainConfig {
+            steps: 10,
+            ..TrainConfig::grounding("tiny")
+        }
+    }
+
+    #[test]
+    fn a_kill_at_any_step_of_the_checkpoint_swap_resumes_from_a_whole_checkpoint() {
+        let cfg = tiny();
+        let device = Device::Cpu;
+        let mut learner = Learner::new(&cfg, &device).unwrap();
+        let mut steps_killed = 0;
+        for n in 1.. {
+            let run = temp("swap");
+            learner.step = 1;
+            save_checkpoint(&run, &learner).unwrap();
+            learner.step = 2;
+            let saved = save_checkpoint_with_hook(&run, &learner, &mut kill_at(n));
+            let resumed = open_learner(&run, &cfg, true, &device).unwrap();
+            if saved.is_ok() {
+                assert_eq!(resumed.step, 2);
+                break;
+            }
+            steps_killed += 1;
+            // Until the new checkpoint is sealed the old one is the newest whole one.
+            let expected = if n <= 2 { 1 } else { 2 };
+            assert_eq!(resumed.step, expected, "killed at step {n} of the swap");
+            let left: Vec<_> = std::fs::read_dir(&run).unwrap().flatten().collect();
+            assert_eq!(left.len(), 1, "killed at step {n}: {left:?}");
+        }
+        assert_eq!(steps_killed, 5);
+    }
+
+    #[test]
+    fn a_kill_while_resume_cuts_the_metrics_back_loses_no_history() {
+        let run = temp("metrics");
+        let m = |step| StepMetrics {
+            step,
+            loss: 1.0,
+            translation: 1.0,
+            translation_coarse: 0.5,
+            rotation: 0.0,
+            gripper: 0.0,
+            collision: 0.0,
+            lr: 1e-3,
+            grad_norm: 1.0,
+            samples_per_s: 1.0,
+            grounding: true,
+        };
+        let all: Vec<_> = (0..5).map(m).collect();
+        for n in 1..=3 {
+            write_lines(&run.join("metrics.jsonl"), &all).unwrap();
+            let kept = read_metrics(&run, 3).unwrap();
+            let cut = write_lines_with_hook(&run.join("metrics.jsonl"), &kept, &mut kill_at(n));
+            assert_eq!(cut.is_ok(), n == 3);
+            assert_eq!(
+                read_metrics(&run, 3).unwrap(),
+                all[..3],
+                "killed at step {n}"
+            );
+        }
+    }
+
+    #[test]
+    fn resume_refuses_a_checkpoint_without_its_state() {
+        let cfg = tiny();
+        let device = Device::Cpu;
+        let run = temp("nostate");
+        let learner = Learner::new(&cfg, &device).unwrap();
+        save_checkpoint(&run, &learner).unwrap();
+        std::fs::remove_file(checkpoint_dir(&run).join("state.json")).unwrap();
+        let err = open_learner(&run, &cfg, true, &device).err().unwrap();
+        assert!(err.to_string().contains("state.json is missing"), "{err}");
+    }
+
+    #[test]
+    fn a_new_run_never_goes_over_another_folder() {
+        let cfg = tiny();
+        let device = Device::Cpu;
+        let model = temp("model-folder");
+        std::fs::write(model.join("config.json"), r#"{"model_type": "paligemma"}"#).unwrap();
+        std::fs::write(model.join("model.safetensors"), b"weights").unwrap();
+        for resume in [false, true] {
+            let err = open_learner(&model, &cfg, resume, &device).err().unwrap();
+            assert!(err.to_string().contains("not a bridgevla run"), "{err}");
+        }
+        assert_eq!(
+            std::fs::read(model.join("model.safetensors")).unwrap(),
+            b"weights"
+        );
+        let run = temp("a-run");
+        let learner = Learner::new(&cfg, &device).unwrap();
+        save_checkpoint(&run, &learner).unwrap();
+        let err = open_learner(&run, &cfg, false, &device).err().unwrap();
+        assert!(err.to_string().contains("pass --resume"), "{err}");
+    }
 }
