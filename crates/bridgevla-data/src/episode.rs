@@ -169,7 +169,7 @@ fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
             message: format!("{len} bytes are not a {w}x{h} RGB image"),
         }
     })?;
-    img.save(path).map_err(|e| image_err(path, e))
+    crate::picture::save_rgb(path, &img).map_err(|e| image_err(path, e))
 }
 
 fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
@@ -270,9 +270,7 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
         source,
     })?;
     // Written last and atomically: an episode folder with an episode.json is complete.
-    let tmp = dir.join("episode.json.tmp");
-    std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;
-    std::fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
+    bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(|e| io_err(&path, e))
 }
 
 /// Reads an episode folder written by [`write_episode`].

@@ -1,9 +1,11 @@
 //! BridgeVLA's data on disk and in memory: episodes in the RLBench/PerAct layout,
-//! the reference's keyframe heuristic, and the (start, keyframe) training pairs.
+//! the reference's keyframe heuristic, the (start, keyframe) training pairs, and
+//! pictures written crash-safely.
 
 pub mod episode;
 mod error;
 pub mod keyframes;
+pub mod picture;
 
 pub use episode::{
     CameraFrame, Episode, Frame, LazyEpisode, fused_cloud, read_episode, write_episode,

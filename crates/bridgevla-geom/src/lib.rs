@@ -8,7 +8,7 @@
 //! the bins the rotation head predicts, and [`augment`] perturbs clouds and actions
 //! jointly for training. [`pose`] holds rigid transforms, [`ply`] reads and writes
 //! point-cloud files, [`example`] builds a small tabletop scene,
-//! and [`atomic`] replaces files and folders so that a kill never loses the last whole one.
+//! [`limits`] bounds every size a user controls, and [`atomic`] replaces files and folders so that a kill never loses the last whole one.
 
 pub mod atomic;
 pub mod augment;
@@ -17,6 +17,7 @@ pub mod cloud;
 mod error;
 pub mod example;
 pub mod heatmap;
+pub mod limits;
 pub mod ply;
 pub mod pose;
 pub mod render;

@@ -173,6 +173,13 @@ fn parse_header(header: &str) -> std::result::Result<(Format, Vec<Element>), Str
         }
     }
     let format = format.ok_or("the header has no 'format' line")?;
+    for el in &elements {
+        crate::limits::check(
+            &format!("the '{}' element's count", el.name),
+            el.count,
+            crate::limits::MAX_POINTS,
+        )?;
+    }
     Ok((format, elements))
 }
 
@@ -229,8 +236,15 @@ fn read_ascii(data: &[u8], elements: &[Element]) -> std::result::Result<PointClo
     let layout = vertex_layout(&elements[v])?;
     let text = std::str::from_utf8(data).map_err(|_| "the ASCII body is not valid text")?;
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let skip: usize = elements[..v].iter().map(|e| e.count).sum();
-    for _ in 0..skip {
+    // One line per entry: counts the body cannot back fail before anything is allocated.
+    let needed: usize = elements[..=v].iter().map(|e| e.count).sum();
+    let available = text.lines().filter(|l| !l.trim().is_empty()).count();
+    if needed > available {
+        return Err(format!(
+            "truncated: the header declares {needed} lines of data up to the vertices, the body has {available}"
+        ));
+    }
+    for _ in 0..needed - elements[v].count {
         lines.next();
     }
     let el = &elements[v];
@@ -288,6 +302,24 @@ fn read_binary(
     let mut cloud = PointCloud::with_capacity(elements[v].count.min(data.len()));
     let mut values = Vec::new();
     for (e, el) in elements.iter().enumerate().take(v + 1) {
+        // Each entry takes at least its scalars' widths: a count the data cannot back
+        // fails at once rather than after looping over it.
+        let width: usize = el
+            .properties
+            .iter()
+            .map(|p| match *p {
+                Property::Scalar(_, t) => t.width(),
+                Property::List(_, ct, _) => ct.width(),
+            })
+            .sum();
+        if el.count.saturating_mul(width) > data.len() - pos {
+            return Err(format!(
+                "truncated: {} '{}' entries of at least {width} bytes declared, {} bytes left",
+                el.count,
+                el.name,
+                data.len() - pos
+            ));
+        }
         for i in 0..el.count {
             let what = || {
                 if e == v {
@@ -340,7 +372,7 @@ pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud<World>) -> Result<()
         }
         out.extend_from_slice(c);
     }
-    std::fs::write(path, out).map_err(io)
+    crate::atomic::write(path, &out).map_err(io)
 }
 
 #[cfg(test)]
@@ -399,9 +431,10 @@ property float z\r\nproperty float red\r\nproperty float green\r\nproperty float
             (b"ply\nformat ascii 1.0\nelement vertex 1\n", "end_header"),
             (b"ply\nformat binary_big_endian 1.0\nend_header\n", "binary_big_endian"),
             (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n0 0\n", "no 'z'"),
-            (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n", "2 vertices declared, data ends after 1"),
+            (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n", "declares 2 lines of data up to the vertices, the body has 1"),
             (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 abc 0\n", "'abc' is not a number"),
-            (b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0", "vertex 0 of 2"),
+            (b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0", "2 'vertex' entries of at least 12 bytes declared, 4 bytes left"),
+            (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nproperty list uchar float k\nend_header\n\0\0\0\0\0\0\0\0\0\0\0\0\x09", "vertex 0 of 1"),
             (b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int i\nend_header\n", "no 'vertex' element"),
             (b"ply\nformat ascii 1.0\nelement vertex x\nend_header\n", "count is not a number"),
             (b"ply\nformat ascii 1.0\nproperty float x\nend_header\n", "before any element"),
@@ -415,6 +448,42 @@ property float z\r\nproperty float red\r\nproperty float green\r\nproperty float
         }
         let e = read_ply("/nonexistent/cloud.ply").unwrap_err().to_string();
         assert!(e.contains("/nonexistent/cloud.ply"), "{e}");
+    }
+
+    #[test]
+    fn header_counts_the_data_cannot_back_fail_at_once() {
+        let xyz = "property float x\nproperty float y\nproperty float z\n";
+        let headers = [
+            format!("format ascii 1.0\nelement vertex 10000000000000\n{xyz}"),
+            format!("format ascii 1.0\nelement vertex {}\n{xyz}", u64::MAX),
+            format!("format ascii 1.0\nelement junk 1000000000000000\nelement vertex 1\n{xyz}"),
+            format!("format binary_little_endian 1.0\nelement vertex 10000000000000\n{xyz}"),
+            format!(
+                "format binary_little_endian 1.0\nelement junk 1000000000000000\nelement vertex 1\n{xyz}"
+            ),
+        ];
+        for header in headers {
+            let text = format!("ply\n{header}end_header\n0 0 0\n");
+            let started = std::time::Instant::now();
+            let e = parse(text.as_bytes()).unwrap_err().to_string();
+            assert!(e.contains("more than the limit"), "{header}: {e}");
+            assert!(started.elapsed().as_secs() < 1, "{header}");
+        }
+        // Within the limit but unbacked: one line (or 12 bytes) per vertex is missing.
+        for format in ["ascii", "binary_little_endian"] {
+            let text = format!(
+                "ply\nformat {format} 1.0\nelement vertex 19999999\n{xyz}end_header\n0 0 0\n"
+            );
+            let e = parse(text.as_bytes()).unwrap_err().to_string();
+            assert!(e.contains("truncated"), "{format}: {e}");
+        }
+        // An unused element with no properties costs nothing per entry and is read past.
+        let text = format!(
+            "ply\nformat binary_little_endian 1.0\nelement junk 1000\nelement vertex 1\n{xyz}end_header\n"
+        );
+        let mut bytes = text.into_bytes();
+        bytes.extend([0u8; 12]);
+        assert_eq!(parse(&bytes).unwrap().len(), 1);
     }
 
     #[test]

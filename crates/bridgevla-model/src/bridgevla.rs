@@ -159,7 +159,8 @@ impl BridgeVla {
     pub fn save(&self, params: &LoadedParams, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
         let cfg = dir.join("config.json");
-        std::fs::write(&cfg, self.config.to_json()).map_err(|e| ModelError::io(&cfg, e))?;
+        bridgevla_geom::atomic::write(&cfg, self.config.to_json().as_bytes())
+            .map_err(|e| ModelError::io(&cfg, e))?;
         params.save(&dir.join("model.safetensors"))
     }
 

@@ -112,7 +112,8 @@ pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::
     let config = preset(name)?;
     std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
     let config_path = dir.join("config.json");
-    std::fs::write(&config_path, config.to_json()).map_err(|e| ModelError::io(&config_path, e))?;
+    bridgevla_geom::atomic::write(&config_path, config.to_json().as_bytes())
+        .map_err(|e| ModelError::io(&config_path, e))?;
     let mut written = vec![config_path];
     if config.image_token_index == BYTE_IMAGE {
         let tok_path = dir.join("tokenizer.json");

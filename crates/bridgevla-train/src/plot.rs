@@ -142,7 +142,7 @@ impl Canvas {
     }
 
     fn save(self, path: &Path) -> Result<()> {
-        self.img.save(path).map_err(|e| TrainError::image(path, e))
+        bridgevla_data::picture::save_rgb(path, &self.img).map_err(|e| TrainError::image(path, e))
     }
 }
 
@@ -343,7 +343,7 @@ pub fn views_with_heatmaps(path: &Path, title: &str, rows: &[PassPanels]) -> Res
         TEXT_SCALE,
         TARGET,
     );
-    img.save(path).map_err(|e| TrainError::image(path, e))
+    bridgevla_data::picture::save_rgb(path, &img).map_err(|e| TrainError::image(path, e))
 }
 
 /// One view, scaled up, with its map blended in red (opacity = value / the map's peak).

@@ -29,7 +29,8 @@ fn keep_freed_memory() {
 /// Writes `value` as pretty JSON (and a final newline) to `path`.
 fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
     use anyhow::Context;
-    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    bridgevla_geom::atomic::write(path, text.as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))
 }
 

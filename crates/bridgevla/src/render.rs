@@ -2,7 +2,7 @@
 //! orthographic views the model sees, written as PNG files.
 
 use anyhow::{Context, Result, bail};
-use bridgevla_geom::{Bounds, PointCloud, Renderer, Vec3, ViewImage, World, example, ply};
+use bridgevla_geom::{Bounds, PointCloud, Renderer, Vec3, ViewImage, World, example, limits, ply};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
@@ -24,12 +24,12 @@ pub struct RenderArgs {
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
     /// Workspace box `x0,y0,z0,x1,y1,z1` in metres; points outside are dropped. Default: RLBench's.
-    #[arg(long, value_name = "X0,Y0,Z0,X1,Y1,Z1", value_parser = parse_bounds)]
+    #[arg(long, value_name = "X0,Y0,Z0,X1,Y1,Z1", value_parser = parse_bounds, allow_hyphen_values = true)]
     bounds: Option<Bounds>,
-    /// View size in pixels.
-    #[arg(long, default_value_t = 224, value_parser = clap::value_parser!(u32).range(8..=4096))]
+    /// View size in pixels (8 to 1024).
+    #[arg(long, default_value_t = 224, value_parser = clap::value_parser!(u32).range(8..=limits::MAX_VIEW_SIZE as i64))]
     size: u32,
-    /// Splat radius in cube units (0 draws bare points).
+    /// Splat radius in cube units (0 draws bare points; at most 12 pixels of the view).
     #[arg(long, default_value_t = Renderer::SPLAT_RADIUS)]
     splat_radius: f32,
 }
@@ -61,6 +61,16 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         bail!(
             "--splat-radius must be a non-negative number, got {}",
             args.splat_radius
+        );
+    }
+    let pixels = args.splat_radius * args.size as f32 / 2.0;
+    if pixels > limits::MAX_SPLAT_PIXELS {
+        bail!(
+            "--splat-radius {} is {pixels:.1} pixels at --size {}, more than the limit of {} \
+             (a render would take seconds to minutes)",
+            args.splat_radius,
+            args.size,
+            limits::MAX_SPLAT_PIXELS
         );
     }
     let bounds = args.bounds.unwrap_or(Bounds::RLBENCH);
@@ -160,7 +170,7 @@ fn to_image(view: &ViewImage, bytes: Vec<u8>) -> Result<image::RgbImage> {
 }
 
 fn save(path: &Path, img: &image::RgbImage) -> Result<()> {
-    img.save(path)
+    bridgevla_data::picture::save_rgb(path, img)
         .with_context(|| format!("cannot write {}", path.display()))
 }
 

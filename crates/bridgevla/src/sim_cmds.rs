@@ -155,6 +155,8 @@ pub struct ShowArgs {
 }
 
 pub fn run_show(args: &ShowArgs) -> Result<()> {
+    bridgevla_data::picture::format_of(&args.out)
+        .with_context(|| format!("cannot write a picture to {}", args.out.display()))?;
     let episode = bridgevla_data::read_episode(&args.episode)?;
     let keys = bridgevla_data::keyframes(&episode.motion());
     let rows: Vec<usize> = std::iter::once(0).chain(keys.iter().copied()).collect();
@@ -185,8 +187,7 @@ pub fn run_show(args: &ShowArgs) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    sheet
-        .save(&args.out)
+    bridgevla_data::picture::save_rgb(&args.out, &sheet)
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     println!(
         "{} ({}, variation {}: {:?}): {} frames, keyframes {keys:?}",
