@@ -1,11 +1,11 @@
 //! Expert demonstrations to disk: parallel over episodes, resumable, with a per-task report.
 
-use crate::Result;
 use crate::env::record_expert;
 use crate::tasks::Task;
+use crate::{Result, SimError};
 use bridgevla_data::{Episode, write_episode};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -49,6 +49,22 @@ pub fn episode_seed(seed: u64, task: &str, index: usize) -> u64 {
         ^ (index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9)
 }
 
+/// Refuses 0 episodes, and counts and sizes over [`bridgevla_geom::limits`], naming the flag.
+fn check_sizes(episodes: usize, image_size: usize) -> Result<()> {
+    use bridgevla_geom::limits;
+    if episodes == 0 {
+        return Err(SimError::Config("--episodes must be at least 1".into()));
+    }
+    limits::check("--episodes", episodes, limits::MAX_EPISODES).map_err(SimError::Config)?;
+    limits::check("--image-size", image_size, limits::MAX_CAMERA_SIZE).map_err(SimError::Config)?;
+    if image_size < 8 {
+        return Err(SimError::Config(format!(
+            "--image-size must be at least 8, got {image_size}"
+        )));
+    }
+    Ok(())
+}
+
 /// Records episode `index` of `task` under `out` (RLBench layout): variation
 /// `index % variations`, seed [`episode_seed`]. An episode already on disk (its
 /// `episode.json` is written last, atomically) is kept, so an interrupted run resumes.
@@ -85,22 +101,70 @@ pub fn generate_episode(
     }
 }
 
+/// What a demo folder was recorded with (`<out>/gen.json`): episodes of another seed or
+/// camera size are never mixed into it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GenSettings {
+    pub seed: u64,
+    pub image_size: usize,
+}
+
+impl GenSettings {
+    /// Records these settings in `out`, or checks them against those recorded there.
+    pub fn claim(&self, out: &Path) -> Result<()> {
+        let path = out.join("gen.json");
+        let io = |source| SimError::Io {
+            path: path.clone(),
+            source,
+        };
+        if !path.is_file() {
+            let text = serde_json::to_string_pretty(self).unwrap_or_default();
+            return bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(io);
+        }
+        let text = std::fs::read_to_string(&path).map_err(io)?;
+        let stored: GenSettings = serde_json::from_str(&text)
+            .map_err(|e| SimError::Config(format!("{} is not a gen.json: {e}", path.display())))?;
+        for (flag, was, now) in [
+            ("--seed", stored.seed, self.seed),
+            (
+                "--image-size",
+                stored.image_size as u64,
+                self.image_size as u64,
+            ),
+        ] {
+            if was != now {
+                return Err(SimError::Config(format!(
+                    "{} was recorded with {flag} {was}, not {now}; choose another --out \
+                     (one folder of two recordings is a dataset neither command reproduces)",
+                    out.display()
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Records `episodes` demos of every task in `tasks`, episodes in parallel on the
 /// rayon pool. `progress` is called once per finished episode.
 pub fn generate(
     tasks: &[&'static dyn Task],
     episodes: usize,
-    seed: u64,
-    camera_size: usize,
+    settings: &GenSettings,
     out: &Path,
     progress: &(dyn Fn(&str, &EpisodeOutcome) + Sync),
 ) -> Result<GenReport> {
-    let jobs: Vec<(usize, usize)> = (0..tasks.len())
-        .flat_map(|t| (0..episodes).map(move |e| (t, e)))
-        .collect();
-    let outcomes: Vec<(usize, EpisodeOutcome, f64)> = jobs
-        .par_iter()
-        .map(|&(t, e)| {
+    check_sizes(episodes, settings.image_size)?;
+    std::fs::create_dir_all(out).map_err(|source| SimError::Io {
+        path: out.to_path_buf(),
+        source,
+    })?;
+    settings.claim(out)?;
+    let (seed, camera_size) = (settings.seed, settings.image_size);
+    // Episodes are numbered, not listed: nothing is built per episode before it runs.
+    let outcomes: Vec<(usize, EpisodeOutcome, f64)> = (0..tasks.len() * episodes)
+        .into_par_iter()
+        .map(|i| {
+            let (t, e) = (i / episodes, i % episodes);
             let started = std::time::Instant::now();
             let outcome = generate_episode(tasks[t], e, seed, camera_size, out)?;
             progress(tasks[t].name(), &outcome);

@@ -11,4 +11,10 @@ pub enum SimError {
     Task(String),
     #[error(transparent)]
     Data(#[from] bridgevla_data::DataError),
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
 }

@@ -5,7 +5,7 @@
 use crate::plot::PassPanels;
 use crate::policy::{Policy, Prediction};
 use crate::{Result, TrainError};
-use bridgevla_geom::{WorldPoint, Zoom};
+use bridgevla_geom::{WorldPoint, Zoom, limits};
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::{Action, Env, Task};
 use rand::SeedableRng;
@@ -124,6 +124,20 @@ fn picture(path: &Path, task: &str, policy: &Policy, first: &FirstPrediction) ->
     crate::plot::views_with_heatmaps(path, &title, &rows)
 }
 
+/// Refuses episode and seed counts of 0 or over [`limits::MAX_EPISODES`], and cameras
+/// over [`limits::MAX_CAMERA_SIZE`], naming the flag.
+fn check_counts(episodes: usize, seeds: usize, camera_size: usize) -> Result<()> {
+    limits::check("--image-size", camera_size, limits::MAX_CAMERA_SIZE)
+        .map_err(TrainError::Invalid)?;
+    for (flag, n) in [("--episodes", episodes), ("--seeds", seeds)] {
+        if n == 0 {
+            return Err(TrainError::Invalid(format!("{flag} must be at least 1")));
+        }
+        limits::check(flag, n, limits::MAX_EPISODES).map_err(TrainError::Invalid)?;
+    }
+    Ok(())
+}
+
 /// Evaluates `agent` on `tasks`. Writes `<task>.png` (views and heatmaps of the first
 /// prediction of the first episode) into `pictures` for a model agent.
 pub fn evaluate(
@@ -135,17 +149,13 @@ pub fn evaluate(
     pictures: Option<&Path>,
     progress: &(dyn Fn() + Sync),
 ) -> Result<EvalReport> {
-    if episodes == 0 || seeds == 0 {
-        return Err(TrainError::Invalid(format!(
-            "episodes ({episodes}) and seeds ({seeds}) must be at least 1"
-        )));
-    }
-    let jobs: Vec<(usize, usize, usize)> = (0..tasks.len())
-        .flat_map(|t| (0..seeds).flat_map(move |s| (0..episodes).map(move |e| (t, s, e))))
-        .collect();
-    let outcomes: Vec<(usize, usize, bool)> = jobs
-        .par_iter()
-        .map(|&(t, s, e)| {
+    check_counts(episodes, seeds, camera_size)?;
+    // Episodes are numbered, not listed: nothing is built per episode before it runs.
+    let total = tasks.len() * seeds * episodes;
+    let wins = (0..total)
+        .into_par_iter()
+        .map(|i| {
+            let (t, s, e) = (i / (seeds * episodes), i / episodes % seeds, i % episodes);
             let task = tasks[t];
             let variation = (e + s * episodes) % task.variations();
             let mut first = None;
@@ -157,19 +167,25 @@ pub fn evaluate(
                 picture(&path, task.name(), policy, &first)?;
             }
             progress();
-            Ok((t, s, ok))
+            Ok((t * seeds + s, ok))
         })
-        .collect::<Result<_>>()?;
+        .try_fold(
+            || vec![0usize; tasks.len() * seeds],
+            |mut wins, outcome: Result<(usize, bool)>| -> Result<Vec<usize>> {
+                let (slot, ok) = outcome?;
+                wins[slot] += usize::from(ok);
+                Ok(wins)
+            },
+        )
+        .try_reduce(
+            || vec![0usize; tasks.len() * seeds],
+            |a, b| -> Result<Vec<usize>> { Ok(a.iter().zip(&b).map(|(x, y)| x + y).collect()) },
+        )?;
     let mut tasks_out = BTreeMap::new();
     for (t, task) in tasks.iter().enumerate() {
-        let per_seed: Vec<f64> = (0..seeds)
-            .map(|s| {
-                let wins = outcomes
-                    .iter()
-                    .filter(|o| o.0 == t && o.1 == s && o.2)
-                    .count();
-                wins as f64 / episodes as f64
-            })
+        let per_seed: Vec<f64> = wins[t * seeds..(t + 1) * seeds]
+            .iter()
+            .map(|&w| w as f64 / episodes as f64)
             .collect();
         let mean = per_seed.iter().sum::<f64>() / seeds as f64;
         let var = per_seed.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / seeds as f64;

@@ -2,7 +2,7 @@
 
 use bridgevla_model::BridgeVla;
 use bridgevla_model::TranslationHead;
-use bridgevla_sim::demos::generate;
+use bridgevla_sim::demos::{GenSettings, generate};
 use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, evaluate};
@@ -31,6 +31,14 @@ fn run_on() -> Quiet {
     }
 }
 
+/// The demos of these tests: seed 0, 32-pixel cameras.
+fn small_cameras() -> GenSettings {
+    GenSettings {
+        seed: 0,
+        image_size: 32,
+    }
+}
+
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("bridgevla-e2e-{}-{name}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
@@ -55,7 +63,7 @@ fn train_checkpoint_resume_evaluate() {
     let data = temp("data");
     let tasks = ["push_buttons", "stack_blocks"];
     let list: Vec<_> = tasks.iter().map(|t| task_by_name(t).unwrap()).collect();
-    let report = generate(&list, 2, 0, 32, &data, &|_, _| {}).unwrap();
+    let report = generate(&list, 2, &small_cameras(), &data, &|_, _| {}).unwrap();
     assert!(report.tasks.values().all(|t| t.expert_success == 2));
 
     let mut cfg = TrainConfig::new(data.clone(), tasks.map(String::from).to_vec(), "tiny");
@@ -172,7 +180,7 @@ fn regression_ablation_trains_and_acts() {
 
     let data = temp("reg-data");
     let list = [task_by_name("push_buttons").unwrap()];
-    generate(&list, 1, 0, 32, &data, &|_, _| {}).unwrap();
+    generate(&list, 1, &small_cameras(), &data, &|_, _| {}).unwrap();
     let mut cfg = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
     cfg.steps = 3;
     cfg.batch = 2;
@@ -223,7 +231,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
 
     let data = temp("grounded-data");
     let list = [task_by_name("push_buttons").unwrap()];
-    generate(&list, 1, 0, 32, &data, &|_, _| {}).unwrap();
+    generate(&list, 1, &small_cameras(), &data, &|_, _| {}).unwrap();
     let mut stage2 = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
     stage2.init = Some(pre.clone());
     let start = Learner::new(&stage2, &Device::Cpu).unwrap();

@@ -81,11 +81,6 @@ pub struct GenArgs {
 
 pub fn run_gen(args: &GenArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
-    if args.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
     let total = (tasks.len() * args.episodes) as u64;
     let bar = ProgressBar::new(total).with_style(
         ProgressStyle::with_template(
@@ -97,8 +92,10 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
     let report = demos::generate(
         &tasks,
         args.episodes,
-        args.seed,
-        args.image_size,
+        &demos::GenSettings {
+            seed: args.seed,
+            image_size: args.image_size,
+        },
         &args.out,
         &|task, outcome| {
             if let EpisodeOutcome::Failed(reason) = outcome {

@@ -551,7 +551,16 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     );
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
     pb.set_length((tasks.len() * args.demos) as u64);
-    let report = demos::generate(&tasks, args.demos, 0, 128, &cfg.data, &|_, _| pb.inc(1))?;
+    let report = demos::generate(
+        &tasks,
+        args.demos,
+        &demos::GenSettings {
+            seed: 0,
+            image_size: 128,
+        },
+        &cfg.data,
+        &|_, _| pb.inc(1),
+    )?;
     pb.finish_and_clear();
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
