@@ -293,7 +293,83 @@ pub struct LazyEpisode {
     cameras: Vec<Vec<Camera>>,
 }
 
+/// What an episode must have before any frame is read: frames (and not too many),
+/// cameras, instructions, and sane image sizes and depth ranges.
+fn check_meta(meta: &EpisodeMeta) -> std::result::Result<(), String> {
+    use bridgevla_geom::limits;
+    if meta.frames.is_empty() {
+        return Err("the episode has no frames".into());
+    }
+    limits::check(
+        "the number of frames",
+        meta.frames.len(),
+        limits::MAX_FRAMES,
+    )?;
+    if meta.cameras.is_empty() {
+        return Err("the episode names no cameras".into());
+    }
+    if meta.instructions.iter().all(|i| i.trim().is_empty()) {
+        return Err("the episode has no instructions".into());
+    }
+    for (i, f) in meta.frames.iter().enumerate() {
+        for (name, c) in meta.cameras.iter().zip(&f.cameras) {
+            let side = c.width.max(c.height);
+            if c.width == 0 || c.height == 0 || side > limits::MAX_IMAGE_SIDE {
+                return Err(format!(
+                    "frame {i} camera {name}: {}x{} images (each side must be 1 to {})",
+                    c.width,
+                    c.height,
+                    limits::MAX_IMAGE_SIDE
+                ));
+            }
+            if !(c.near.is_finite() && c.far.is_finite() && 0.0 <= c.near && c.near < c.far) {
+                return Err(format!(
+                    "frame {i} camera {name}: depth range near {} far {} (need 0 <= near < far)",
+                    c.near, c.far
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Checks that a PNG exists with the size `episode.json` gives, reading its header only.
+fn check_png(path: &Path, w: usize, h: usize) -> Result<()> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| io_err(path, e))?
+        .with_guessed_format()
+        .map_err(|e| io_err(path, e))?;
+    let (pw, ph) = reader.into_dimensions().map_err(|e| image_err(path, e))?;
+    if (pw as usize, ph as usize) != (w, h) {
+        return Err(DataError::Inconsistent {
+            path: path.to_path_buf(),
+            message: format!("image is {pw}x{ph}, episode.json says {w}x{h}"),
+        });
+    }
+    Ok(())
+}
+
 impl LazyEpisode {
+    /// Images on disk: three per camera and frame (RGB, depth, mask).
+    pub fn image_count(&self) -> usize {
+        3 * self.len() * self.episode.camera_names.len()
+    }
+
+    /// Checks every image of every frame (that it exists and its header gives the
+    /// recorded size) without decoding it: a corrupt or missing frame is found before
+    /// training starts, not hours in.
+    pub fn verify(&self) -> Result<()> {
+        for (i, cams) in self.cameras.iter().enumerate() {
+            for (name, camera) in self.episode.camera_names.iter().zip(cams) {
+                for kind in ["rgb", "depth", "mask"] {
+                    let path = self.dir.join(format!("{name}_{kind}/{i}.png"));
+                    check_png(&path, camera.width, camera.height)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Reads and checks `episode.json` in `dir`.
     pub fn open(dir: &Path) -> Result<Self> {
         let path = dir.join("episode.json");
@@ -313,6 +389,7 @@ impl LazyEpisode {
             path: path.clone(),
             message,
         };
+        check_meta(&meta).map_err(bad)?;
         let mut frames = Vec::with_capacity(meta.frames.len());
         let mut cameras = Vec::with_capacity(meta.frames.len());
         for (i, f) in meta.frames.iter().enumerate() {
@@ -567,6 +644,61 @@ mod tests {
             .unwrap();
         let e = read_episode(&dir).unwrap_err().to_string();
         assert!(e.contains("3x3") && e.contains("8x6"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn episodes_missing_what_every_reader_needs_are_refused_naming_the_file() {
+        let ep = episode();
+        let dir = temp("empty");
+        std::fs::create_dir_all(&dir).unwrap();
+        write_episode(&dir, &ep).unwrap();
+        let json = std::fs::read_to_string(dir.join("episode.json")).unwrap();
+        let good: serde_json::Value = serde_json::from_str(&json).unwrap();
+        type Edit = fn(&mut serde_json::Value);
+        let edits: [(Edit, &str); 5] = [
+            (|v| v["frames"] = serde_json::json!([]), "no frames"),
+            (|v| v["cameras"] = serde_json::json!([]), "names no cameras"),
+            (
+                |v| v["instructions"] = serde_json::json!([]),
+                "no instructions",
+            ),
+            (
+                |v| v["frames"][0]["cameras"][0]["width"] = 0.into(),
+                "0x6 images",
+            ),
+            (
+                |v| v["frames"][1]["cameras"][0]["far"] = (-1.0).into(),
+                "near < far",
+            ),
+        ];
+        for (edit, expect) in edits {
+            let mut bad = good.clone();
+            edit(&mut bad);
+            std::fs::write(dir.join("episode.json"), bad.to_string()).unwrap();
+            let e = LazyEpisode::open(&dir).unwrap_err().to_string();
+            assert!(
+                e.contains(expect) && e.contains("episode.json"),
+                "{expect}: {e}"
+            );
+        }
+        // More frames than images: open reads no image, verify finds the missing one.
+        let mut more = good.clone();
+        let frame = more["frames"][0].clone();
+        more["frames"].as_array_mut().unwrap().push(frame);
+        std::fs::write(dir.join("episode.json"), more.to_string()).unwrap();
+        let lazy = LazyEpisode::open(&dir).unwrap();
+        let e = lazy.verify().unwrap_err().to_string();
+        assert!(e.contains("front_rgb/3.png"), "{e}");
+        std::fs::write(dir.join("episode.json"), &json).unwrap();
+        assert!(LazyEpisode::open(&dir).unwrap().verify().is_ok());
+        std::fs::write(dir.join("front_mask/2.png"), b"not a png").unwrap();
+        let e = LazyEpisode::open(&dir)
+            .unwrap()
+            .verify()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("front_mask/2.png"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

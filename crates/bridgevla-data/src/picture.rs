@@ -37,17 +37,16 @@ mod tests {
         let dir = std::env::temp_dir().join("bridgevla-picture");
         std::fs::create_dir_all(&dir).unwrap();
         let img = RgbImage::from_pixel(4, 3, image::Rgb([9, 8, 7]));
-        for name in ["k.xyz", "k"] {
+        // This build writes PNG only (the image crate's "png" feature).
+        for name in ["k.xyz", "k", "k.jpg"] {
             let path = dir.join(name);
             std::fs::write(&path, b"precious").unwrap();
             assert!(save_rgb(&path, &img).is_err(), "{name}");
             assert_eq!(std::fs::read(&path).unwrap(), b"precious", "{name}");
         }
-        for name in ["k.png", "k.jpg"] {
-            let path = dir.join(name);
-            save_rgb(&path, &img).unwrap();
-            assert_eq!(image::open(&path).unwrap().width(), 4, "{name}");
-        }
+        let path = dir.join("k.png");
+        save_rgb(&path, &img).unwrap();
+        assert_eq!(image::open(&path).unwrap().width(), 4);
         std::fs::remove_dir_all(dir).ok();
     }
 }

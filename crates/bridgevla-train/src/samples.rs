@@ -121,6 +121,24 @@ impl Dataset {
         })
     }
 
+    /// Checks every image of every episode ([`LazyEpisode::verify`]), in parallel, and
+    /// returns how many were checked: a corrupt frame fails a run before its first step.
+    pub fn verify(&self) -> Result<usize> {
+        use rayon::prelude::*;
+        self.episodes.par_iter().try_for_each(|e| e.verify())?;
+        Ok(self.episodes.iter().map(LazyEpisode::image_count).sum())
+    }
+
+    /// The episodes, in task order.
+    pub fn episodes(&self) -> &[LazyEpisode] {
+        &self.episodes
+    }
+
+    /// Number of training pairs (observation, keyframe).
+    pub fn pairs(&self) -> usize {
+        self.pairs.len()
+    }
+
     /// Number of episodes per task.
     pub fn episodes_per_task(&self) -> Vec<usize> {
         let mut counts = vec![0; self.tasks.len()];

@@ -46,7 +46,11 @@ pub fn train(
     let json = serde_json::to_string_pretty(cfg).map_err(|e| TrainError::json(&cfg_path, e))?;
     bridgevla_geom::atomic::write(&cfg_path, json.as_bytes())?;
     let demos = match cfg.stage {
-        Stage::Actions => Some(Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?),
+        Stage::Actions => {
+            let demos = Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?;
+            demos.verify()?;
+            Some(demos)
+        }
         Stage::Grounding => None,
     };
     let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;

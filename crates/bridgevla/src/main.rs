@@ -1,6 +1,7 @@
 //! `bridgevla`: the one command-line program of the project.
 
 mod bench_cmd;
+mod data_cmds;
 mod model_cmds;
 mod render;
 mod sim_cmds;
@@ -53,6 +54,8 @@ enum Command {
     Tasks(sim_cmds::TasksArgs),
     /// Record scripted-expert demonstrations in the RLBench episode layout.
     Gen(sim_cmds::GenArgs),
+    /// Read every episode file and image header of a dataset, as `train` does before step 1.
+    Check(data_cmds::CheckArgs),
     /// Draw a contact sheet of an episode's cameras at every keyframe.
     Show(sim_cmds::ShowArgs),
     /// Stage 1: pre-train the heatmap grounding on generated labelled scenes ("the red block").
@@ -87,6 +90,7 @@ fn main() -> std::process::ExitCode {
         Command::Quickstart(args) => train_cmds::run_quickstart(&args),
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),
+        Command::Check(args) => data_cmds::run_check(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
