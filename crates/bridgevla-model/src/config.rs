@@ -434,6 +434,57 @@ impl PaliGemmaConfig {
         Self::default()
     }
 
+    /// The first size in which `other`'s network differs from this one's
+    /// ("text hidden_size 256, not 512"), or `None` when their weights have the same shapes.
+    pub fn architecture_differs(&self, other: &Self) -> Option<String> {
+        let (v, w, t, u) = (&self.vision, &other.vision, &self.text, &other.text);
+        [
+            ("vision hidden_size", v.hidden_size, w.hidden_size),
+            (
+                "vision intermediate_size",
+                v.intermediate_size,
+                w.intermediate_size,
+            ),
+            (
+                "vision num_hidden_layers",
+                v.num_hidden_layers,
+                w.num_hidden_layers,
+            ),
+            ("vision image_size", v.image_size, w.image_size),
+            ("vision patch_size", v.patch_size, w.patch_size),
+            ("text hidden_size", t.hidden_size, u.hidden_size),
+            (
+                "text intermediate_size",
+                t.intermediate_size,
+                u.intermediate_size,
+            ),
+            (
+                "text num_hidden_layers",
+                t.num_hidden_layers,
+                u.num_hidden_layers,
+            ),
+            (
+                "text num_attention_heads",
+                t.num_attention_heads,
+                u.num_attention_heads,
+            ),
+            ("text vocab_size", t.vocab_size, u.vocab_size),
+            (
+                "head_hidden[0]",
+                self.bridgevla.head_hidden[0],
+                other.bridgevla.head_hidden[0],
+            ),
+            (
+                "head_hidden[1]",
+                self.bridgevla.head_hidden[1],
+                other.bridgevla.head_hidden[1],
+            ),
+        ]
+        .into_iter()
+        .find(|(_, a, b)| a != b)
+        .map(|(name, a, b)| format!("{name} {b}, not {a}"))
+    }
+
     /// Parses `config.json` text; left-out fields take transformers' defaults for
     /// PaliGemma. An error names the field (`text_config.hidden_size`) and the problem.
     pub fn from_json(text: &str) -> Result<Self> {

@@ -106,6 +106,20 @@ impl Weights {
                 }
             })?;
             for (name, t) in loaded {
+                // Weights are floating point; an integer tensor is not a weight of ours
+                // (converting it would load a silent wrong answer).
+                if !matches!(
+                    t.dtype(),
+                    DType::F32 | DType::F16 | DType::BF16 | DType::F64
+                ) {
+                    return Err(ModelError::Checkpoint {
+                        path: file.clone(),
+                        message: format!(
+                            "tensor {name} is {:?}; weights must be F32, F16, BF16 or F64",
+                            t.dtype()
+                        ),
+                    });
+                }
                 tensors.insert(canonical_name(&name), t.to_dtype(DType::F32)?);
             }
         }
@@ -380,5 +394,23 @@ mod tests {
         let p = w.finish().unwrap();
         assert_eq!(p.trainable.len(), 1);
         assert_eq!(p.all.len(), 2);
+    }
+
+    #[test]
+    fn integer_tensors_are_refused_not_converted() {
+        let dev = Device::Cpu;
+        let dir = std::env::temp_dir().join(format!("bridgevla-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let map = HashMap::from([
+            ("a".to_string(), Tensor::ones(3, DType::F32, &dev).unwrap()),
+            ("b".to_string(), Tensor::ones(3, DType::U32, &dev).unwrap()),
+        ]);
+        candle_core::safetensors::save(&map, dir.join("model.safetensors")).unwrap();
+        let e = Weights::from_dir(&dir, &dev).unwrap_err().to_string();
+        assert!(
+            e.contains("tensor b is U32") && e.contains("model.safetensors"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(dir).ok();
     }
 }

@@ -43,6 +43,14 @@ impl Learner {
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
     let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    // The run records its preset: it must be what the weights are.
+    if let Some(diff) = preset::preset(&cfg.preset)?.architecture_differs(model.config()) {
+        return Err(TrainError::Invalid(format!(
+            "{} is not a --preset {} model ({diff}); pass the --preset it was trained with",
+            dir.display(),
+            cfg.preset
+        )));
+    }
     if model.config().bridgevla.translation != cfg.translation {
         return Err(TrainError::Invalid(format!(
             "{} has a {:?} translation head, the run asks for {:?}",

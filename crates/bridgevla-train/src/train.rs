@@ -416,4 +416,22 @@ mod tests {
         let err = open_learner(&run, &cfg, false, &device).err().unwrap();
         assert!(err.to_string().contains("pass --resume"), "{err}");
     }
+
+    #[test]
+    fn init_from_weights_of_another_preset_is_refused() {
+        let device = Device::Cpu;
+        let stage1 = temp("init-tiny");
+        save_checkpoint(&stage1, &Learner::new(&tiny(), &device).unwrap()).unwrap();
+        let cfg = TrainConfig {
+            init: Some(stage1.clone()),
+            ..TrainConfig::grounding("small")
+        };
+        let err = fresh(&cfg, &device).err().unwrap().to_string();
+        assert!(err.contains("is not a --preset small model"), "{err}");
+        let cfg = TrainConfig {
+            init: Some(stage1),
+            ..tiny()
+        };
+        assert!(fresh(&cfg, &device).is_ok());
+    }
 }
