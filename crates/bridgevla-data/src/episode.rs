@@ -350,6 +350,11 @@ fn check_png(path: &Path, w: usize, h: usize) -> Result<()> {
 }
 
 impl LazyEpisode {
+    /// The cameras of frame `i` (size, intrinsics, extrinsics), without reading an image.
+    pub fn camera_models(&self, i: usize) -> Option<&[Camera]> {
+        self.cameras.get(i).map(Vec::as_slice)
+    }
+
     /// Images on disk: three per camera and frame (RGB, depth, mask).
     pub fn image_count(&self) -> usize {
         3 * self.len() * self.episode.camera_names.len()

@@ -175,6 +175,11 @@ impl BridgeVla {
         self.config.bridgevla.gripper_state_prompt = on;
     }
 
+    /// Records what the policy is trained on ([`crate::TrainedOn`]), saved with it.
+    pub fn set_trained_on(&mut self, trained_on: crate::TrainedOn) {
+        self.config.bridgevla.trained_on = Some(trained_on);
+    }
+
     pub fn backbone(&self) -> &PaliGemma {
         &self.backbone
     }

@@ -206,6 +206,22 @@ pub struct BridgeVlaConfig {
     /// views. A small model trained on ten demos does not: with a block in the gripper it
     /// goes back for the block, and the held block is a few pixels in 112-px views.
     pub gripper_state_prompt: bool,
+    /// What the policy was trained to see, written by training (absent from a config
+    /// that was never trained here): deployment and evaluation use it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trained_on: Option<TrainedOn>,
+}
+
+/// The observations a policy was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainedOn {
+    /// The workspace box `[x0, y0, z0, x1, y1, z1]` in metres, base frame: what the
+    /// views show.
+    pub bounds: [f32; 6],
+    /// The cameras of the demos, by name.
+    pub cameras: Vec<String>,
+    /// Their image side in pixels.
+    pub camera_size: usize,
 }
 
 /// The prompt for `instruction` when the gripper is open (`gripper_open`) or closed,
@@ -270,6 +286,7 @@ impl Default for BridgeVlaConfig {
             translation: TranslationHead::Heatmap,
             text_attention_bias: 0.0,
             gripper_state_prompt: false,
+            trained_on: None,
         }
     }
 }

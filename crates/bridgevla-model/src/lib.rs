@@ -25,7 +25,8 @@ pub mod weights;
 
 pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs, Translation};
 pub use config::{
-    BridgeVlaConfig, PaliGemmaConfig, TextConfig, TranslationHead, VisionConfig, prompt_text,
+    BridgeVlaConfig, PaliGemmaConfig, TextConfig, TrainedOn, TranslationHead, VisionConfig,
+    prompt_text,
 };
 pub use error::ModelError;
 pub use nn::max_abs_diff;

@@ -10,7 +10,7 @@ use crate::samples::Sample;
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
     Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, Renderer, RigidAugmentation,
-    RotationBins, ViewImage, World, WorldPoint, Zoom,
+    RotationBins, Vec3, ViewImage, World, WorldPoint, Zoom,
 };
 use bridgevla_model::{BridgeVlaConfig, PaliGemma, PaliGemmaConfig, PromptTokenizer, prompt_text};
 use candle_core::{Device, Tensor};
@@ -58,9 +58,17 @@ impl Preparer {
         tokenizer: PromptTokenizer,
         device: &Device,
     ) -> Result<Self> {
+        // A trained policy's workspace is the one it was trained with.
+        let bounds = match &config.bridgevla.trained_on {
+            Some(t) => {
+                let [x0, y0, z0, x1, y1, z1] = t.bounds;
+                Bounds::new(Vec3::new(x0, y0, z0), Vec3::new(x1, y1, z1))?
+            }
+            None => Bounds::RLBENCH,
+        };
         Ok(Self {
             renderer: Renderer::new(config.vision.image_size),
-            bounds: Bounds::RLBENCH,
+            bounds,
             augmentation: RigidAugmentation::default(),
             bins: RotationBins::new(config.bridgevla.rotation_bins)?,
             tokenizer,

@@ -15,6 +15,8 @@ use crate::run::{append_line, open_checkpoint, plot, save_checkpoint, write_line
 use crate::samples::Dataset;
 use crate::validate::{GROUNDING_SERIES, grounding_accuracy};
 use crate::{Result, TrainError};
+use bridgevla_geom::Bounds;
+use bridgevla_model::TrainedOn;
 use candle_core::Device;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -53,6 +55,7 @@ pub fn train(
         }
         Stage::Grounding => None,
     };
+    state.model.set_trained_on(trained_on(cfg, demos.as_ref()));
     let prep = Preparer::new(state.model.config(), state.tokenizer.clone(), device)?;
     let mut log = RunLog::open(run, cfg, state.step)?;
     progress.start(state.step, cfg.steps);
@@ -89,6 +92,30 @@ pub fn train(
         Ok::<(), TrainError>(())
     })?;
     Ok(log.metrics)
+}
+
+/// What the run's policy sees: the benchmark's workspace and the cameras of its demos
+/// (of the generated scenes, in stage 1).
+fn trained_on(cfg: &TrainConfig, demos: Option<&Dataset>) -> TrainedOn {
+    let (min, max) = (Bounds::RLBENCH.min(), Bounds::RLBENCH.max());
+    let first = demos.and_then(|d| d.episodes().first());
+    let (cameras, camera_size) = match (cfg.stage, first) {
+        (Stage::Actions, Some(e)) => (
+            e.episode.camera_names.clone(),
+            e.camera_models(0)
+                .and_then(|c| c.first())
+                .map_or(0, |c| c.width),
+        ),
+        _ => (
+            bridgevla_sim::CAMERA_NAMES.map(String::from).to_vec(),
+            GROUNDING_CAMERA_SIZE,
+        ),
+    };
+    TrainedOn {
+        bounds: [min.x, min.y, min.z, max.x, max.y, max.z],
+        cameras,
+        camera_size,
+    }
 }
 
 /// The learner a run starts from: its last checkpoint when resuming one (under the config

@@ -21,7 +21,7 @@ pub struct BenchArgs {
     #[arg(long, default_value = "small")]
     preset: String,
     /// Timed calls (after 3 warm-up calls).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = crate::positive)]
     calls: usize,
     /// Task whose first observation is used.
     #[arg(long, default_value = "open_drawer")]
@@ -36,7 +36,7 @@ pub struct BenchArgs {
     #[arg(long)]
     training: bool,
     /// Samples per training batch (`--training`).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = crate::positive)]
     batch: usize,
 }
 

@@ -7,7 +7,7 @@ mod render;
 mod sim_cmds;
 mod train_cmds;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 // candle allocates a fresh tensor per op: mimalloc is measurably faster than glibc's malloc.
 #[global_allocator]
@@ -25,6 +25,15 @@ fn keep_freed_memory() {
     // SAFETY: sets a process-wide allocator option; called once at the start of main,
     // before any thread exists.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
+/// A count of at least 1 (`--calls`, `--batch`): clap reports anything else as a usage error.
+fn positive(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// Writes `value` as pretty JSON (and a final newline) to `path`.
@@ -76,15 +85,20 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     keep_freed_memory();
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // The subcommand's own matches: which flags the user typed (`--resume` needs it).
+    let sub = matches
+        .subcommand()
+        .map_or_else(clap::ArgMatches::default, |(_, m)| m.clone());
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
         Command::Preset(args) => model_cmds::run_preset(&args),
         Command::VlmHidden(args) => model_cmds::run_vlm_hidden(&args),
         Command::Tasks(args) => sim_cmds::run_tasks(&args),
         Command::Bench(args) => bench_cmd::run_bench(&args),
-        Command::Pretrain(args) => train_cmds::run_pretrain(&args),
-        Command::Train(args) => train_cmds::run_train(&args),
+        Command::Pretrain(args) => train_cmds::run_pretrain(&args, &sub),
+        Command::Train(args) => train_cmds::run_train(&args, &sub),
         Command::Eval(args) => train_cmds::run_eval(&args),
         Command::Validate(args) => train_cmds::run_validate(&args),
         Command::Quickstart(args) => train_cmds::run_quickstart(&args),

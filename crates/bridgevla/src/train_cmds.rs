@@ -114,8 +114,13 @@ pub struct TrainArgs {
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
-    /// Continue the interrupted run in this folder from its last checkpoint (its config is reused).
-    #[arg(long, value_name = "RUN", conflicts_with_all = ["data", "out"])]
+    /// Continue the interrupted run in this folder from its last checkpoint, under the
+    /// config it was started with; only --steps, --save-every, --workers, --eval-every
+    /// and --eval-episodes may be given with it (what the run learns cannot change).
+    #[arg(long, value_name = "RUN", conflicts_with_all = [
+        "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt",
+        "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed",
+    ])]
     resume: Option<PathBuf>,
 }
 
@@ -199,19 +204,49 @@ fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
     Ok(())
 }
 
-/// Continues the run in `run` with the config it was started with.
-fn resume_run(run: &Path) -> Result<()> {
+/// Whether the user typed flag `id` (not a default).
+fn given(matches: &clap::ArgMatches, id: &str) -> bool {
+    matches.value_source(id) == Some(clap::parser::ValueSource::CommandLine)
+}
+
+/// Continues the run in `run` with the config it was started with, changed only where
+/// the user gave one of the flags that do not change what it learns.
+fn resume_run(run: &Path, overrides: impl FnOnce(&mut TrainConfig)) -> Result<()> {
     let path = run.join("config.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{} is not a run folder (no config.json)", run.display()))?;
-    let cfg: TrainConfig =
+    let mut cfg: TrainConfig =
         serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
+    overrides(&mut cfg);
     run_training(run, &cfg, true)
 }
 
-pub fn run_train(args: &TrainArgs) -> Result<()> {
+impl ScheduleArgs {
+    /// The flags of a resumed run that the user gave (clap refuses the others).
+    fn override_given(&self, cfg: &mut TrainConfig, m: &clap::ArgMatches) {
+        if given(m, "steps") {
+            cfg.steps = self.steps;
+        }
+        if given(m, "save_every") {
+            cfg.save_every = self.save_every;
+        }
+        if given(m, "workers") {
+            cfg.workers = self.workers;
+        }
+    }
+}
+
+pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
-        return resume_run(run);
+        return resume_run(run, |cfg| {
+            args.schedule.override_given(cfg, matches);
+            if given(matches, "eval_every") {
+                cfg.eval_every = args.eval_every;
+            }
+            if given(matches, "eval_episodes") {
+                cfg.eval_episodes = args.eval_episodes;
+            }
+        });
     }
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
         bail!("--data and --out are required for a new run");
@@ -249,14 +284,24 @@ pub struct PretrainArgs {
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
-    /// Continue the interrupted run in this folder from its last checkpoint.
-    #[arg(long, value_name = "RUN", conflicts_with = "out")]
+    /// Continue the interrupted run in this folder from its last checkpoint, under the
+    /// config it was started with; only --steps, --save-every, --workers, --eval-every
+    /// and --eval-scenes may be given with it.
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
     resume: Option<PathBuf>,
 }
 
-pub fn run_pretrain(args: &PretrainArgs) -> Result<()> {
+pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
-        return resume_run(run);
+        return resume_run(run, |cfg| {
+            args.schedule.override_given(cfg, matches);
+            if given(matches, "eval_every") {
+                cfg.eval_every = args.eval_every;
+            }
+            if given(matches, "eval_scenes") {
+                cfg.eval_episodes = args.eval_scenes;
+            }
+        });
     }
     let Some(out) = &args.out else {
         bail!("--out is required for a new run");
@@ -283,9 +328,10 @@ pub struct EvalArgs {
     episodes: usize,
     #[arg(long, default_value_t = 3)]
     seeds: usize,
-    /// Camera image size (must match the demos the model learned from).
-    #[arg(long, default_value_t = 128)]
-    image_size: usize,
+    /// Camera image size (default: that of the checkpoint's demos, else 128; a checkpoint
+    /// refuses another).
+    #[arg(long)]
+    image_size: Option<usize>,
     /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean"}`.
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
@@ -363,12 +409,24 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         (None, Some("random")) => Agent::Random,
         _ => bail!("pass --checkpoint RUN or --policy expert|noop|random"),
     };
+    let trained = match &agent {
+        Agent::Model(p) => p.model.config().bridgevla.trained_on.as_ref(),
+        _ => None,
+    };
+    let image_size = match (args.image_size, trained.map(|t| t.camera_size)) {
+        (Some(asked), Some(size)) if asked != size => bail!(
+            "--image-size {asked}: the checkpoint was trained on {size}-pixel cameras \
+             (its views of other cameras are not what it learnt from)"
+        ),
+        (Some(size), _) | (None, Some(size)) => size,
+        (None, None) => 128,
+    };
     run_evaluation(
         &agent,
         &tasks,
         args.episodes,
         args.seeds,
-        args.image_size,
+        image_size,
         args.json.as_deref(),
     )?;
     Ok(())

@@ -383,3 +383,110 @@ fn bench_training_writes_the_peer_schema() {
         assert!(v[key].as_f64().is_some_and(|t| t > 0.0), "{key}: {v}");
     }
 }
+
+#[test]
+fn mistakes_fail_cleanly_and_destroy_nothing() {
+    let tmp = temp_dir("mistakes");
+    let dir = tmp.path();
+    let data = dir.join("data");
+    let gen_demos = |size: &str| {
+        let mut cmd = bridgevla();
+        cmd.args(["gen", "--tasks", "push_buttons", "--episodes", "1"])
+            .args(["--image-size", size, "--out"])
+            .arg(&data);
+        cmd
+    };
+    gen_demos("32").succeeds();
+    let err = gen_demos("64").fails();
+    assert!(err.contains("--image-size 32, not 64"), "{err}");
+
+    // A new run never goes over a folder that is not a run.
+    let model = dir.join("model");
+    bridgevla()
+        .args(["preset", "tiny", "--out"])
+        .arg(&model)
+        .succeeds();
+    let before = std::fs::read(model.join("config.json")).unwrap();
+    let train = |out: &std::path::Path| {
+        let mut cmd = bridgevla();
+        cmd.args(["train", "--tasks", "push_buttons", "--preset", "tiny"])
+            .args(["--steps", "2", "--batch", "2", "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(out);
+        cmd
+    };
+    let err = train(&model).fails();
+    assert!(err.contains("not a bridgevla run"), "{err}");
+    assert_eq!(std::fs::read(model.join("config.json")).unwrap(), before);
+
+    let run = dir.join("run");
+    train(&run).succeeds();
+    // With --resume only the flags that do not change what is learnt are taken.
+    let err = bridgevla()
+        .args(["train", "--seed", "3", "--resume"])
+        .arg(&run)
+        .fails_with(2);
+    assert!(err.contains("--seed"), "{err}");
+    bridgevla()
+        .args(["train", "--steps", "3", "--resume"])
+        .arg(&run)
+        .succeeds();
+    let state = std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap();
+    assert!(state.contains("\"step\":3"), "{state}");
+    let eval = |size: Option<&str>| {
+        let mut cmd = bridgevla();
+        cmd.args([
+            "eval",
+            "--tasks",
+            "push_buttons",
+            "--episodes",
+            "1",
+            "--seeds",
+            "1",
+        ])
+        .arg("--checkpoint")
+        .arg(&run);
+        if let Some(size) = size {
+            cmd.args(["--image-size", size]);
+        }
+        cmd
+    };
+    let err = eval(Some("64")).fails();
+    assert!(err.contains("trained on 32-pixel cameras"), "{err}");
+    eval(None).succeeds();
+
+    // A picture with an unsupported extension fails before the file is touched.
+    let episode = data.join("push_buttons/all_variations/episodes/episode0");
+    let kept = dir.join("k.jpg");
+    std::fs::write(&kept, b"precious").unwrap();
+    let err = bridgevla()
+        .args(["show", "--episode"])
+        .arg(&episode)
+        .arg("--out")
+        .arg(&kept)
+        .fails();
+    assert!(err.contains("k.jpg"), "{err}");
+    assert_eq!(std::fs::read(&kept).unwrap(), b"precious");
+    // An episode without frames is an error naming the file, not a panic.
+    let json_path = episode.join("episode.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    json["frames"] = serde_json::json!([]);
+    std::fs::write(&json_path, json.to_string()).unwrap();
+    let err = bridgevla()
+        .args(["show", "--episode"])
+        .arg(&episode)
+        .arg("--out")
+        .arg(dir.join("sheet.png"))
+        .fails();
+    assert!(
+        err.contains("no frames") && err.contains("episode.json"),
+        "{err}"
+    );
+    let err = bridgevla().args(["check", "--data"]).arg(&data).fails();
+    assert!(err.contains("no frames"), "{err}");
+
+    let err = bridgevla().args(["bench", "--calls", "0"]).fails_with(2);
+    assert!(err.contains("--calls"), "{err}");
+}
