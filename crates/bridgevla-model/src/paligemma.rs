@@ -46,11 +46,13 @@ impl PaliGemma {
         })
     }
 
-    /// Loads `config.json` and the safetensors of a checkpoint folder (backbone only:
-    /// any other tensor is an error). For inference: no tensor is trainable.
+    /// Loads `config.json` and the safetensors of a checkpoint folder: the backbone, with
+    /// a BridgeVLA checkpoint's action heads left aside (any other tensor is an error).
+    /// For inference: no tensor is trainable.
     pub fn from_dir(dir: &Path, device: &Device) -> Result<(Self, LoadedParams)> {
         let config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
-        let mut w = Weights::from_dir(dir, device)?;
+        // A BridgeVLA checkpoint's action heads (`bridgevla.*`) are not the backbone's.
+        let mut w = Weights::from_dir(dir, device)?.without("bridgevla.");
         let model = Self::load(&mut w, &config)?;
         Ok((model, w.finish()?))
     }

@@ -266,6 +266,13 @@ impl Weights {
         Ok(t)
     }
 
+    /// Sets aside every tensor whose name starts with `prefix` (a BridgeVLA checkpoint's
+    /// action heads, when only its backbone is loaded).
+    pub fn without(mut self, prefix: &str) -> Self {
+        self.tensors.retain(|name, _| !name.starts_with(prefix));
+        self
+    }
+
     /// Ends loading: errors on tensors no layer took (except known unused ones), and
     /// returns every tensor the model holds plus the trainable `Var`s, in load order.
     pub fn finish(self) -> Result<LoadedParams> {

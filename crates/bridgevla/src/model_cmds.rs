@@ -2,7 +2,7 @@
 //! any checkpoint's backbone against another implementation.
 
 use anyhow::{Context, Result, bail};
-use bridgevla_model::{PaliGemma, PromptTokenizer, preset};
+use bridgevla_model::{BridgeVla, PaliGemma, PromptTokenizer, preset};
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -29,7 +29,8 @@ pub fn run_preset(args: &PresetArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct VlmHiddenArgs {
-    /// Checkpoint folder: config.json, model.safetensors (or shards + index), tokenizer.json.
+    /// Checkpoint folder (config.json, model.safetensors or shards + index, tokenizer.json),
+    /// or a run folder that `train` wrote (its action heads are left aside).
     #[arg(long, value_name = "DIR")]
     model: PathBuf,
     /// Comma-separated images, one per view, each of the model's image size.
@@ -50,7 +51,16 @@ pub struct VlmHiddenArgs {
 
 pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
     let device = Device::Cpu;
-    let (model, _) = PaliGemma::from_dir(&args.model, &device)?;
+    if args.images.len() != BridgeVla::VIEWS {
+        bail!(
+            "--images takes {} images (top, front, right views), got {}",
+            BridgeVla::VIEWS,
+            args.images.len()
+        );
+    }
+    let dir = bridgevla_train::train::resolve_checkpoint(&args.model);
+    let (model, _) = PaliGemma::from_dir(&dir, &device)
+        .with_context(|| format!("cannot load the backbone of {}", dir.display()))?;
     let size = model.config().vision.image_size;
     let mut views = Vec::new();
     for path in &args.images {
@@ -69,7 +79,7 @@ pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
         views.push(PaliGemma::pixels_from_rgb(&rgb, size, &device)?);
     }
     let pixels = Tensor::stack(&views, 0)?.unsqueeze(0)?;
-    let tokenizer = PromptTokenizer::from_file(&args.model.join("tokenizer.json"), model.config())?;
+    let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let prompt = tokenizer.encode(&args.prompt)?;
     let hidden = model.forward(&pixels, &[prompt])?;
     let map: HashMap<String, Tensor> = [("hidden".to_string(), hidden.clone())].into();

@@ -487,6 +487,42 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
     let err = bridgevla().args(["check", "--data"]).arg(&data).fails();
     assert!(err.contains("no frames"), "{err}");
 
+    // vlm-hidden reads the backbone of a run that train wrote, from exactly three views.
+    let views = dir.join("views");
+    bridgevla()
+        .args(["render", "--example", "--size", "28", "--out"])
+        .arg(&views)
+        .succeeds();
+    let view = |v: &str| views.join(format!("{v}.png")).display().to_string();
+    let vlm = |images: &[&str]| {
+        let list: Vec<String> = images.iter().map(|v| view(v)).collect();
+        let mut cmd = bridgevla();
+        cmd.args([
+            "vlm-hidden",
+            "--prompt",
+            "push the button",
+            "--images",
+            &list.join(","),
+        ])
+        .arg("--model")
+        .arg(&run)
+        .arg("--out")
+        .arg(dir.join("hidden.safetensors"));
+        cmd
+    };
+    vlm(&["top", "front", "right"]).succeeds();
+    let err = vlm(&["top", "front"]).fails();
+    assert!(err.contains("takes 3 images"), "{err}");
+
+    // A cause is said once, not once per layer of error.
+    let err = bridgevla()
+        .args(["render", "--out"])
+        .arg(dir.join("r"))
+        .arg("--ply")
+        .arg(dir.join("missing.ply"))
+        .fails();
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+
     let err = bridgevla().args(["bench", "--calls", "0"]).fails_with(2);
     assert!(err.contains("--calls"), "{err}");
 }
