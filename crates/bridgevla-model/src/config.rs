@@ -174,6 +174,16 @@ impl From<TextConfig> for TextConfigFile {
     }
 }
 
+/// The largest width (hidden, intermediate, heads, head_dim) a config may give:
+/// PaliGemma-3B's largest is 16384.
+pub const MAX_WIDTH: usize = 65_536;
+/// The most layers a tower may have (PaliGemma-3B: 27 and 18).
+pub const MAX_LAYERS: usize = 512;
+/// The largest vocabulary (PaliGemma: 257,216).
+pub const MAX_VOCAB: usize = 1 << 20;
+/// The largest image side a vision tower may take.
+pub const MAX_IMAGE: usize = 4096;
+
 /// transformers' name of the tanh approximation of GELU, which both towers use.
 const GELU_TANH: &str = "gelu_pytorch_tanh";
 
@@ -528,11 +538,61 @@ impl PaliGemmaConfig {
         })
     }
 
-    /// Checks the sizes fit together.
+    /// Checks the sizes fit together, and that none is beyond [`MAX_WIDTH`],
+    /// [`MAX_LAYERS`] or [`MAX_VOCAB`] (a config is read before any weight: its sizes
+    /// decide what is allocated).
     pub fn validate(&self) -> Result<()> {
         let v = &self.vision;
         let t = &self.text;
         let bad = |m: String| Err(ModelError::Config(m));
+        let b = &self.bridgevla;
+        let sizes = [
+            ("vision_config.hidden_size", v.hidden_size, MAX_WIDTH),
+            (
+                "vision_config.intermediate_size",
+                v.intermediate_size,
+                MAX_WIDTH,
+            ),
+            (
+                "vision_config.num_hidden_layers",
+                v.num_hidden_layers,
+                MAX_LAYERS,
+            ),
+            (
+                "vision_config.num_attention_heads",
+                v.num_attention_heads,
+                MAX_WIDTH,
+            ),
+            ("vision_config.num_channels", v.num_channels, 4),
+            ("vision_config.image_size", v.image_size, MAX_IMAGE),
+            ("text_config.hidden_size", t.hidden_size, MAX_WIDTH),
+            (
+                "text_config.intermediate_size",
+                t.intermediate_size,
+                MAX_WIDTH,
+            ),
+            (
+                "text_config.num_hidden_layers",
+                t.num_hidden_layers,
+                MAX_LAYERS,
+            ),
+            (
+                "text_config.num_attention_heads",
+                t.num_attention_heads,
+                MAX_WIDTH,
+            ),
+            ("text_config.head_dim", t.head_dim, MAX_WIDTH),
+            ("text_config.vocab_size", t.vocab_size, MAX_VOCAB),
+            ("projection_dim", self.projection_dim, MAX_WIDTH),
+            ("bridgevla.head_hidden[0]", b.head_hidden[0], MAX_WIDTH),
+            ("bridgevla.head_hidden[1]", b.head_hidden[1], MAX_WIDTH),
+            ("bridgevla.rotation_bins", b.rotation_bins, 3600),
+        ];
+        for (name, value, limit) in sizes {
+            if value == 0 || value > limit {
+                return bad(format!("{name} is {value}; it must be 1 to {limit}"));
+            }
+        }
         if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return bad(format!(
                 "vision image_size {} is not a multiple of patch_size {}",

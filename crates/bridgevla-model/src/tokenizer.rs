@@ -19,8 +19,14 @@ pub struct PromptTokenizer {
 
 impl PromptTokenizer {
     pub fn from_file(path: &Path, config: &PaliGemmaConfig) -> Result<Self> {
-        let tokenizer = Tokenizer::from_file(path)
-            .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))?;
+        let bad =
+            |e: &dyn std::fmt::Display| ModelError::Tokenizer(format!("{}: {e}", path.display()));
+        let text = std::fs::read_to_string(path).map_err(|e| bad(&e))?;
+        // The JSON is checked whole first: tokenizers 0.23.2 panics (`expect("Helper")`
+        // in decoders/mod.rs) on a syntax error inside the `decoder` section.
+        serde_json::from_str::<serde::de::IgnoredAny>(&text)
+            .map_err(|e| bad(&format!("not valid JSON: {e}")))?;
+        let tokenizer: Tokenizer = text.parse().map_err(|e| bad(&e))?;
         Ok(Self {
             tokenizer,
             bos: config.bos_token_id,
@@ -212,5 +218,27 @@ mod tests {
         let e =
             PromptTokenizer::from_file(Path::new("/nonexistent/tokenizer.json"), &cfg).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/tokenizer.json"));
+    }
+
+    #[test]
+    fn a_malformed_decoder_section_is_an_error_not_a_panic() {
+        let tok = instruction_tokenizer().unwrap();
+        let dir = std::env::temp_dir().join(format!("bridgevla-tok-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tokenizer.json");
+        tok.save(&path, false).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let at = text.find("\"decoder\"").expect("a decoder section") + 12;
+        // Found by bridgevla-fuzz: a file cut off inside its decoder section.
+        std::fs::write(&path, &text[..at]).unwrap();
+        let cfg = crate::preset::preset("tiny").unwrap();
+        let e = PromptTokenizer::from_file(&path, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("tokenizer.json") && e.contains("not valid JSON"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

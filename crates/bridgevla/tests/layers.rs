@@ -48,6 +48,16 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-serve",
         ],
     ),
+    // The fuzzer of the readers of user files sits beside the program, over every stage.
+    (
+        "bridgevla-fuzz",
+        &[
+            "bridgevla-geom",
+            "bridgevla-data",
+            "bridgevla-model",
+            "bridgevla-sim",
+        ],
+    ),
 ];
 
 /// External crates that only the named workspace crates may depend on directly.
@@ -61,6 +71,7 @@ const ENGINES: &[(&str, &[&str])] = &[
             "bridgevla",
             "bridgevla-policy",
             "bridgevla-serve",
+            "bridgevla-fuzz",
         ],
     ),
     ("candle-nn", &["bridgevla-model", "bridgevla-train"]),

@@ -1,0 +1,181 @@
+//! What is fuzzed: each target turns one input into a call of a real reader, on files
+//! it writes into its own scratch folder. Errors are the expected answer to most inputs;
+//! only panics and hangs are findings.
+
+use bridgevla_data::{LazyEpisode, keyframes, training_pairs, write_episode};
+use bridgevla_geom::{Bounds, PointCloud, World, example, ply};
+use bridgevla_model::{BridgeVla, PromptTokenizer, preset, tokenizer::instruction_tokenizer};
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+
+/// A reader under test.
+pub trait Target {
+    fn name(&self) -> &'static str;
+    /// Valid inputs, the starting points of the mutations.
+    fn seeds(&self) -> Vec<Vec<u8>>;
+    /// Feeds one input to the reader.
+    fn run(&self, input: &[u8]);
+}
+
+/// The names [`by_name`] knows.
+pub const NAMES: [&str; 3] = ["ply", "episode", "checkpoint"];
+
+/// The target called `name`, set up in a scratch folder under `scratch`.
+pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
+    let dir = scratch.join(name);
+    std::fs::create_dir_all(&dir)?;
+    Ok(match name {
+        "ply" => Box::new(Ply::new(dir)?),
+        "episode" => Box::new(EpisodeFiles::new(dir)?),
+        "checkpoint" => Box::new(Checkpoint::new(dir)?),
+        other => anyhow::bail!("unknown target {other:?} (known: {})", NAMES.join(", ")),
+    })
+}
+
+/// `bridgevla_geom::ply::parse_ply`: ASCII and binary files, with and without colours
+/// and with an element before the vertices.
+pub struct Ply {
+    seeds: Vec<Vec<u8>>,
+}
+
+impl Ply {
+    fn new(dir: PathBuf) -> anyhow::Result<Self> {
+        let cloud = example::tabletop(0.02);
+        let path = dir.join("binary.ply");
+        ply::write_ply(&path, &cloud)?;
+        let binary = std::fs::read(&path)?;
+        Ok(Self {
+            seeds: vec![binary, ascii(&cloud, true), ascii(&cloud, false)],
+        })
+    }
+}
+
+/// An ASCII PLY of the first 200 points, with colours and a face element or without.
+fn ascii(cloud: &PointCloud<World>, colours: bool) -> Vec<u8> {
+    let n = cloud.len().min(200);
+    let mut text = format!("ply\nformat ascii 1.0\ncomment fuzz seed\nelement vertex {n}\n");
+    text += "property float x\nproperty float y\nproperty double z\n";
+    if colours {
+        text += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+        text += "element face 1\nproperty list uchar int vertex_indices\n";
+    }
+    text += "end_header\n";
+    for (p, c) in cloud.points().iter().zip(cloud.colors()).take(n) {
+        text += &format!("{} {} {}", p.x, p.y, p.z);
+        if colours {
+            text += &format!(" {} {} {}", c[0], c[1], c[2]);
+        }
+        text += "\n";
+    }
+    if colours {
+        text += "3 0 1 2\n";
+    }
+    text.into_bytes()
+}
+
+impl Target for Ply {
+    fn name(&self) -> &'static str {
+        "ply"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        self.seeds.clone()
+    }
+    fn run(&self, input: &[u8]) {
+        if let Ok(cloud) = ply::parse_ply(input, Path::new("fuzz.ply")) {
+            let _ = cloud.check_finite();
+        }
+    }
+}
+
+/// `episode.json` of a recorded demo (its images stay valid): opening, checking every
+/// image, reading frames, fusing clouds, finding keyframes.
+pub struct EpisodeFiles {
+    dir: PathBuf,
+    json: Vec<u8>,
+}
+
+impl EpisodeFiles {
+    fn new(dir: PathBuf) -> anyhow::Result<Self> {
+        let demo = bridgevla_sim::record_expert("push_buttons", 0, 0, 16)?;
+        write_episode(&dir, &demo.episode)?;
+        let json = std::fs::read(dir.join("episode.json"))?;
+        Ok(Self { dir, json })
+    }
+}
+
+impl Target for EpisodeFiles {
+    fn name(&self) -> &'static str {
+        "episode"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        vec![self.json.clone()]
+    }
+    fn run(&self, input: &[u8]) {
+        if std::fs::write(self.dir.join("episode.json"), input).is_err() {
+            return;
+        }
+        let Ok(episode) = LazyEpisode::open(&self.dir) else {
+            return;
+        };
+        let _ = episode.verify();
+        let keys = keyframes(&episode.episode.motion());
+        let _ = training_pairs(&keys, episode.len(), 10);
+        for frame in [0, episode.len() / 2, episode.len().saturating_sub(1)] {
+            let _ = episode.cloud(frame, &Bounds::RLBENCH);
+        }
+    }
+}
+
+/// A checkpoint folder of the tiny preset: one of `config.json`, `model.safetensors`
+/// and `tokenizer.json` is replaced by the input (its first byte picks which), then the
+/// folder is loaded as `eval` and `train --init` load it.
+pub struct Checkpoint {
+    dir: PathBuf,
+    files: [(&'static str, Vec<u8>); 3],
+}
+
+impl Checkpoint {
+    fn new(dir: PathBuf) -> anyhow::Result<Self> {
+        let config = preset::preset("tiny")?;
+        let (model, params) = BridgeVla::random(&config, 0, &Device::Cpu, false)?;
+        model.save(&params, &dir)?;
+        instruction_tokenizer()?
+            .save(dir.join("tokenizer.json"), false)
+            .map_err(anyhow::Error::msg)?;
+        let read = |name: &str| std::fs::read(dir.join(name));
+        let files = [
+            ("config.json", read("config.json")?),
+            ("model.safetensors", read("model.safetensors")?),
+            ("tokenizer.json", read("tokenizer.json")?),
+        ];
+        Ok(Self { dir, files })
+    }
+}
+
+impl Target for Checkpoint {
+    fn name(&self) -> &'static str {
+        "checkpoint"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        (0u8..)
+            .zip(&self.files)
+            .map(|(i, (_, bytes))| [&[i][..], bytes].concat())
+            .collect()
+    }
+    fn run(&self, input: &[u8]) {
+        let Some((&pick, content)) = input.split_first() else {
+            return;
+        };
+        let (name, original) = &self.files[pick as usize % self.files.len()];
+        let path = self.dir.join(name);
+        if std::fs::write(&path, content).is_ok() {
+            if let Ok((model, _)) = BridgeVla::from_dir(&self.dir, &Device::Cpu, false, 0) {
+                let _ =
+                    PromptTokenizer::from_file(&self.dir.join("tokenizer.json"), model.config())
+                        .and_then(|t| t.encode("push the red button"));
+            }
+        }
+        // The other inputs mutate one file of a whole checkpoint again.
+        let _ = std::fs::write(&path, original);
+    }
+}
