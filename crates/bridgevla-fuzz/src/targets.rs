@@ -168,12 +168,12 @@ impl Target for Checkpoint {
         };
         let (name, original) = &self.files[pick as usize % self.files.len()];
         let path = self.dir.join(name);
-        if std::fs::write(&path, content).is_ok() {
-            if let Ok((model, _)) = BridgeVla::from_dir(&self.dir, &Device::Cpu, false, 0) {
-                let _ =
-                    PromptTokenizer::from_file(&self.dir.join("tokenizer.json"), model.config())
-                        .and_then(|t| t.encode("push the red button"));
-            }
+        if std::fs::write(&path, content).is_ok()
+            && let Ok((model, _)) = BridgeVla::from_dir(&self.dir, &Device::Cpu, false, 0)
+        {
+            let tokenizer = self.dir.join("tokenizer.json");
+            let _ = PromptTokenizer::from_file(&tokenizer, model.config())
+                .and_then(|t| t.encode("push the red button"));
         }
         // The other inputs mutate one file of a whole checkpoint again.
         let _ = std::fs::write(&path, original);
