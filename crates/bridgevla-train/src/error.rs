@@ -11,6 +11,8 @@ pub enum TrainError {
     #[error(transparent)]
     Sim(#[from] bridgevla_sim::SimError),
     #[error(transparent)]
+    Policy(#[from] bridgevla_policy::PolicyError),
+    #[error(transparent)]
     Geom(#[from] bridgevla_geom::GeomError),
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),

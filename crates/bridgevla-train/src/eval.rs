@@ -3,9 +3,9 @@
 //! the per-seed success rates. Episodes run in parallel.
 
 use crate::plot::PassPanels;
-use crate::policy::{Policy, Prediction};
 use crate::{Result, TrainError};
 use bridgevla_geom::{WorldPoint, Zoom, limits};
+use bridgevla_policy::{Policy, Prediction};
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::{Action, Env, Task};
 use rand::SeedableRng;
@@ -75,8 +75,11 @@ pub fn run_episode(
     for k in 0..MAX_ACTIONS {
         let action = match agent {
             Agent::Model(policy) => {
-                let prediction = policy.act(&env.observe(), &instruction)?;
-                let action = prediction.action;
+                let observation = env.observe();
+                let prediction =
+                    policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
+                let a = prediction.action;
+                let action = Action::new(a.pose, a.gripper_open, a.ignore_collisions);
                 if let Some(slot) = keep.take() {
                     *slot = Some(FirstPrediction {
                         instruction: instruction.clone(),

@@ -5,20 +5,19 @@
 //! training recipe). The cloud and target are first moved together by one random
 //! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees).
 
+pub use bridgevla_policy::{Preparer, SIGMA};
+
 use crate::Result;
 use crate::samples::Sample;
 use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
-    Bounds, Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, Renderer, RigidAugmentation,
-    RotationBins, Vec3, ViewImage, World, WorldPoint, Zoom,
+    Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, RigidAugmentation, World, WorldPoint,
+    Zoom,
 };
-use bridgevla_model::{BridgeVlaConfig, PaliGemma, PaliGemmaConfig, PromptTokenizer, prompt_text};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Standard deviation of the ground-truth Gaussians (pixels), as the reference.
-pub const SIGMA: f32 = 1.5;
 /// Noise on the pass-2 zoom centre during training (cube units).
 pub const ZOOM_NOISE: f32 = 0.1;
 
@@ -39,95 +38,67 @@ pub struct Inputs {
     pub prompt: Vec<u32>,
 }
 
-/// Turns samples into [`Inputs`].
+/// Stage-1 (grounding) inputs: the pass-1 views of a labelled scene and the named
+/// object's target maps (the heatmap head) and position (the regression ablation).
 #[derive(Debug, Clone)]
-pub struct Preparer {
-    pub renderer: Renderer,
-    pub bounds: Bounds,
-    pub augmentation: RigidAugmentation,
-    pub bins: RotationBins,
-    pub tokenizer: PromptTokenizer,
-    /// How prompts are written (the gripper state or not).
-    pub prompt_config: BridgeVlaConfig,
-    pub device: Device,
+pub struct GroundingInputs {
+    /// `[V, 3, S, S]`.
+    pub pixels: Tensor,
+    /// `[V, S, S]`.
+    pub targets: Tensor,
+    pub position: CubePoint,
+    pub prompt: Vec<u32>,
 }
 
-impl Preparer {
-    pub fn new(
-        config: &PaliGemmaConfig,
-        tokenizer: PromptTokenizer,
-        device: &Device,
-    ) -> Result<Self> {
-        // A trained policy's workspace is the one it was trained with.
-        let bounds = match &config.bridgevla.trained_on {
-            Some(t) => {
-                let [x0, y0, z0, x1, y1, z1] = t.bounds;
-                Bounds::new(Vec3::new(x0, y0, z0), Vec3::new(x1, y1, z1))?
-            }
-            None => Bounds::RLBENCH,
-        };
-        Ok(Self {
-            renderer: Renderer::new(config.vision.image_size),
-            bounds,
-            augmentation: RigidAugmentation::default(),
-            bins: RotationBins::new(config.bridgevla.rotation_bins)?,
-            tokenizer,
-            prompt_config: config.bridgevla.clone(),
-            device: device.clone(),
-        })
-    }
+/// The target probability maps `[V, S, S]` of a cube point.
+fn targets(prep: &Preparer, point: CubePoint) -> Result<Tensor> {
+    let size = prep.renderer.size();
+    let maps = target_heatmaps(&prep.renderer, point, SIGMA)?;
+    let values: Vec<f32> = maps.into_iter().flat_map(|m| m.into_values()).collect();
+    Ok(Tensor::from_vec(values, (3, size, size), &prep.device)?)
+}
 
-    /// The tokens of `instruction` for an observation whose gripper is open or closed.
-    pub fn prompt(&self, instruction: &str, gripper_open: bool) -> Result<Vec<u32>> {
-        Ok(self
-            .tokenizer
-            .encode(&prompt_text(&self.prompt_config, instruction, gripper_open))?)
-    }
+/// `cloud` and `pose` moved by the random rigid transform of `seed` (the reference's
+/// [`RigidAugmentation`]), the cloud cropped to the workspace and in cube coordinates.
+fn augmented(
+    prep: &Preparer,
+    cloud: &PointCloud<World>,
+    pose: &Pose,
+    seed: u64,
+) -> (PointCloud<Cube>, Pose) {
+    let (mut cloud, pose) = RigidAugmentation::default().apply(cloud, pose, &prep.bounds, seed);
+    cloud.crop(&prep.bounds);
+    (cloud.to_cube(&prep.bounds), pose)
+}
 
-    /// The views of a cube-space cloud as pixel values `[V, 3, S, S]`, and the images.
-    pub fn views(&self, cloud: &PointCloud<Cube>) -> Result<(Tensor, [ViewImage; 3])> {
-        let images = self.renderer.render(cloud);
-        let size = self.renderer.size();
-        let planes = images
-            .iter()
-            .map(|v| PaliGemma::pixels_from_rgb(&v.rgb, size, &self.device))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        Ok((Tensor::stack(&planes, 0)?, images))
-    }
-
-    fn targets(&self, point: CubePoint) -> Result<Tensor> {
-        let size = self.renderer.size();
-        let maps = target_heatmaps(&self.renderer, point, SIGMA)?;
-        let values: Vec<f32> = maps.into_iter().flat_map(|m| m.into_values()).collect();
-        Ok(Tensor::from_vec(values, (3, size, size), &self.device)?)
-    }
-
-    /// `cloud` and `pose` moved by the random rigid transform of `seed`, the cloud
-    /// cropped to the workspace and in cube coordinates.
-    fn augmented(
+/// What training prepares beyond what acting does: augmented examples with their targets.
+pub trait TrainingInputs {
+    /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
+    fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs>;
+    /// A grounding example: `cloud` and the named object's `centre` moved by one random
+    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
+    fn grounding(
         &self,
         cloud: &PointCloud<World>,
-        pose: &Pose,
+        centre: WorldPoint,
+        phrase: &str,
         seed: u64,
-    ) -> (PointCloud<Cube>, Pose) {
-        let (mut cloud, pose) = self.augmentation.apply(cloud, pose, &self.bounds, seed);
-        cloud.crop(&self.bounds);
-        (cloud.to_cube(&self.bounds), pose)
-    }
+    ) -> Result<GroundingInputs>;
+}
 
-    /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
-    pub fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs> {
+impl TrainingInputs for Preparer {
+    fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (cube, pose) = self.augmented(&sample.cloud, &sample.target.pose, rng.random());
+        let (cube, pose) = augmented(self, &sample.cloud, &sample.target.pose, rng.random());
         let target = self.bounds.to_cube(WorldPoint(pose.translation));
         let (pixels1, _) = self.views(&cube)?;
-        let targets1 = self.targets(target)?;
+        let targets1 = targets(self, target)?;
         let mut noise = || rng.random_range(-ZOOM_NOISE..=ZOOM_NOISE);
         let centre = CubePoint(target.0 + glam::Vec3::new(noise(), noise(), noise()));
         let zoom = Zoom::around(centre);
         let zoomed_target = zoom.apply(target);
         let (pixels2, _) = self.views(&cube.zoomed(&zoom))?;
-        let targets2 = self.targets(zoomed_target)?;
+        let targets2 = targets(self, zoomed_target)?;
         let q = pose.rotation;
         let rotation = self.bins.quat_to_bins(DQuat::from_xyzw(
             q.x as f64, q.y as f64, q.z as f64, q.w as f64,
@@ -143,36 +114,20 @@ impl Preparer {
             prompt: self.prompt(&sample.instruction, sample.gripper_open)?,
         })
     }
-}
 
-/// Stage-1 (grounding) inputs: the pass-1 views of a labelled scene and the named
-/// object's target maps (the heatmap head) and position (the regression ablation).
-#[derive(Debug, Clone)]
-pub struct GroundingInputs {
-    /// `[V, 3, S, S]`.
-    pub pixels: Tensor,
-    /// `[V, S, S]`.
-    pub targets: Tensor,
-    pub position: CubePoint,
-    pub prompt: Vec<u32>,
-}
-
-impl Preparer {
-    /// A grounding example: `cloud` and the named object's `centre` moved by one random
-    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
-    pub fn grounding(
+    fn grounding(
         &self,
         cloud: &PointCloud<World>,
         centre: WorldPoint,
         phrase: &str,
         seed: u64,
     ) -> Result<GroundingInputs> {
-        let (cube, pose) = self.augmented(cloud, &Pose::from_translation(centre.0), seed);
+        let (cube, pose) = augmented(self, cloud, &Pose::from_translation(centre.0), seed);
         let (pixels, _) = self.views(&cube)?;
         let target = self.bounds.to_cube(WorldPoint(pose.translation));
         Ok(GroundingInputs {
             pixels,
-            targets: self.targets(target)?,
+            targets: targets(self, target)?,
             position: target,
             prompt: self.tokenizer.encode(phrase)?,
         })
@@ -249,34 +204,5 @@ impl Batch {
             collision: items.iter().map(|i| i.collision).collect(),
             prompts: items.iter().map(|i| i.prompt.clone()).collect(),
         })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use bridgevla_model::preset::preset;
-    use bridgevla_model::tokenizer::instruction_tokenizer;
-
-    fn preparer(gripper_state_prompt: bool) -> Preparer {
-        let mut config = preset("tiny").unwrap();
-        config.bridgevla.gripper_state_prompt = gripper_state_prompt;
-        let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
-        Preparer::new(&config, tokenizer, &Device::Cpu).unwrap()
-    }
-
-    #[test]
-    fn prompts_carry_the_gripper_state_when_configured() {
-        let plain = preparer(false);
-        let words = plain.tokenizer.encode("close the jar").unwrap();
-        assert_eq!(plain.prompt("close the jar", true).unwrap(), words);
-        assert_eq!(plain.prompt("close the jar", false).unwrap(), words);
-        let with_state = preparer(true);
-        let open = with_state.prompt("close the jar", true).unwrap();
-        let closed = with_state.prompt("close the jar", false).unwrap();
-        assert_ne!(open, closed);
-        // The instruction comes first, unchanged (the state is appended).
-        assert!(open.len() > words.len() && closed.len() > words.len());
-        assert_eq!(open[..words.len() - 1], words[..words.len() - 1]);
     }
 }

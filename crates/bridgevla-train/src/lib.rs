@@ -21,13 +21,12 @@ pub mod learner;
 mod loader;
 pub mod optim;
 pub mod plot;
-pub mod policy;
 pub mod run;
 pub mod samples;
 pub mod train;
 pub mod validate;
 
+pub use bridgevla_policy::{Policy, Prediction};
 pub use error::TrainError;
-pub use policy::Policy;
 
 pub type Result<T, E = TrainError> = std::result::Result<T, E>;

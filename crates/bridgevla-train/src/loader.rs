@@ -4,7 +4,7 @@
 //! the number of workers.
 
 use crate::config::{GROUNDING_CAMERA_SIZE, TrainConfig};
-use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer};
+use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer, TrainingInputs};
 use crate::samples::Dataset;
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;

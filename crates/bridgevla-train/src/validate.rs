@@ -10,10 +10,10 @@
 //! time: the first frame -> keyframe 1 -> keyframe 2 -> ..., each observation scored
 //! against the next keyframe.
 
-use crate::policy::Policy;
 use crate::samples::{Dataset, Pair};
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
+use bridgevla_policy::Policy;
 use bridgevla_sim::grounding::grounding_scene;
 use rayon::prelude::*;
 use serde::Serialize;

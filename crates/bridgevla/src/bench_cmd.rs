@@ -5,7 +5,7 @@ use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
 use bridgevla_sim::Env;
 use bridgevla_train::Policy;
-use bridgevla_train::inputs::{Batch, Preparer};
+use bridgevla_train::inputs::{Batch, Preparer, TrainingInputs};
 use bridgevla_train::optim::AdamW;
 use bridgevla_train::samples::{Sample, Target};
 use bridgevla_train::train::{Learner, TrainConfig};
@@ -224,12 +224,12 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
     let observation = env.observe();
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
     for _ in 0..3 {
-        policy.act(&observation, &instruction)?;
+        policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
     }
     let mut times = Vec::with_capacity(args.calls);
     for _ in 0..args.calls.max(1) {
         let start = Instant::now();
-        policy.act(&observation, &instruction)?;
+        policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
         times.push(start.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);

@@ -1,16 +1,15 @@
-//! Coarse-to-fine inference: observation -> cloud -> three views -> pass 1 ->
-//! translation -> zoom -> pass 2 -> the full action. The one function the
-//! evaluator, the server and users call.
+//! Coarse-to-fine inference: cameras or a cloud -> three views -> pass 1 -> translation
+//! -> zoom -> pass 2 -> the full action. The one function the evaluator, the server and
+//! users call.
 
-use crate::inputs::{Preparer, SIGMA};
-use crate::{Result, TrainError};
-use bridgevla_data::fused_cloud;
+use crate::preparer::{Preparer, SIGMA};
+use crate::{Action, PolicyError, Result};
+use bridgevla_data::{CameraFrame, fused_cloud};
 use bridgevla_geom::heatmap::{decode, target_heatmaps};
 use bridgevla_geom::{
     Cube, CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewImage, World, WorldPoint, Zoom,
 };
 use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
-use bridgevla_sim::{Action, Observation};
 use candle_core::{D, Device, Tensor};
 use std::path::Path;
 
@@ -59,14 +58,14 @@ impl Policy {
                 }
                 let maps: [Heatmap; 3] = maps
                     .try_into()
-                    .map_err(|_| TrainError::Invalid("expected three heatmaps".into()))?;
+                    .map_err(|_| PolicyError::Observation("expected three heatmaps".into()))?;
                 let point = decode(&maps)?.point;
                 Ok((out.tokens, maps, point))
             }
             Translation::Position(position) => {
                 let p: Vec<f32> = position.get(0)?.to_vec1()?;
                 if p.len() != 3 || p.iter().any(|x| !x.is_finite()) {
-                    return Err(TrainError::Invalid(format!(
+                    return Err(PolicyError::Observation(format!(
                         "the regressed position is {p:?}, not three finite coordinates"
                     )));
                 }
@@ -84,7 +83,7 @@ impl Policy {
         let bounds = &self.preparer.bounds;
         cloud.crop(bounds);
         if cloud.is_empty() {
-            return Err(TrainError::Invalid(
+            return Err(PolicyError::Observation(
                 "the observation has no point inside the workspace".into(),
             ));
         }
@@ -100,13 +99,20 @@ impl Policy {
         Ok(p.bounds.to_world(point))
     }
 
-    /// The action for `observation` under `instruction`.
-    pub fn act(&self, observation: &Observation, instruction: &str) -> Result<Prediction> {
-        self.act_on_cloud(
-            fused_cloud(&observation.cameras)?,
-            instruction,
-            observation.gripper_open,
-        )
+    /// The action for RGB-D `cameras` (fused into one base-frame cloud) under
+    /// `instruction`, seen with the gripper open (`gripper_open`) or closed.
+    pub fn act(
+        &self,
+        cameras: &[CameraFrame],
+        instruction: &str,
+        gripper_open: bool,
+    ) -> Result<Prediction> {
+        if cameras.is_empty() {
+            return Err(PolicyError::Observation(
+                "the observation has no camera".into(),
+            ));
+        }
+        self.act_on_cloud(fused_cloud(cameras)?, instruction, gripper_open)
     }
 
     /// The action for a fused world-frame cloud (cropped to the workspace here) seen
@@ -138,11 +144,11 @@ impl Policy {
         };
         let world = p.bounds.to_world(CubePoint(zoom.invert(fine).0));
         Ok(Prediction {
-            action: Action::new(
-                Pose::new(rotation, world.0),
-                flag(&heads.gripper)?,
-                flag(&heads.collision)?,
-            ),
+            action: Action {
+                pose: Pose::new(rotation, world.0),
+                gripper_open: flag(&heads.gripper)?,
+                ignore_collisions: flag(&heads.collision)?,
+            },
             views: [views1, views2],
             heatmaps: [maps1, maps2],
             coarse: p.bounds.to_world(coarse),
