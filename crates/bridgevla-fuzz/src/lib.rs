@@ -1,4 +1,4 @@
-//! A fuzzer for the readers of files users bring, on stable Rust (cargo-fuzz needs a
+//! A fuzzer for the readers of what users bring (files and server messages), on stable Rust (cargo-fuzz needs a
 //! nightly toolchain). It mutates valid files ([`mutate`]) and feeds random bytes to
 //! each [`targets::Target`], and counts what must never happen: a panic (caught, its
 //! input saved) or a hang (an input still running after [`HANG_SECONDS`]: the input is

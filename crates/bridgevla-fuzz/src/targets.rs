@@ -18,7 +18,7 @@ pub trait Target {
 }
 
 /// The names [`by_name`] knows.
-pub const NAMES: [&str; 3] = ["ply", "episode", "checkpoint"];
+pub const NAMES: [&str; 4] = ["ply", "episode", "checkpoint", "message"];
 
 /// The target called `name`, set up in a scratch folder under `scratch`.
 pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
@@ -28,6 +28,7 @@ pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
         "ply" => Box::new(Ply::new(dir)?),
         "episode" => Box::new(EpisodeFiles::new(dir)?),
         "checkpoint" => Box::new(Checkpoint::new(dir)?),
+        "message" => Box::new(Message::new()),
         other => anyhow::bail!("unknown target {other:?} (known: {})", NAMES.join(", ")),
     })
 }
@@ -177,5 +178,98 @@ impl Target for Checkpoint {
         }
         // The other inputs mutate one file of a whole checkpoint again.
         let _ = std::fs::write(&path, original);
+    }
+}
+
+/// The server's decoder of observation frames (`bridgevla_serve::decode_observation`):
+/// a point-cloud message and a two-camera message, as openpi's client packs them.
+pub struct Message {
+    seeds: Vec<Vec<u8>>,
+}
+
+/// The size limit the fuzzed decoder runs under (small, so that limits are hit too).
+const MESSAGE_LIMIT: usize = 1 << 20;
+
+impl Message {
+    fn new() -> Self {
+        use bridgevla_serve::NdArray;
+        use bridgevla_serve::codec::Dtype;
+        use rmpv::Value;
+        let key = |k: &str| Value::Binary(k.as_bytes().to_vec());
+        let bytes = |v: &Value| {
+            let mut out = Vec::new();
+            let _ = rmpv::encode::write_value(&mut out, v);
+            out
+        };
+        let u8s = |shape: Vec<usize>, data: Vec<u8>| {
+            NdArray {
+                dtype: Dtype::U8,
+                shape,
+                data,
+            }
+            .to_value()
+        };
+        let cloud = example::tabletop(0.1);
+        let xyz: Vec<f32> = cloud.points().iter().flat_map(|p| p.to_array()).collect();
+        let rgb: Vec<u8> = cloud.colors().iter().flatten().copied().collect();
+        let n = cloud.len();
+        let with_cloud = Value::Map(vec![
+            (key("instruction"), Value::from("push the red button")),
+            (
+                key("point_cloud"),
+                NdArray::from_f32(vec![n, 3], &xyz).to_value(),
+            ),
+            (key("colors"), u8s(vec![n, 3], rgb)),
+            (key("gripper_open"), Value::Boolean(false)),
+        ]);
+        let (w, h) = (8, 6);
+        let camera = Value::Map(vec![
+            (key("rgb"), u8s(vec![h, w, 3], vec![90; w * h * 3])),
+            (
+                key("depth"),
+                NdArray::from_f32(vec![h, w], &[1.0; 48]).to_value(),
+            ),
+            (
+                key("intrinsics"),
+                NdArray::from_f32(vec![3, 3], &[5.0, 0.0, 4.0, 0.0, 5.0, 3.0, 0.0, 0.0, 1.0])
+                    .to_value(),
+            ),
+            (
+                key("extrinsics"),
+                NdArray::from_f32(
+                    vec![4, 4],
+                    &[
+                        1., 0., 0., 0.2, 0., -1., 0., 0., 0., 0., -1., 2., 0., 0., 0., 1.,
+                    ],
+                )
+                .to_value(),
+            ),
+        ]);
+        let with_cameras = Value::Map(vec![
+            (Value::from("instruction"), Value::from("open the drawer")),
+            (
+                Value::from("cameras"),
+                Value::Map(vec![
+                    (Value::from("front"), camera.clone()),
+                    (Value::from("wrist"), camera),
+                ]),
+            ),
+            (Value::from("return_heatmaps"), Value::Boolean(true)),
+        ]);
+        Self {
+            seeds: vec![bytes(&with_cloud), bytes(&with_cameras)],
+        }
+    }
+}
+
+impl Target for Message {
+    fn name(&self) -> &'static str {
+        "message"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        self.seeds.clone()
+    }
+    fn run(&self, input: &[u8]) {
+        let _ = bridgevla_serve::decode_observation(input, MESSAGE_LIMIT);
     }
 }

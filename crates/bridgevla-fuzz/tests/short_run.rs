@@ -6,7 +6,12 @@ use bridgevla_fuzz::{Budget, fuzz, targets};
 #[test]
 fn every_target_survives_a_short_campaign() {
     let scratch = tempfile::tempdir().expect("a scratch folder");
-    for (name, inputs) in [("ply", 20_000), ("episode", 2_000), ("checkpoint", 1_000)] {
+    for (name, inputs) in [
+        ("ply", 20_000),
+        ("episode", 2_000),
+        ("checkpoint", 1_000),
+        ("message", 20_000),
+    ] {
         let target = targets::by_name(name, scratch.path()).expect("the target sets up");
         let budget = Budget {
             seconds: 120.0,

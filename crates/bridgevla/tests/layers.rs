@@ -56,6 +56,8 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-data",
             "bridgevla-model",
             "bridgevla-sim",
+            "bridgevla-policy",
+            "bridgevla-serve",
         ],
     ),
 ];
