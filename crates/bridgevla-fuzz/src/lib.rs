@@ -1,5 +1,5 @@
-//! A fuzzer for the readers of what users bring (files and server messages), on stable Rust (cargo-fuzz needs a
-//! nightly toolchain). It mutates valid files ([`mutate`]) and feeds random bytes to
+//! A fuzzer for the readers of what users bring (files and server messages), on stable
+//! Rust (cargo-fuzz needs a nightly toolchain). It mutates valid files ([`mutate`]) and feeds random bytes to
 //! each [`targets::Target`], and counts what must never happen: a panic (caught, its
 //! input saved) or a hang (an input still running after [`HANG_SECONDS`]: the input is
 //! saved and the process exits with status 3). It is not coverage-guided: its inputs
