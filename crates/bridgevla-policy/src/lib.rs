@@ -15,7 +15,7 @@ pub mod preparer;
 
 pub use action::Action;
 pub use error::PolicyError;
-pub use policy::{Policy, Prediction};
+pub use policy::{Policy, Prediction, Request};
 pub use preparer::{Preparer, SIGMA};
 
 /// Result type of this crate.

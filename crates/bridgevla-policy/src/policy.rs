@@ -19,6 +19,17 @@ pub struct Policy {
     pub preparer: Preparer,
 }
 
+/// One observation to act on, as [`Policy::act_batch`] takes it.
+pub struct Request {
+    /// The fused cloud, base frame (cropped to the workspace by the policy).
+    pub cloud: PointCloud<World>,
+    pub instruction: String,
+    pub gripper_open: bool,
+}
+
+/// A pass's probability maps and the point they decode to, in the pass's cube frame.
+type PassMaps = ([Heatmap; 3], CubePoint);
+
 /// An action and what led to it, for pictures.
 pub struct Prediction {
     pub action: Action,
@@ -43,39 +54,42 @@ impl Policy {
         Self::new(model, tokenizer, device)
     }
 
-    /// One pass: the image tokens, the three probability maps and the decoded target
-    /// in the pass's cube frame. A regression model's "maps" are Gaussians around its
-    /// regressed point, so that pictures show where it points either way.
-    fn pass(&self, pixels: &Tensor, prompt: &[u32]) -> Result<(Tensor, [Heatmap; 3], CubePoint)> {
-        let out = self.model.pass(&pixels.unsqueeze(0)?, &[prompt.to_vec()])?;
+    /// One pass over a batch: the image tokens, each sample's three probability maps and
+    /// decoded target in the pass's cube frame. A regression model's "maps" are Gaussians
+    /// around its regressed point, so that pictures show where it points either way.
+    fn pass(&self, pixels: &[Tensor], prompts: &[Vec<u32>]) -> Result<(Tensor, Vec<PassMaps>)> {
+        let out = self.model.pass(&Tensor::stack(pixels, 0)?, prompts)?;
         let renderer = &self.preparer.renderer;
-        match &out.translation {
-            Translation::Heatmaps(heatmaps) => {
-                let mut maps = Vec::with_capacity(3);
-                for v in 0..3 {
-                    let logits: Vec<f32> = heatmaps.get(0)?.get(v)?.flatten_all()?.to_vec1()?;
-                    maps.push(Heatmap::new(renderer.size(), logits)?.softmax());
+        let mut found = Vec::with_capacity(pixels.len());
+        for b in 0..pixels.len() {
+            found.push(match &out.translation {
+                Translation::Heatmaps(heatmaps) => {
+                    let mut maps = Vec::with_capacity(3);
+                    for v in 0..3 {
+                        let logits: Vec<f32> = heatmaps.get(b)?.get(v)?.flatten_all()?.to_vec1()?;
+                        maps.push(Heatmap::new(renderer.size(), logits)?.softmax());
+                    }
+                    let maps: [Heatmap; 3] = maps
+                        .try_into()
+                        .map_err(|_| PolicyError::Observation("expected three heatmaps".into()))?;
+                    let point = decode(&maps)?.point;
+                    (maps, point)
                 }
-                let maps: [Heatmap; 3] = maps
-                    .try_into()
-                    .map_err(|_| PolicyError::Observation("expected three heatmaps".into()))?;
-                let point = decode(&maps)?.point;
-                Ok((out.tokens, maps, point))
-            }
-            Translation::Position(position) => {
-                let p: Vec<f32> = position.get(0)?.to_vec1()?;
-                if p.len() != 3 || p.iter().any(|x| !x.is_finite()) {
-                    return Err(PolicyError::Observation(format!(
-                        "the regressed position is {p:?}, not three finite coordinates"
-                    )));
+                Translation::Position(position) => {
+                    let p: Vec<f32> = position.get(b)?.to_vec1()?;
+                    if p.len() != 3 || p.iter().any(|x| !x.is_finite()) {
+                        return Err(PolicyError::Observation(format!(
+                            "the regressed position is {p:?}, not three finite coordinates"
+                        )));
+                    }
+                    // The zoom and the feature lookup need a point inside the cube.
+                    let point =
+                        CubePoint(Vec3::new(p[0], p[1], p[2]).clamp(Vec3::splat(-1.0), Vec3::ONE));
+                    (target_heatmaps(renderer, point, SIGMA)?, point)
                 }
-                // The zoom and the feature lookup need a point inside the cube.
-                let point =
-                    CubePoint(Vec3::new(p[0], p[1], p[2]).clamp(Vec3::splat(-1.0), Vec3::ONE));
-                let maps = target_heatmaps(renderer, point, SIGMA)?;
-                Ok((out.tokens, maps, point))
-            }
+            });
         }
+        Ok((out.tokens, found))
     }
 
     /// `cloud` cropped to the workspace, in cube coordinates; an error when nothing is left.
@@ -95,7 +109,11 @@ impl Policy {
     pub fn locate(&self, cloud: PointCloud<World>, phrase: &str) -> Result<WorldPoint> {
         let p = &self.preparer;
         let (pixels, _) = p.views(&self.workspace_cloud(cloud)?)?;
-        let (_, _, point) = self.pass(&pixels, &p.tokenizer.encode(phrase)?)?;
+        let (_, found) = self.pass(&[pixels], &[p.tokenizer.encode(phrase)?])?;
+        let point = found
+            .first()
+            .map(|(_, point)| *point)
+            .ok_or_else(|| PolicyError::Observation("no prediction".into()))?;
         Ok(p.bounds.to_world(point))
     }
 
@@ -123,35 +141,159 @@ impl Policy {
         instruction: &str,
         gripper_open: bool,
     ) -> Result<Prediction> {
-        let p = &self.preparer;
-        let cube = self.workspace_cloud(cloud)?;
-        let prompt = p.prompt(instruction, gripper_open)?;
-        let (pixels1, views1) = p.views(&cube)?;
-        let (_, maps1, coarse) = self.pass(&pixels1, &prompt)?;
-        let zoom = Zoom::around(coarse);
-        let (pixels2, views2) = p.views(&cube.zoomed(&zoom))?;
-        let (tokens, maps2, fine) = self.pass(&pixels2, &prompt)?;
-        let points = vec![p.renderer.project(fine).to_vec()];
-        let heads = self.model.actions(&tokens, &points, None, false)?;
-        let mut bins = [0usize; 3];
-        for (axis, logits) in heads.rotation.iter().enumerate() {
-            bins[axis] = logits.argmax(D::Minus1)?.get(0)?.to_scalar::<u32>()? as usize;
+        let mut out = self.act_batch(vec![Request {
+            cloud,
+            instruction: instruction.to_string(),
+            gripper_open,
+        }]);
+        out.pop()
+            .unwrap_or_else(|| Err(PolicyError::Observation("no prediction".into())))
+    }
+
+    /// The actions for several requests at once: each pass runs as one batch. A request
+    /// the policy cannot act on (no point in the workspace, say) gets its error without
+    /// failing the others.
+    pub fn act_batch(&self, requests: Vec<Request>) -> Vec<Result<Prediction>> {
+        let mut results: Vec<Option<Result<Prediction>>> = Vec::new();
+        let mut ready = Vec::new();
+        for (i, r) in requests.into_iter().enumerate() {
+            results.push(None);
+            let prepared = self.workspace_cloud(r.cloud).and_then(|cube| {
+                let prompt = self.preparer.prompt(&r.instruction, r.gripper_open)?;
+                Ok((cube, prompt))
+            });
+            match prepared {
+                Ok(p) => ready.push((i, p)),
+                Err(e) => results[i] = Some(Err(e)),
+            }
         }
-        let q = p.bins.bins_to_quat(bins)?;
-        let rotation = Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32);
-        let flag = |t: &Tensor| -> Result<bool> {
-            Ok(t.argmax(D::Minus1)?.get(0)?.to_scalar::<u32>()? == 1)
+        if !ready.is_empty() {
+            let inputs: Vec<_> = ready.iter().map(|(_, p)| p).collect();
+            match self.act_prepared(&inputs) {
+                Ok(predictions) => {
+                    for ((i, _), p) in ready.iter().zip(predictions) {
+                        results[*i] = Some(Ok(p));
+                    }
+                }
+                Err(e) => {
+                    let message = e.to_string();
+                    for (i, _) in &ready {
+                        results[*i] = Some(Err(PolicyError::Observation(message.clone())));
+                    }
+                }
+            }
+        }
+        results
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|| Err(PolicyError::Observation("no prediction".into()))))
+            .collect()
+    }
+
+    /// Both passes and the heads over prepared (cube cloud, prompt) inputs.
+    fn act_prepared(&self, inputs: &[&(PointCloud<Cube>, Vec<u32>)]) -> Result<Vec<Prediction>> {
+        let p = &self.preparer;
+        let prompts: Vec<Vec<u32>> = inputs.iter().map(|(_, prompt)| prompt.clone()).collect();
+        let mut pixels1 = Vec::new();
+        let mut views1 = Vec::new();
+        for (cube, _) in inputs {
+            let (pixels, views) = p.views(cube)?;
+            pixels1.push(pixels);
+            views1.push(views);
+        }
+        let (_, found1) = self.pass(&pixels1, &prompts)?;
+        let zooms: Vec<Zoom> = found1
+            .iter()
+            .map(|(_, coarse)| Zoom::around(*coarse))
+            .collect();
+        let mut pixels2 = Vec::new();
+        let mut views2 = Vec::new();
+        for ((cube, _), zoom) in inputs.iter().zip(&zooms) {
+            let (pixels, views) = p.views(&cube.zoomed(zoom))?;
+            pixels2.push(pixels);
+            views2.push(views);
+        }
+        let (tokens, found2) = self.pass(&pixels2, &prompts)?;
+        let points: Vec<_> = found2
+            .iter()
+            .map(|(_, fine)| p.renderer.project(*fine).to_vec())
+            .collect();
+        let heads = self.model.actions(&tokens, &points, None, false)?;
+        let argmax = |t: &Tensor, b: usize| -> Result<u32> {
+            Ok(t.get(b)?.argmax(D::Minus1)?.to_scalar::<u32>()?)
         };
-        let world = p.bounds.to_world(CubePoint(zoom.invert(fine).0));
-        Ok(Prediction {
-            action: Action {
-                pose: Pose::new(rotation, world.0),
-                gripper_open: flag(&heads.gripper)?,
-                ignore_collisions: flag(&heads.collision)?,
-            },
-            views: [views1, views2],
-            heatmaps: [maps1, maps2],
-            coarse: p.bounds.to_world(coarse),
-        })
+        let mut out = Vec::with_capacity(inputs.len());
+        let parts = views1
+            .into_iter()
+            .zip(views2)
+            .zip(found1.into_iter().zip(found2));
+        for (b, ((v1, v2), ((maps1, coarse), (maps2, fine)))) in parts.enumerate() {
+            let mut bins = [0usize; 3];
+            for (axis, logits) in heads.rotation.iter().enumerate() {
+                bins[axis] = argmax(logits, b)? as usize;
+            }
+            let q = p.bins.bins_to_quat(bins)?;
+            let rotation = Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32);
+            let world = p.bounds.to_world(CubePoint(zooms[b].invert(fine).0));
+            out.push(Prediction {
+                action: Action {
+                    pose: Pose::new(rotation, world.0),
+                    gripper_open: argmax(&heads.gripper, b)? == 1,
+                    ignore_collisions: argmax(&heads.collision, b)? == 1,
+                },
+                views: [v1, v2],
+                heatmaps: [maps1, maps2],
+                coarse: p.bounds.to_world(coarse),
+            });
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bridgevla_geom::example;
+    use bridgevla_model::{preset::preset, tokenizer::instruction_tokenizer};
+
+    fn policy() -> Policy {
+        let config = preset("tiny").unwrap();
+        let (model, _) = BridgeVla::random(&config, 0, &Device::Cpu, false).unwrap();
+        let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
+        Policy::new(model, tokenizer, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn a_batch_acts_as_its_requests_one_by_one_and_keeps_errors_apart() {
+        let policy = policy();
+        let table = example::tabletop(0.02);
+        let mut outside = PointCloud::default();
+        outside.push(Vec3::new(9.0, 9.0, 9.0), [0; 3]);
+        let request = |cloud: &PointCloud<World>, instruction: &str, open| Request {
+            cloud: cloud.clone(),
+            instruction: instruction.into(),
+            gripper_open: open,
+        };
+        let batch = policy.act_batch(vec![
+            request(&table, "push the red button", true),
+            request(&outside, "push the red button", true),
+            request(&table, "open the top drawer", false),
+        ]);
+        assert_eq!(batch.len(), 3);
+        let e = batch[1].as_ref().err().unwrap().to_string();
+        assert!(e.contains("no point inside the workspace"), "{e}");
+        for (b, (instruction, open)) in [
+            (0, ("push the red button", true)),
+            (2, ("open the top drawer", false)),
+        ] {
+            let alone = policy
+                .act_on_cloud(table.clone(), instruction, open)
+                .unwrap();
+            let together = batch[b].as_ref().unwrap();
+            let (a, t) = (alone.action.to_array(), together.action.to_array());
+            for i in 0..9 {
+                assert!((a[i] - t[i]).abs() < 1e-3, "{b}: {a:?} vs {t:?}");
+            }
+            assert!(alone.coarse.0.abs_diff_eq(together.coarse.0, 1e-3));
+        }
     }
 }
