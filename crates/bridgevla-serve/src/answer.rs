@@ -8,7 +8,8 @@ use crate::message::{
 use bridgevla_policy::{Policy, PolicyError, Prediction};
 use std::time::Instant;
 
-/// The reply bytes for one observation frame of at most `max_bytes`.
+/// The reply bytes for one observation frame of at most `max_bytes`, acted on here
+/// (without the server's queue).
 pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) -> Vec<u8> {
     let started = Instant::now();
     let result = decode_observation(frame, max_bytes).and_then(|obs| {
@@ -16,7 +17,10 @@ pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) ->
         Ok((obs.return_heatmaps, prediction))
     });
     match result {
-        Ok((heatmaps, prediction)) => reply(&prediction, heatmaps, started, queue_ms),
+        Ok((heatmaps, prediction)) => {
+            let infer_ms = started.elapsed().as_secs_f64() * 1e3;
+            prediction_reply(&prediction, heatmaps, infer_ms, queue_ms)
+        }
         Err(e) => encode_error(&e),
     }
 }
@@ -32,15 +36,26 @@ pub fn act(policy: &Policy, obs: &ObservationMessage) -> Result<Prediction, Wire
             policy.act(&frames, &obs.instruction, obs.gripper_open)
         }
     };
-    result.map_err(|e| match e {
+    result.map_err(policy_error)
+}
+
+/// The wire's name for a policy's error.
+pub fn policy_error(e: PolicyError) -> WireError {
+    match e {
         PolicyError::Observation(m) if m.contains("no point inside the workspace") => {
             WireError::new(ErrorKind::EmptyCloud, m)
         }
         other => WireError::new(ErrorKind::Policy, other.to_string()),
-    })
+    }
 }
 
-fn reply(p: &Prediction, heatmaps: bool, started: Instant, queue_ms: f64) -> Vec<u8> {
+/// `{"error": {"kind", "message"}}` bytes.
+pub fn error_reply(e: &WireError) -> Vec<u8> {
+    encode_error(e)
+}
+
+/// The reply bytes for a prediction (heatmaps when asked).
+pub fn prediction_reply(p: &Prediction, heatmaps: bool, infer_ms: f64, queue_ms: f64) -> Vec<u8> {
     let maps: Vec<Vec<f32>> = p
         .heatmaps
         .iter()
@@ -48,13 +63,12 @@ fn reply(p: &Prediction, heatmaps: bool, started: Instant, queue_ms: f64) -> Vec
         .map(|m| m.values().to_vec())
         .collect();
     let size = p.heatmaps[0][0].size();
-    let fine = p.action.pose.translation;
     encode_reply(&Reply {
         action: p.action.to_array(),
         coarse_point: p.coarse.0.to_array(),
-        fine_point: fine.to_array(),
+        fine_point: p.action.pose.translation.to_array(),
         heatmaps: heatmaps.then_some((&maps[..], size)),
-        infer_ms: started.elapsed().as_secs_f64() * 1e3,
+        infer_ms,
         queue_ms,
     })
 }

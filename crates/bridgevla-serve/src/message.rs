@@ -330,3 +330,98 @@ fn to_bytes(value: &Value) -> Vec<u8> {
     let _ = rmpv::encode::write_value(&mut out, value);
     out
 }
+
+/// A JSON value as msgpack bytes (str keys): the metadata the server sends first.
+pub fn json_to_msgpack(value: &serde_json::Value) -> Vec<u8> {
+    fn convert(v: &serde_json::Value) -> Value {
+        match v {
+            serde_json::Value::Null => Value::Nil,
+            serde_json::Value::Bool(b) => Value::Boolean(*b),
+            serde_json::Value::Number(n) => match (n.as_u64(), n.as_i64(), n.as_f64()) {
+                (Some(u), _, _) => Value::from(u),
+                (_, Some(i), _) => Value::from(i),
+                (_, _, f) => Value::F64(f.unwrap_or(f64::NAN)),
+            },
+            serde_json::Value::String(s) => Value::from(s.as_str()),
+            serde_json::Value::Array(items) => Value::Array(items.iter().map(convert).collect()),
+            serde_json::Value::Object(map) => Value::Map(
+                map.iter()
+                    .map(|(k, v)| (Value::from(k.as_str()), convert(v)))
+                    .collect(),
+            ),
+        }
+    }
+    to_bytes(&convert(value))
+}
+
+/// An observation as a client sends it: `instruction`, `point_cloud` + `colors` or
+/// `cameras`, `gripper_open`, `return_heatmaps` (str keys; arrays with bin keys).
+pub fn encode_observation(obs: &ObservationMessage) -> Vec<u8> {
+    let u8s = |shape: Vec<usize>, data: Vec<u8>| {
+        NdArray {
+            dtype: crate::codec::Dtype::U8,
+            shape,
+            data,
+        }
+        .to_value()
+    };
+    let mut map = vec![(
+        Value::from("instruction"),
+        Value::from(obs.instruction.as_str()),
+    )];
+    match &obs.input {
+        Input::Cloud(cloud) => {
+            let xyz: Vec<f32> = cloud.points().iter().flat_map(|p| p.to_array()).collect();
+            let rgb: Vec<u8> = cloud.colors().iter().flatten().copied().collect();
+            let n = cloud.len();
+            map.push((
+                Value::from("point_cloud"),
+                NdArray::from_f32(vec![n, 3], &xyz).to_value(),
+            ));
+            map.push((Value::from("colors"), u8s(vec![n, 3], rgb)));
+        }
+        Input::Cameras(cameras) => {
+            let entries = cameras
+                .iter()
+                .map(|(name, c)| {
+                    let (w, h) = (c.camera.width, c.camera.height);
+                    let k: Vec<f32> = c
+                        .camera
+                        .intrinsics
+                        .to_matrix()
+                        .into_iter()
+                        .flatten()
+                        .collect();
+                    let e = c.camera.extrinsics.to_matrix().transpose().to_cols_array();
+                    let rgb: Vec<u8> = c.rgb.data.iter().flatten().copied().collect();
+                    let camera = Value::Map(vec![
+                        (Value::from("rgb"), u8s(vec![h, w, 3], rgb)),
+                        (
+                            Value::from("depth"),
+                            NdArray::from_f32(vec![h, w], &c.depth.data).to_value(),
+                        ),
+                        (
+                            Value::from("intrinsics"),
+                            NdArray::from_f32(vec![3, 3], &k).to_value(),
+                        ),
+                        (
+                            Value::from("extrinsics"),
+                            NdArray::from_f32(vec![4, 4], &e).to_value(),
+                        ),
+                    ]);
+                    (Value::from(name.as_str()), camera)
+                })
+                .collect();
+            map.push((Value::from("cameras"), Value::Map(entries)));
+        }
+    }
+    map.push((
+        Value::from("gripper_open"),
+        Value::Boolean(obs.gripper_open),
+    ));
+    map.push((
+        Value::from("return_heatmaps"),
+        Value::Boolean(obs.return_heatmaps),
+    ));
+    to_bytes(&Value::Map(map))
+}

@@ -4,7 +4,7 @@
 
 use crate::plot::PassPanels;
 use crate::{Result, TrainError};
-use bridgevla_geom::{WorldPoint, Zoom, limits};
+use bridgevla_geom::{PointCloud, World, WorldPoint, Zoom, limits};
 use bridgevla_policy::{Policy, Prediction};
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::{Action, Env, Task};
@@ -15,10 +15,29 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// Something outside this process that acts on observations: a policy server, say.
+pub trait Actor: Sync {
+    /// The action for the fused cloud of the observation (base frame).
+    fn act(
+        &self,
+        cloud: PointCloud<World>,
+        instruction: &str,
+        gripper_open: bool,
+    ) -> Result<bridgevla_policy::Action>;
+
+    /// The camera size the policy was trained on, when it says.
+    fn camera_size(&self) -> Option<usize> {
+        None
+    }
+}
+
 /// What acts in the episodes.
 pub enum Agent<'a> {
     /// A trained model.
     Model(&'a Policy),
+    /// A policy elsewhere, sent each observation's fused cloud (exactly what a local
+    /// model acts on).
+    Remote(&'a dyn Actor),
     /// The scripted expert (the upper reference point).
     Expert,
     /// Stays where it is.
@@ -88,6 +107,12 @@ pub fn run_episode(
                     });
                 }
                 action
+            }
+            Agent::Remote(actor) => {
+                let observation = env.observe();
+                let cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
+                let a = actor.act(cloud, &instruction, observation.gripper_open)?;
+                Action::new(a.pose, a.gripper_open, a.ignore_collisions)
             }
             Agent::Expert => match expert.get(k) {
                 Some(a) => *a,

@@ -4,6 +4,7 @@ mod bench_cmd;
 mod data_cmds;
 mod model_cmds;
 mod render;
+mod serve_cmd;
 mod sim_cmds;
 mod train_cmds;
 
@@ -94,6 +95,8 @@ enum Command {
     Validate(train_cmds::ValidateArgs),
     /// Record demos, train the small preset, evaluate: the whole pipeline on a laptop CPU.
     Quickstart(train_cmds::QuickstartArgs),
+    /// Serve a checkpoint to robots: WebSocket (openpi's msgpack framing) and HTTP.
+    Serve(serve_cmd::ServeArgs),
     /// Measure end-to-end inference latency (observation -> action, both passes).
     Bench(bench_cmd::BenchArgs),
     /// Write the backbone's last hidden state for three images and a prompt (to compare implementations).
@@ -122,6 +125,7 @@ fn main() -> std::process::ExitCode {
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),
         Command::Check(args) => data_cmds::run_check(&args),
+        Command::Serve(args) => serve_cmd::run_serve(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -316,11 +316,15 @@ pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<(
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
     /// A run folder (its checkpoint/) or a checkpoint folder.
-    #[arg(long, required_unless_present = "policy")]
+    #[arg(long, required_unless_present_any = ["policy", "remote"])]
     checkpoint: Option<PathBuf>,
     /// A reference policy instead of a checkpoint.
-    #[arg(long, value_parser = ["expert", "noop", "random"], conflicts_with = "checkpoint")]
+    #[arg(long, value_parser = ["expert", "noop", "random"], conflicts_with_all = ["checkpoint", "remote"])]
     policy: Option<String>,
+    /// A policy server (`bridgevla serve`) instead of a local checkpoint: the same
+    /// episodes, each observation sent to it.
+    #[arg(long, value_name = "ws://HOST:PORT", conflicts_with = "checkpoint")]
+    remote: Option<String>,
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Episodes per task and seed.
@@ -399,21 +403,34 @@ pub fn load_policy(dir: &Path) -> Result<Policy> {
 pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
     let policy;
+    let remote;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
             policy = load_policy(dir)?;
             Agent::Model(&policy)
+        }
+        (None, None) if args.remote.is_some() => {
+            let url = args.remote.clone().unwrap_or_default();
+            remote = crate::serve_cmd::Remote::connect(&url)?;
+            Agent::Remote(&remote)
         }
         (None, Some("expert")) => Agent::Expert,
         (None, Some("noop")) => Agent::Noop,
         (None, Some("random")) => Agent::Random,
         _ => bail!("pass --checkpoint RUN or --policy expert|noop|random"),
     };
-    let trained = match &agent {
-        Agent::Model(p) => p.model.config().bridgevla.trained_on.as_ref(),
+    let recorded = match &agent {
+        Agent::Model(p) => p
+            .model
+            .config()
+            .bridgevla
+            .trained_on
+            .as_ref()
+            .map(|t| t.camera_size),
+        Agent::Remote(actor) => actor.camera_size(),
         _ => None,
     };
-    let image_size = match (args.image_size, trained.map(|t| t.camera_size)) {
+    let image_size = match (args.image_size, recorded) {
         (Some(asked), Some(size)) if asked != size => bail!(
             "--image-size {asked}: the checkpoint was trained on {size}-pixel cameras \
              (its views of other cameras are not what it learnt from)"
