@@ -55,12 +55,13 @@ fn metadata(policy: &Policy, model: &str, config: &ServeConfig) -> serde_json::V
     let (min, max) = (bounds.min(), bounds.max());
     // f32 metres shown as the decimals they were written as (-0.3, not -0.30000001).
     let metres = |x: f32| (f64::from(x) * 1e6).round() / 1e6;
+    let bounds_array = [min.x, min.y, min.z, max.x, max.y, max.z].map(metres);
     let trained = policy.model.config().bridgevla.trained_on.as_ref();
     serde_json::json!({
         "protocol_version": PROTOCOL_VERSION,
         "model": model,
         "view_size": policy.preparer.renderer.size(),
-        "bounds": [min.x, min.y, min.z, max.x, max.y, max.z].map(metres),
+        "bounds": bounds_array,
         "cameras": trained.map(|t| t.cameras.clone()).unwrap_or_default(),
         "camera_size": trained.map(|t| t.camera_size),
         "action_layout": ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collisions"],
