@@ -43,7 +43,7 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         addr = server.addr
     );
     server.wait().context("the server failed")?;
-    println!("stopped");
+    eprintln!("stopped");
     Ok(())
 }
 

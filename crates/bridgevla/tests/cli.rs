@@ -526,3 +526,90 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
     let err = bridgevla().args(["bench", "--calls", "0"]).fails_with(2);
     assert!(err.contains("--calls"), "{err}");
 }
+
+#[test]
+fn a_served_checkpoint_evaluates_as_the_local_one() {
+    use std::io::BufRead;
+    let tmp = temp_dir("serve");
+    let dir = tmp.path();
+    let data = dir.join("data");
+    bridgevla()
+        .args([
+            "gen",
+            "--tasks",
+            "push_buttons",
+            "--episodes",
+            "1",
+            "--image-size",
+            "32",
+        ])
+        .arg("--out")
+        .arg(&data)
+        .succeeds();
+    let run = dir.join("run");
+    bridgevla()
+        .args([
+            "train",
+            "--tasks",
+            "push_buttons",
+            "--preset",
+            "tiny",
+            "--steps",
+            "2",
+        ])
+        .args(["--batch", "2", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .succeeds();
+    let config = dir.join("serve.toml");
+    std::fs::write(&config, "max_batch = 1\n").unwrap();
+    let mut server = bridgevla()
+        .args(["serve", "--port", "0", "--checkpoint"])
+        .arg(&run)
+        .arg("--config")
+        .arg(&config)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    let stdout = server.stdout.take().unwrap();
+    std::io::BufReader::new(stdout)
+        .read_line(&mut first)
+        .unwrap();
+    let url = first
+        .split_whitespace()
+        .find(|w| w.starts_with("ws://"))
+        .unwrap_or_else(|| panic!("no address in {first:?}"))
+        .to_string();
+    let eval = |agent: &[&str], json: &std::path::Path| {
+        bridgevla()
+            .args([
+                "eval",
+                "--tasks",
+                "push_buttons",
+                "--episodes",
+                "2",
+                "--seeds",
+                "1",
+            ])
+            .args(agent)
+            .arg("--json")
+            .arg(json)
+            .succeeds();
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        report["tasks"].clone()
+    };
+    let run_text = run.display().to_string();
+    let local = eval(&["--checkpoint", &run_text], &dir.join("local/eval.json"));
+    let remote = eval(&["--remote", &url], &dir.join("remote/eval.json"));
+    assert_eq!(local, remote);
+    // SIGINT: the server finishes and exits cleanly.
+    let pid = server.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap();
+    assert!(server.wait().unwrap().success());
+}
