@@ -523,6 +523,46 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
         .fails();
     assert_eq!(err.matches("No such file").count(), 1, "{err}");
 
+    // Counts the data cannot back fail at once, naming the limit.
+    let huge = "100000000000";
+    let err = bridgevla()
+        .args([
+            "gen",
+            "--tasks",
+            "push_buttons",
+            "--episodes",
+            huge,
+            "--out",
+        ])
+        .arg(dir.join("huge"))
+        .fails();
+    assert!(err.contains("more than the limit"), "{err}");
+    let err = bridgevla()
+        .args([
+            "eval",
+            "--policy",
+            "noop",
+            "--tasks",
+            "push_buttons",
+            "--episodes",
+            huge,
+        ])
+        .fails();
+    assert!(err.contains("more than the limit"), "{err}");
+    let err = bridgevla()
+        .args([
+            "render",
+            "--example",
+            "--size",
+            "1024",
+            "--splat-radius",
+            "0.05",
+            "--out",
+        ])
+        .arg(dir.join("r"))
+        .fails();
+    assert!(err.contains("more than the limit"), "{err}");
+
     let err = bridgevla().args(["bench", "--calls", "0"]).fails_with(2);
     assert!(err.contains("--calls"), "{err}");
 }
