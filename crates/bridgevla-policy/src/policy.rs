@@ -11,6 +11,7 @@ use bridgevla_geom::{
 };
 use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
 use candle_core::{D, Device, Tensor};
+use rayon::prelude::*;
 use std::path::Path;
 
 /// A trained BridgeVLA ready to act.
@@ -193,25 +194,25 @@ impl Policy {
     fn act_prepared(&self, inputs: &[&(PointCloud<Cube>, Vec<u32>)]) -> Result<Vec<Prediction>> {
         let p = &self.preparer;
         let prompts: Vec<Vec<u32>> = inputs.iter().map(|(_, prompt)| prompt.clone()).collect();
-        let mut pixels1 = Vec::new();
-        let mut views1 = Vec::new();
-        for (cube, _) in inputs {
-            let (pixels, views) = p.views(cube)?;
-            pixels1.push(pixels);
-            views1.push(views);
-        }
+        // Rendering is per sample: the batch's samples render in parallel.
+        let (pixels1, views1): (Vec<_>, Vec<_>) = inputs
+            .par_iter()
+            .map(|(cube, _)| p.views(cube))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .unzip();
         let (_, found1) = self.pass(&pixels1, &prompts)?;
         let zooms: Vec<Zoom> = found1
             .iter()
             .map(|(_, coarse)| Zoom::around(*coarse))
             .collect();
-        let mut pixels2 = Vec::new();
-        let mut views2 = Vec::new();
-        for ((cube, _), zoom) in inputs.iter().zip(&zooms) {
-            let (pixels, views) = p.views(&cube.zoomed(zoom))?;
-            pixels2.push(pixels);
-            views2.push(views);
-        }
+        let (pixels2, views2): (Vec<_>, Vec<_>) = inputs
+            .par_iter()
+            .zip(&zooms)
+            .map(|((cube, _), zoom)| p.views(&cube.zoomed(zoom)))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .unzip();
         let (tokens, found2) = self.pass(&pixels2, &prompts)?;
         let points: Vec<_> = found2
             .iter()

@@ -93,8 +93,16 @@ fn run_batch(policy: &Policy, batch: Vec<Job>) {
     let started = Instant::now();
     let mut ready = Vec::new();
     let mut jobs = Vec::new();
-    for job in batch {
-        match request(&job.observation) {
+    // Fusing each request's cameras is per request: in parallel.
+    let requests: Vec<_> = {
+        use rayon::prelude::*;
+        batch
+            .par_iter()
+            .map(|job| request(&job.observation))
+            .collect()
+    };
+    for (job, request) in batch.into_iter().zip(requests) {
+        match request {
             Ok(r) => {
                 ready.push(r);
                 jobs.push(job);

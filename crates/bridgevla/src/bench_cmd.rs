@@ -38,6 +38,19 @@ pub struct BenchArgs {
     /// Samples per training batch (`--training`).
     #[arg(long, default_value_t = 8, value_parser = crate::positive)]
     batch: usize,
+    /// Load the robot server instead: one client, then `--clients` connections on
+    /// loopback, without and with batching (`--max-batch`), `--seconds` each.
+    #[arg(long, conflicts_with = "training")]
+    serve: bool,
+    /// Concurrent clients (`--serve`).
+    #[arg(long, default_value_t = 8, value_parser = crate::positive)]
+    clients: usize,
+    /// Seconds per load run (`--serve`).
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    /// The batched run's largest batch (`--serve`).
+    #[arg(long, default_value_t = 8, value_parser = crate::positive)]
+    max_batch: usize,
 }
 
 /// Median of `calls` timed runs of `f` (after one warm-up run), in milliseconds.
@@ -204,14 +217,10 @@ fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
     Ok(())
 }
 
-/// End-to-end inference latency: observation (4 RGB-D cameras) -> fused cloud ->
-/// views -> pass 1 -> zoom -> pass 2 -> action.
-pub fn run_bench(args: &BenchArgs) -> Result<()> {
-    if args.training {
-        return run_training_bench(args);
-    }
+/// The checkpoint's policy, or the preset's with random weights (the same cost).
+fn bench_policy(args: &BenchArgs) -> Result<Policy> {
     let device = Device::Cpu;
-    let policy = match &args.checkpoint {
+    Ok(match &args.checkpoint {
         Some(dir) => crate::train_cmds::load_policy(dir)?,
         None => {
             let config = preset::preset(&args.preset)?;
@@ -219,7 +228,65 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
             let tokenizer = PromptTokenizer::new(instruction_tokenizer()?, &config);
             Policy::new(model, tokenizer, &device)?
         }
-    };
+    })
+}
+
+/// The server under load, batching off and on; the second's throughput against the first's.
+fn run_serve_bench(args: &BenchArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0) {
+        anyhow::bail!("--seconds must be in (0, 3600], got {}", args.seconds);
+    }
+    let observation = crate::bench_serve::observation(&args.task)?;
+    let mut runs = Vec::new();
+    // One client alone, then --clients without and with batching.
+    for (clients, max_batch) in [(1, 1), (args.clients, 1), (args.clients, args.max_batch)] {
+        let policy = bench_policy(args)?;
+        let r = crate::bench_serve::load(policy, &observation, clients, args.seconds, max_batch)?;
+        println!(
+            "max_batch {:>2}: {} clients, {} requests in {:.1} s = {:.2}/s, p50 {:.1} ms, p99 {:.1} ms, {} failed, {} busy",
+            r.max_batch,
+            r.clients,
+            r.requests,
+            r.seconds,
+            r.throughput_per_s,
+            r.p50_ms,
+            r.p99_ms,
+            r.failed,
+            r.busy
+        );
+        runs.push(r);
+    }
+    let peak = crate::bench_serve::peak_rss_mib();
+    if let Some(mib) = peak {
+        println!("peak memory (server and clients, one process): {mib:.0} MiB");
+    }
+    let (alone, batched) = (&runs[0], &runs[2]);
+    println!(
+        "{} clients with batching: {:.2}x one client's throughput (without: {:.2}x); p99 {:.2}x one client's median",
+        batched.clients,
+        batched.throughput_per_s / alone.throughput_per_s.max(1e-9),
+        runs[1].throughput_per_s / alone.throughput_per_s.max(1e-9),
+        batched.p99_ms / alone.p50_ms
+    );
+    if let Some(path) = &args.json {
+        crate::write_json(
+            path,
+            &serde_json::json!({"runs": runs, "peak_rss_mib": peak}),
+        )?;
+    }
+    Ok(())
+}
+
+/// End-to-end inference latency: observation (4 RGB-D cameras) -> fused cloud ->
+/// views -> pass 1 -> zoom -> pass 2 -> action.
+pub fn run_bench(args: &BenchArgs) -> Result<()> {
+    if args.training {
+        return run_training_bench(args);
+    }
+    if args.serve {
+        return run_serve_bench(args);
+    }
+    let policy = bench_policy(args)?;
     let env = Env::new(&args.task, 0, 0, 128)?;
     let observation = env.observe();
     let instruction = env.instructions().into_iter().next().unwrap_or_default();

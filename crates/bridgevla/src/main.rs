@@ -1,6 +1,7 @@
 //! `bridgevla`: the one command-line program of the project.
 
 mod bench_cmd;
+mod bench_serve;
 mod data_cmds;
 mod model_cmds;
 mod render;
