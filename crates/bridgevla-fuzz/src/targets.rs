@@ -193,7 +193,6 @@ const MESSAGE_LIMIT: usize = 1 << 20;
 impl Message {
     fn new() -> Self {
         use bridgevla_serve::NdArray;
-        use bridgevla_serve::codec::Dtype;
         use rmpv::Value;
         let key = |k: &str| Value::Binary(k.as_bytes().to_vec());
         let bytes = |v: &Value| {
@@ -201,14 +200,7 @@ impl Message {
             let _ = rmpv::encode::write_value(&mut out, v);
             out
         };
-        let u8s = |shape: Vec<usize>, data: Vec<u8>| {
-            NdArray {
-                dtype: Dtype::U8,
-                shape,
-                data,
-            }
-            .to_value()
-        };
+        let u8s = |shape: Vec<usize>, data: Vec<u8>| NdArray::from_u8(shape, data).to_value();
         let cloud = example::tabletop(0.1);
         let xyz: Vec<f32> = cloud.points().iter().flat_map(|p| p.to_array()).collect();
         let rgb: Vec<u8> = cloud.colors().iter().flatten().copied().collect();

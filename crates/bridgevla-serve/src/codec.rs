@@ -106,6 +106,8 @@ pub struct NdArray {
     pub dtype: Dtype,
     pub shape: Vec<usize>,
     pub data: Vec<u8>,
+    /// Read from a nested list of numbers (a JSON body), not from raw bytes.
+    pub from_json: bool,
 }
 
 impl NdArray {
@@ -115,6 +117,17 @@ impl NdArray {
             dtype: Dtype::F32,
             shape,
             data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            from_json: false,
+        }
+    }
+
+    /// A `|u1` array of `shape`.
+    pub fn from_u8(shape: Vec<usize>, data: Vec<u8>) -> Self {
+        Self {
+            dtype: Dtype::U8,
+            shape,
+            data,
+            from_json: false,
         }
     }
 
@@ -140,14 +153,26 @@ impl NdArray {
         }
     }
 
-    /// The bytes of a `|u1` array.
-    pub fn to_u8(&self, key: &str) -> Result<&[u8], WireError> {
-        match self.dtype {
-            Dtype::U8 => Ok(&self.data),
-            other => Err(WireError::new(
+    /// The bytes of a `|u1` array (or of a JSON list of integers 0 to 255).
+    pub fn to_u8(&self, key: &str) -> Result<Vec<u8>, WireError> {
+        let not_bytes = |what: &str| {
+            WireError::new(
                 ErrorKind::BadDtype,
-                format!("{key} is {}; it must be |u1", other.numpy()),
-            )),
+                format!("{key} is {what}; it must be |u1"),
+            )
+        };
+        match (self.dtype, self.from_json) {
+            (Dtype::U8, _) => Ok(self.data.clone()),
+            (Dtype::F64, true) => self
+                .to_f32(key)?
+                .into_iter()
+                .map(|v| {
+                    (v.fract() == 0.0 && (0.0..=255.0).contains(&v))
+                        .then_some(v as u8)
+                        .ok_or_else(|| not_bytes(&format!("a list holding {v}")))
+                })
+                .collect(),
+            (other, _) => Err(not_bytes(other.numpy())),
         }
     }
 
@@ -184,6 +209,9 @@ pub fn get<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
 
 /// Reads the array under `key` (named in errors); at most `max_bytes` of data.
 pub fn decode_array(value: &Value, key: &str, max_bytes: usize) -> Result<NdArray, WireError> {
+    if matches!(value, Value::Array(_)) {
+        return decode_list(value, key, max_bytes);
+    }
     let wrong = |m: String| WireError::new(ErrorKind::WrongType, m);
     let Value::Map(map) = value else {
         return Err(wrong(format!(
@@ -244,7 +272,59 @@ pub fn decode_array(value: &Value, key: &str, max_bytes: usize) -> Result<NdArra
         dtype,
         shape,
         data: data.clone(),
+        from_json: false,
     })
+}
+
+/// A nested list of numbers (a JSON body's array) as an `<f8` array; every level must be
+/// as long as its siblings.
+fn decode_list(value: &Value, key: &str, max_bytes: usize) -> Result<NdArray, WireError> {
+    let mut shape = Vec::new();
+    let mut level = value;
+    while let Value::Array(items) = level {
+        shape.push(items.len());
+        match items.first() {
+            Some(first) => level = first,
+            None => break,
+        }
+    }
+    let count = shape.iter().try_fold(8usize, |n, &d| n.checked_mul(d));
+    if count.is_none_or(|n| n > max_bytes) {
+        return Err(WireError::new(
+            ErrorKind::TooLarge,
+            format!("{key} of shape {shape:?} is over the {max_bytes}-byte limit"),
+        ));
+    }
+    let mut data = Vec::new();
+    flatten(value, &shape, key, &mut data)?;
+    Ok(NdArray {
+        dtype: Dtype::F64,
+        shape,
+        data,
+        from_json: true,
+    })
+}
+
+fn flatten(value: &Value, shape: &[usize], key: &str, out: &mut Vec<u8>) -> Result<(), WireError> {
+    match (value, shape.split_first()) {
+        (Value::Array(items), Some((&n, rest))) if items.len() == n => items
+            .iter()
+            .try_for_each(|item| flatten(item, rest, key, out)),
+        (number, None) => {
+            let v = number.as_f64().ok_or_else(|| {
+                WireError::new(
+                    ErrorKind::WrongType,
+                    format!("{key} holds {number}, not a number"),
+                )
+            })?;
+            out.extend_from_slice(&v.to_le_bytes());
+            Ok(())
+        }
+        _ => Err(WireError::new(
+            ErrorKind::BadShape,
+            format!("{key} is a ragged list (every row must have the same length)"),
+        )),
+    }
 }
 
 #[cfg(test)]
@@ -280,6 +360,23 @@ mod tests {
         let v = decode_array(&array(false, "<f8", &[2], bytes), "y", 1 << 20).unwrap();
         assert_eq!(v.to_f32("y").unwrap(), [0.5, 2.0]);
         let rgb = decode_array(&array(true, "|u1", &[1, 1, 3], vec![1, 2, 3]), "rgb", 64).unwrap();
+        // A JSON body's nested lists.
+        let rows = Value::Array(vec![
+            Value::Array(vec![Value::from(1), Value::from(2.5)]),
+            Value::Array(vec![Value::from(3), Value::from(4)]),
+        ]);
+        let list = decode_array(&rows, "l", 1024).unwrap();
+        assert_eq!(list.shape, [2, 2]);
+        assert_eq!(list.to_f32("l").unwrap(), [1.0, 2.5, 3.0, 4.0]);
+        assert!(list.to_u8("l").unwrap_err().message.contains("2.5"));
+        let ragged = Value::Array(vec![
+            Value::Array(vec![Value::from(1)]),
+            Value::Array(vec![]),
+        ]);
+        assert_eq!(
+            decode_array(&ragged, "r", 1024).unwrap_err().kind,
+            ErrorKind::BadShape
+        );
         assert_eq!(rgb.to_u8("rgb").unwrap(), [1, 2, 3]);
     }
 

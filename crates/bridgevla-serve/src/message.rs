@@ -49,7 +49,16 @@ pub fn decode_observation(bytes: &[u8], max_bytes: usize) -> Result<ObservationM
     }
     let value = rmpv::decode::read_value_with_max_depth(&mut &bytes[..], MAX_DEPTH)
         .map_err(|e| WireError::new(ErrorKind::NotMsgpack, format!("not msgpack: {e}")))?;
-    let Value::Map(map) = &value else {
+    decode_observation_value(&value, max_bytes)
+}
+
+/// An observation already parsed (from msgpack, or from a JSON body whose arrays are
+/// nested lists).
+pub fn decode_observation_value(
+    value: &Value,
+    max_bytes: usize,
+) -> Result<ObservationMessage, WireError> {
+    let Value::Map(map) = value else {
         return Err(WireError::new(
             ErrorKind::NotMsgpack,
             "the message must be a msgpack map of observation keys",
@@ -331,40 +340,79 @@ fn to_bytes(value: &Value) -> Vec<u8> {
     out
 }
 
-/// A JSON value as msgpack bytes (str keys): the metadata the server sends first.
+/// A JSON value as msgpack (str keys): the metadata, and a JSON body's observation.
+pub fn json_to_value(v: &serde_json::Value) -> Value {
+    match v {
+        serde_json::Value::Null => Value::Nil,
+        serde_json::Value::Bool(b) => Value::Boolean(*b),
+        serde_json::Value::Number(n) => match (n.as_u64(), n.as_i64(), n.as_f64()) {
+            (Some(u), _, _) => Value::from(u),
+            (_, Some(i), _) => Value::from(i),
+            (_, _, f) => Value::F64(f.unwrap_or(f64::NAN)),
+        },
+        serde_json::Value::String(s) => Value::from(s.as_str()),
+        serde_json::Value::Array(items) => Value::Array(items.iter().map(json_to_value).collect()),
+        serde_json::Value::Object(map) => Value::Map(
+            map.iter()
+                .map(|(k, v)| (Value::from(k.as_str()), json_to_value(v)))
+                .collect(),
+        ),
+    }
+}
+
+/// A JSON value as msgpack bytes.
 pub fn json_to_msgpack(value: &serde_json::Value) -> Vec<u8> {
-    fn convert(v: &serde_json::Value) -> Value {
+    to_bytes(&json_to_value(value))
+}
+
+/// A reply (msgpack bytes) as JSON for a JSON request: arrays become nested lists.
+pub fn reply_to_json(reply: &[u8]) -> serde_json::Value {
+    fn convert(v: &Value) -> serde_json::Value {
+        if let Value::Map(_) = v
+            && let Ok(array) = decode_array(v, "reply", usize::MAX)
+            && let Ok(values) = array.to_f32("reply")
+        {
+            return nest(&values, &array.shape);
+        }
         match v {
-            serde_json::Value::Null => Value::Nil,
-            serde_json::Value::Bool(b) => Value::Boolean(*b),
-            serde_json::Value::Number(n) => match (n.as_u64(), n.as_i64(), n.as_f64()) {
-                (Some(u), _, _) => Value::from(u),
-                (_, Some(i), _) => Value::from(i),
-                (_, _, f) => Value::F64(f.unwrap_or(f64::NAN)),
-            },
-            serde_json::Value::String(s) => Value::from(s.as_str()),
-            serde_json::Value::Array(items) => Value::Array(items.iter().map(convert).collect()),
-            serde_json::Value::Object(map) => Value::Map(
+            Value::Map(map) => serde_json::Value::Object(
                 map.iter()
-                    .map(|(k, v)| (Value::from(k.as_str()), convert(v)))
+                    .map(|(k, v)| (key_text(k).unwrap_or_default().to_string(), convert(v)))
                     .collect(),
             ),
+            Value::Array(items) => serde_json::Value::Array(items.iter().map(convert).collect()),
+            Value::String(s) => serde_json::Value::from(s.as_str().unwrap_or_default()),
+            Value::Boolean(b) => serde_json::Value::from(*b),
+            Value::F64(f) => serde_json::Value::from(*f),
+            Value::F32(f) => serde_json::Value::from(f64::from(*f)),
+            Value::Integer(i) => i
+                .as_i64()
+                .map_or(serde_json::Value::Null, serde_json::Value::from),
+            _ => serde_json::Value::Null,
         }
     }
-    to_bytes(&convert(value))
+    fn nest(values: &[f32], shape: &[usize]) -> serde_json::Value {
+        match shape.split_first() {
+            None => values.first().map_or(serde_json::Value::Null, |&v| {
+                serde_json::Value::from(f64::from(v))
+            }),
+            Some((&n, rest)) => {
+                let step = rest.iter().product::<usize>().max(1);
+                serde_json::Value::Array(
+                    (0..n)
+                        .map(|i| nest(&values[i * step..(i + 1) * step], rest))
+                        .collect(),
+                )
+            }
+        }
+    }
+    rmpv::decode::read_value(&mut &reply[..]).map_or(serde_json::Value::Null, |v| convert(&v))
 }
 
 /// An observation as a client sends it: `instruction`, `point_cloud` + `colors` or
 /// `cameras`, `gripper_open`, `return_heatmaps` (str keys; arrays with bin keys).
 pub fn encode_observation(obs: &ObservationMessage) -> Vec<u8> {
-    let u8s = |shape: Vec<usize>, data: Vec<u8>| {
-        NdArray {
-            dtype: crate::codec::Dtype::U8,
-            shape,
-            data,
-        }
-        .to_value()
-    };
+    let u8s = |shape: Vec<usize>, data: Vec<u8>| NdArray::from_u8(shape, data).to_value();
     let mut map = vec![(
         Value::from("instruction"),
         Value::from(obs.instruction.as_str()),

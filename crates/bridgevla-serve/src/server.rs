@@ -33,10 +33,26 @@ struct Shared {
 impl Shared {
     /// The reply to one observation frame.
     async fn handle(&self, frame: &[u8]) -> Vec<u8> {
-        let observation = match decode_observation(frame, self.max_bytes) {
-            Ok(o) => o,
-            Err(e) => return encode_error(&e),
-        };
+        match decode_observation(frame, self.max_bytes) {
+            Ok(o) => self.run(o).await,
+            Err(e) => encode_error(&e),
+        }
+    }
+
+    /// The reply to an observation parsed from a JSON body of `len` bytes.
+    async fn handle_value(&self, value: &rmpv::Value, len: usize) -> Vec<u8> {
+        if len > self.max_bytes {
+            let limit = self.max_bytes;
+            let message = format!("the body is {len} bytes, over the {limit}-byte limit");
+            return encode_error(&WireError::new(ErrorKind::TooLarge, message));
+        }
+        match crate::message::decode_observation_value(value, self.max_bytes) {
+            Ok(o) => self.run(o).await,
+            Err(e) => encode_error(&e),
+        }
+    }
+
+    async fn run(&self, observation: crate::message::ObservationMessage) -> Vec<u8> {
         match self.queue.submit(observation) {
             Ok(reply) => reply.await.unwrap_or_else(|_| {
                 encode_error(&WireError::new(
@@ -215,10 +231,30 @@ async fn metadata_json(State(shared): State<Arc<Shared>>) -> impl IntoResponse {
     axum::Json(shared.metadata.clone())
 }
 
-async fn act_http(State(shared): State<Arc<Shared>>, body: Bytes) -> impl IntoResponse {
-    let reply = shared.handle(&body).await;
-    (
-        [(axum::http::header::CONTENT_TYPE, "application/msgpack")],
-        reply,
-    )
+/// `POST /act`: a msgpack body, or a JSON one (arrays as nested lists), answered in kind.
+async fn act_http(
+    State(shared): State<Arc<Shared>>,
+    headers: axum::http::HeaderMap,
+    body: Bytes,
+) -> axum::response::Response {
+    use axum::http::header::CONTENT_TYPE;
+    let json = headers
+        .get(CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|t| t.starts_with("application/json"));
+    if !json {
+        let reply = shared.handle(&body).await;
+        return ([(CONTENT_TYPE, "application/msgpack")], reply).into_response();
+    }
+    let reply = match serde_json::from_slice::<serde_json::Value>(&body) {
+        Ok(value) => {
+            let value = crate::message::json_to_value(&value);
+            shared.handle_value(&value, body.len()).await
+        }
+        Err(e) => encode_error(&WireError::new(
+            ErrorKind::WrongType,
+            format!("not JSON: {e}"),
+        )),
+    };
+    axum::Json(crate::message::reply_to_json(&reply)).into_response()
 }

@@ -24,12 +24,7 @@ fn bytes(v: &Value) -> Vec<u8> {
 }
 
 fn u8_array(shape: Vec<usize>, data: Vec<u8>) -> Value {
-    NdArray {
-        dtype: codec::Dtype::U8,
-        shape,
-        data,
-    }
-    .to_value()
+    NdArray::from_u8(shape, data).to_value()
 }
 
 /// The built-in tabletop as `point_cloud` + `colors` (openpi's bin keys inside arrays).

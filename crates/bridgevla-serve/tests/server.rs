@@ -31,9 +31,19 @@ fn observation(instruction: &str) -> ObservationMessage {
 
 /// A raw HTTP/1.1 request; returns the status line and the body.
 fn http(server: &Server, method: &str, path: &str, body: &[u8]) -> (String, Vec<u8>) {
+    http_as(server, method, path, "application/msgpack", body)
+}
+
+fn http_as(
+    server: &Server,
+    method: &str,
+    path: &str,
+    content_type: &str,
+    body: &[u8],
+) -> (String, Vec<u8>) {
     let mut s = std::net::TcpStream::connect(server.addr).unwrap();
     let head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/msgpack\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
         body.len()
     );
     s.write_all(head.as_bytes()).unwrap();
@@ -105,6 +115,49 @@ fn errors_keep_the_connection_and_clients_share_the_model() {
         bridgevla_serve::client::parse_answer(&reply).unwrap(),
         first
     );
+    // JSON with nested lists, answered in JSON.
+    let cloud = example::tabletop(0.02);
+    let points: Vec<[f32; 3]> = cloud.points().iter().map(|p| p.to_array()).collect();
+    let body = serde_json::json!({
+        "instruction": "push the red button",
+        "point_cloud": points,
+        "colors": cloud.colors(),
+    });
+    let (status, reply) = http_as(
+        &server,
+        "POST",
+        "/act",
+        "application/json",
+        body.to_string().as_bytes(),
+    );
+    assert!(status.contains("200"), "{status}");
+    let reply: serde_json::Value = serde_json::from_slice(&reply).unwrap();
+    let action: Vec<f32> = reply["action"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{reply}"))
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    // (The Rust client normalises the quaternion it reads: equal to float precision.)
+    let expected = first.action.to_array();
+    assert!(
+        action
+            .iter()
+            .zip(&expected)
+            .all(|(a, b)| (a - b).abs() < 1e-6),
+        "{action:?}"
+    );
+    let bad =
+        serde_json::json!({"instruction": "x", "point_cloud": [[0.1, 0.2]], "colors": [[1, 2, 3]]});
+    let (_, reply) = http_as(
+        &server,
+        "POST",
+        "/act",
+        "application/json",
+        bad.to_string().as_bytes(),
+    );
+    let reply: serde_json::Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!(reply["error"]["kind"], "bad_shape", "{reply}");
     // Stopping with a client still connected returns.
     server.stop().unwrap();
     assert!(client.act(&observation("push the red button")).is_err());
