@@ -1,12 +1,15 @@
-//! BridgeVLA's data on disk and in memory: episodes in the RLBench/PerAct layout,
+//! BridgeVLA's data on disk and in memory: keyframe [`Action`]s, episodes in the
+//! RLBench/PerAct layout,
 //! the reference's keyframe heuristic, the (start, keyframe) training pairs, and
 //! pictures written crash-safely.
 
+pub mod action;
 pub mod episode;
 mod error;
 pub mod keyframes;
 pub mod picture;
 
+pub use action::Action;
 pub use episode::{
     CameraFrame, Episode, Frame, LazyEpisode, fused_cloud, read_episode, write_episode,
 };

@@ -8,12 +8,11 @@
 //! training (the trainer adds augmentation and targets on top); [`Policy`] runs the two
 //! passes, coarse then zoomed.
 
-pub mod action;
 mod error;
 pub mod policy;
 pub mod preparer;
 
-pub use action::Action;
+pub use bridgevla_data::Action;
 pub use error::PolicyError;
 pub use policy::{Policy, Prediction, Request};
 pub use preparer::{Preparer, SIGMA};

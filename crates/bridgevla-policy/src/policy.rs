@@ -236,11 +236,11 @@ impl Policy {
             let rotation = Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32);
             let world = p.bounds.to_world(CubePoint(zooms[b].invert(fine).0));
             out.push(Prediction {
-                action: Action {
-                    pose: Pose::new(rotation, world.0),
-                    gripper_open: argmax(&heads.gripper, b)? == 1,
-                    ignore_collisions: argmax(&heads.collision, b)? == 1,
-                },
+                action: Action::new(
+                    Pose::new(rotation, world.0),
+                    argmax(&heads.gripper, b)? == 1,
+                    argmax(&heads.collision, b)? == 1,
+                ),
                 views: [v1, v2],
                 heatmaps: [maps1, maps2],
                 coarse: p.bounds.to_world(coarse),
@@ -290,7 +290,7 @@ mod tests {
                 .act_on_cloud(table.clone(), instruction, open)
                 .unwrap();
             let together = batch[b].as_ref().unwrap();
-            let (a, t) = (alone.action.to_array(), together.action.to_array());
+            let (a, t) = (alone.action.to_vector(), together.action.to_vector());
             for i in 0..9 {
                 assert!((a[i] - t[i]).abs() < 1e-3, "{b}: {a:?} vs {t:?}");
             }

@@ -64,7 +64,7 @@ pub fn prediction_reply(p: &Prediction, heatmaps: bool, infer_ms: f64, queue_ms:
         .collect();
     let size = p.heatmaps[0][0].size();
     encode_reply(&Reply {
-        action: p.action.to_array(),
+        action: p.action.to_vector(),
         coarse_point: p.coarse.0.to_array(),
         fine_point: p.action.pose.translation.to_array(),
         heatmaps: heatmaps.then_some((&maps[..], size)),

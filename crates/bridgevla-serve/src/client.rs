@@ -126,7 +126,7 @@ pub fn parse_answer(reply: &Value) -> Result<Answer, ClientError> {
     let mut action = [0.0; 9];
     action.copy_from_slice(&a);
     Ok(Answer {
-        action: Action::from_array(action),
+        action: Action::from_vector(action).map_err(|e| ClientError::Reply(e.to_string()))?,
         coarse_point: point("coarse_point")?,
         fine_point: point("fine_point")?,
     })

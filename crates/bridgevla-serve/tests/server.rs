@@ -93,7 +93,7 @@ fn errors_keep_the_connection_and_clients_share_the_model() {
         .collect();
     for t in threads {
         for answer in t.join().unwrap() {
-            let (a, b) = (answer.action.to_array(), first.action.to_array());
+            let (a, b) = (answer.action.to_vector(), first.action.to_vector());
             assert!(
                 a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
                 "{a:?} {b:?}"
@@ -139,7 +139,7 @@ fn errors_keep_the_connection_and_clients_share_the_model() {
         .map(|v| v.as_f64().unwrap() as f32)
         .collect();
     // (The Rust client normalises the quaternion it reads: equal to float precision.)
-    let expected = first.action.to_array();
+    let expected = first.action.to_vector();
     assert!(
         action
             .iter()

@@ -5,8 +5,6 @@ pub enum SimError {
     UnknownTask { name: String, known: String },
     #[error("invalid configuration: {0}")]
     Config(String),
-    #[error("invalid action: {0}")]
-    InvalidAction(String),
     #[error("task setup: {0}")]
     Task(String),
     #[error(transparent)]

@@ -10,7 +10,6 @@
 
 use crate::gripper::Gripper;
 use crate::scene::{PHYSICS_DT, Scene};
-use crate::{Result, SimError};
 use bridgevla_geom::{Bounds, Pose};
 use glam::{Quat, Vec3};
 use rapier3d::parry;
@@ -35,50 +34,7 @@ pub const BLOCKING_DEPTH: f32 = 0.005;
 /// starts in contact (after a push) must be able to back off.
 pub const ESCAPE_DISTANCE: f32 = 0.015;
 
-/// A keyframe action: `[x, y, z, qx, qy, qz, qw, gripper_open, ignore_collisions]`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Action {
-    pub pose: Pose,
-    pub gripper_open: bool,
-    pub ignore_collisions: bool,
-}
-
-impl Action {
-    pub fn new(pose: Pose, gripper_open: bool, ignore_collisions: bool) -> Self {
-        Self {
-            pose,
-            gripper_open,
-            ignore_collisions,
-        }
-    }
-
-    /// From the 9-vector the policy outputs (quaternion normalised, flags at 0.5).
-    pub fn from_vector(v: [f32; 9]) -> Result<Self> {
-        if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
-            return Err(SimError::InvalidAction(format!(
-                "non-finite entry {bad} in action {v:?}"
-            )));
-        }
-        let pose = Pose::from_xyz_quat([v[0], v[1], v[2], v[3], v[4], v[5], v[6]])
-            .map_err(|e| SimError::InvalidAction(format!("action {v:?}: {e}")))?;
-        Ok(Self::new(pose, v[7] > 0.5, v[8] > 0.5))
-    }
-
-    pub fn to_vector(&self) -> [f32; 9] {
-        let p = self.pose.to_xyz_quat();
-        [
-            p[0],
-            p[1],
-            p[2],
-            p[3],
-            p[4],
-            p[5],
-            p[6],
-            f32::from(u8::from(self.gripper_open)),
-            f32::from(u8::from(self.ignore_collisions)),
-        ]
-    }
-}
+pub use bridgevla_data::Action;
 
 /// A uniformly random action: a position in the workspace above the table, any
 /// orientation, random gripper state and collision flag (the "random" reference policy).

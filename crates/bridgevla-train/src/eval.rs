@@ -23,7 +23,7 @@ pub trait Actor: Sync {
         cloud: PointCloud<World>,
         instruction: &str,
         gripper_open: bool,
-    ) -> Result<bridgevla_policy::Action>;
+    ) -> Result<Action>;
 
     /// The camera size the policy was trained on, when it says.
     fn camera_size(&self) -> Option<usize> {
@@ -97,8 +97,7 @@ pub fn run_episode(
                 let observation = env.observe();
                 let prediction =
                     policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
-                let a = prediction.action;
-                let action = Action::new(a.pose, a.gripper_open, a.ignore_collisions);
+                let action = prediction.action;
                 if let Some(slot) = keep.take() {
                     *slot = Some(FirstPrediction {
                         instruction: instruction.clone(),
@@ -111,8 +110,7 @@ pub fn run_episode(
             Agent::Remote(actor) => {
                 let observation = env.observe();
                 let cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
-                let a = actor.act(cloud, &instruction, observation.gripper_open)?;
-                Action::new(a.pose, a.gripper_open, a.ignore_collisions)
+                actor.act(cloud, &instruction, observation.gripper_open)?
             }
             Agent::Expert => match expert.get(k) {
                 Some(a) => *a,
