@@ -45,6 +45,20 @@ pub fn no_faults(_: Step) -> io::Result<()> {
     Ok(())
 }
 
+/// A hook that fails at its `n`-th step (counting from 1), as a `kill -9` there would:
+/// for fault-injection tests, here and in the stages that use this module.
+pub fn kill_at(n: usize) -> impl FnMut(Step) -> io::Result<()> {
+    let mut calls = 0;
+    move |_| {
+        calls += 1;
+        if calls == n {
+            Err(io::Error::other("killed (injected fault)"))
+        } else {
+            Ok(())
+        }
+    }
+}
+
 fn with_path(path: &Path, e: io::Error) -> io::Error {
     io::Error::new(e.kind(), format!("{}: {e}", path.display()))
 }
@@ -181,19 +195,6 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
         std::fs::create_dir_all(&dir).unwrap();
         dir
-    }
-
-    /// A hook that fails at its `n`-th call, as a kill there would.
-    fn kill_at(n: usize) -> impl FnMut(Step) -> io::Result<()> {
-        let mut calls = 0;
-        move |_| {
-            calls += 1;
-            if calls == n {
-                Err(io::Error::other("killed"))
-            } else {
-                Ok(())
-            }
-        }
     }
 
     fn fill_with(text: &'static str) -> impl FnOnce(&Path) -> io::Result<()> {

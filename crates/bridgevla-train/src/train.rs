@@ -323,7 +323,7 @@ fn evaluate_now(
 mod tests {
     use super::*;
     use crate::run::{save_checkpoint_with_hook, write_lines_with_hook};
-    use bridgevla_geom::atomic::Step;
+    use bridgevla_geom::atomic::kill_at;
     use std::path::PathBuf;
 
     fn temp(name: &str) -> PathBuf {
@@ -331,19 +331,6 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
         std::fs::create_dir_all(&dir).unwrap();
         dir
-    }
-
-    /// A hook that fails at its `n`-th call, as a `kill -9` there would.
-    fn kill_at(n: usize) -> impl FnMut(Step) -> std::io::Result<()> {
-        let mut calls = 0;
-        move |_| {
-            calls += 1;
-            if calls == n {
-                Err(std::io::Error::other("killed"))
-            } else {
-                Ok(())
-            }
-        }
     }
 
     fn tiny() -> TrainConfig {

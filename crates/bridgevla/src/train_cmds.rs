@@ -222,8 +222,21 @@ fn resume_run(run: &Path, overrides: impl FnOnce(&mut TrainConfig)) -> Result<()
 }
 
 impl ScheduleArgs {
-    /// The flags of a resumed run that the user gave (clap refuses the others).
-    fn override_given(&self, cfg: &mut TrainConfig, m: &clap::ArgMatches) {
+    /// The flags of a resumed run that the user gave (clap refuses the others), with the
+    /// command's evaluation flags: `--eval-every` and (its id, its value) of the
+    /// episodes-per-evaluation flag (`--eval-episodes` or `--eval-scenes`).
+    fn override_given(
+        &self,
+        cfg: &mut TrainConfig,
+        m: &clap::ArgMatches,
+        (eval_every, (episodes_id, episodes)): (Option<usize>, (&str, usize)),
+    ) {
+        if given(m, "eval_every") {
+            cfg.eval_every = eval_every;
+        }
+        if given(m, episodes_id) {
+            cfg.eval_episodes = episodes;
+        }
         if given(m, "steps") {
             cfg.steps = self.steps;
         }
@@ -238,14 +251,9 @@ impl ScheduleArgs {
 
 pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
+        let evaluation = (args.eval_every, ("eval_episodes", args.eval_episodes));
         return resume_run(run, |cfg| {
-            args.schedule.override_given(cfg, matches);
-            if given(matches, "eval_every") {
-                cfg.eval_every = args.eval_every;
-            }
-            if given(matches, "eval_episodes") {
-                cfg.eval_episodes = args.eval_episodes;
-            }
+            args.schedule.override_given(cfg, matches, evaluation);
         });
     }
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
@@ -293,14 +301,9 @@ pub struct PretrainArgs {
 
 pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
+        let evaluation = (args.eval_every, ("eval_scenes", args.eval_scenes));
         return resume_run(run, |cfg| {
-            args.schedule.override_given(cfg, matches);
-            if given(matches, "eval_every") {
-                cfg.eval_every = args.eval_every;
-            }
-            if given(matches, "eval_scenes") {
-                cfg.eval_episodes = args.eval_scenes;
-            }
+            args.schedule.override_given(cfg, matches, evaluation);
         });
     }
     let Some(out) = &args.out else {
