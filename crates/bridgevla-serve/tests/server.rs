@@ -198,3 +198,21 @@ fn a_full_queue_answers_busy_and_loses_nothing() {
     assert!(replies.iter().any(|r| r == "action"));
     server.stop().unwrap();
 }
+
+#[test]
+fn a_client_that_leaves_mid_request_costs_the_others_nothing() {
+    let server = start(ServeConfig::default());
+    let url = format!("ws://{}", server.addr);
+    let frame = bridgevla_serve::message::encode_observation(&observation("push the red button"));
+    for _ in 0..3 {
+        let (mut socket, _) = tungstenite::connect(&url).unwrap();
+        socket.read().unwrap(); // the metadata
+        socket
+            .send(tungstenite::Message::Binary(frame.clone().into()))
+            .unwrap();
+        drop(socket); // gone before the reply
+    }
+    let mut client = Client::connect(&url).unwrap();
+    assert!(client.act(&observation("push the red button")).is_ok());
+    server.stop().unwrap();
+}
