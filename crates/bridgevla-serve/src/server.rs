@@ -131,11 +131,15 @@ impl Server {
             metadata,
             stop: stop_rx.clone(),
         });
+        // Bodies up to twice the limit are read and answered "too_large" (axum's own
+        // default would refuse anything over 2 MB with a bare 413).
+        let body_cap = config.max_message_bytes.saturating_mul(2);
         let app = Router::new()
             .route("/", get(websocket))
             .route("/healthz", get(|| async { "ok" }))
             .route("/metadata", get(metadata_json))
             .route("/act", post(act_http))
+            .layer(axum::extract::DefaultBodyLimit::max(body_cap))
             .with_state(shared);
         let stopper = stop.clone();
         let thread = std::thread::spawn(move || {

@@ -158,6 +158,20 @@ fn errors_keep_the_connection_and_clients_share_the_model() {
     );
     let reply: serde_json::Value = serde_json::from_slice(&reply).unwrap();
     assert_eq!(reply["error"]["kind"], "bad_shape", "{reply}");
+    // A body over axum's default 2 MB limit (a dense cloud) is read and answered.
+    let big = ObservationMessage {
+        input: Input::Cloud(example::tabletop(0.002)),
+        ..observation("push the red button")
+    };
+    let frame = bridgevla_serve::message::encode_observation(&big);
+    assert!(frame.len() > 3 << 20, "{}", frame.len());
+    let (status, body) = http(&server, "POST", "/act", &frame);
+    assert!(status.contains("200"), "{status}");
+    let reply = rmpv::decode::read_value(&mut &body[..]).unwrap();
+    assert!(
+        bridgevla_serve::client::parse_answer(&reply).is_ok(),
+        "{reply}"
+    );
     // Stopping with a client still connected returns.
     server.stop().unwrap();
     assert!(client.act(&observation("push the red button")).is_err());
