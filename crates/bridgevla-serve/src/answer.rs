@@ -2,9 +2,7 @@
 //! never a panic or a dropped connection; the caller stays ready for the next message.
 
 use crate::codec::{ErrorKind, WireError};
-use crate::message::{
-    Input, ObservationMessage, Reply, decode_observation, encode_error, encode_reply,
-};
+use crate::message::{Reply, decode_observation, encode_error, encode_reply};
 use bridgevla_policy::{Policy, PolicyError, Prediction};
 use std::time::Instant;
 
@@ -13,8 +11,12 @@ use std::time::Instant;
 pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) -> Vec<u8> {
     let started = Instant::now();
     let result = decode_observation(frame, max_bytes).and_then(|obs| {
-        let prediction = act(policy, &obs)?;
-        Ok((obs.return_heatmaps, prediction))
+        let heatmaps = obs.return_heatmaps;
+        let r = obs.into_request()?;
+        let prediction = policy
+            .act_on_cloud(r.cloud, &r.instruction, r.gripper_open)
+            .map_err(policy_error)?;
+        Ok((heatmaps, prediction))
     });
     match result {
         Ok((heatmaps, prediction)) => {
@@ -23,20 +25,6 @@ pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) ->
         }
         Err(e) => encode_error(&e),
     }
-}
-
-/// The policy's prediction for a decoded observation.
-pub fn act(policy: &Policy, obs: &ObservationMessage) -> Result<Prediction, WireError> {
-    let result = match &obs.input {
-        Input::Cloud(cloud) => {
-            policy.act_on_cloud(cloud.clone(), &obs.instruction, obs.gripper_open)
-        }
-        Input::Cameras(cameras) => {
-            let frames: Vec<_> = cameras.iter().map(|(_, c)| c.clone()).collect();
-            policy.act(&frames, &obs.instruction, obs.gripper_open)
-        }
-    };
-    result.map_err(policy_error)
 }
 
 /// The wire's name for a policy's error.
@@ -49,19 +37,15 @@ pub fn policy_error(e: PolicyError) -> WireError {
     }
 }
 
-/// `{"error": {"kind", "message"}}` bytes.
-pub fn error_reply(e: &WireError) -> Vec<u8> {
-    encode_error(e)
-}
-
 /// The reply bytes for a prediction (heatmaps when asked).
 pub fn prediction_reply(p: &Prediction, heatmaps: bool, infer_ms: f64, queue_ms: f64) -> Vec<u8> {
-    let maps: Vec<Vec<f32>> = p
-        .heatmaps
-        .iter()
-        .flatten()
-        .map(|m| m.values().to_vec())
-        .collect();
+    // The six maps are copied out only when asked for.
+    let maps: Vec<Vec<f32>> = if heatmaps {
+        let all = p.heatmaps.iter().flatten();
+        all.map(|m| m.values().to_vec()).collect()
+    } else {
+        Vec::new()
+    };
     let size = p.heatmaps[0][0].size();
     encode_reply(&Reply {
         action: p.action.to_vector(),

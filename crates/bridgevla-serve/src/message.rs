@@ -9,6 +9,7 @@
 use crate::codec::{ErrorKind, NdArray, WireError, decode_array, get, key_text};
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::{Camera, DepthImage, Intrinsics, PointCloud, Pose, RgbImage, World, limits};
+use bridgevla_policy::Request;
 use rmpv::Value;
 
 /// Nesting a message may have (an observation needs 4 levels).
@@ -30,6 +31,27 @@ pub struct ObservationMessage {
     pub input: Input,
     pub gripper_open: bool,
     pub return_heatmaps: bool,
+}
+
+impl ObservationMessage {
+    /// What the policy acts on: the cloud as sent, or the cameras fused into one
+    /// base-frame cloud (read in place, not copied). The one way from a message to a
+    /// [`Request`], for the server's queue and for [`crate::answer`].
+    pub fn into_request(self) -> Result<Request, WireError> {
+        let cloud = match self.input {
+            Input::Cloud(cloud) => cloud,
+            Input::Cameras(cameras) => {
+                let views = cameras.iter().map(|(_, c)| (&c.camera, &c.depth, &c.rgb));
+                bridgevla_geom::camera::fuse(views)
+                    .map_err(|e| WireError::new(ErrorKind::BadShape, e.to_string()))?
+            }
+        };
+        Ok(Request {
+            cloud,
+            instruction: self.instruction,
+            gripper_open: self.gripper_open,
+        })
+    }
 }
 
 fn wrong(message: String) -> WireError {

@@ -2,11 +2,10 @@
 //! the first waiting request, waits up to `max_wait_ms` for more (up to `max_batch`), and
 //! runs them as one batch ([`Policy::act_batch`]). A full queue is answered "busy" at once.
 
-use crate::answer::{error_reply, prediction_reply};
+use crate::answer::{policy_error, prediction_reply};
 use crate::codec::{ErrorKind, WireError};
-use crate::message::{Input, ObservationMessage};
-use bridgevla_data::fused_cloud;
-use bridgevla_policy::{Policy, Request};
+use crate::message::{ObservationMessage, encode_error};
+use bridgevla_policy::Policy;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
@@ -46,11 +45,11 @@ impl Queue {
         };
         match self.jobs.try_send(job) {
             Ok(()) => Ok(rx),
-            Err(TrySendError::Full(_)) => Err(error_reply(&WireError::new(
+            Err(TrySendError::Full(_)) => Err(encode_error(&WireError::new(
                 ErrorKind::Busy,
                 "the server's queue is full; retry shortly",
             ))),
-            Err(TrySendError::Disconnected(_)) => Err(error_reply(&WireError::new(
+            Err(TrySendError::Disconnected(_)) => Err(encode_error(&WireError::new(
                 ErrorKind::Policy,
                 "the model worker has stopped",
             ))),
@@ -73,52 +72,48 @@ fn run(policy: &Policy, rx: &Receiver<Job>, max_batch: usize, max_wait: Duration
     }
 }
 
-/// The fused cloud of a request (cameras are fused here, off the connection's thread).
-fn request(observation: &ObservationMessage) -> Result<Request, WireError> {
-    let cloud = match &observation.input {
-        Input::Cloud(cloud) => cloud.clone(),
-        Input::Cameras(cameras) => {
-            let frames: Vec<_> = cameras.iter().map(|(_, c)| c.clone()).collect();
-            fused_cloud(&frames).map_err(|e| WireError::new(ErrorKind::BadShape, e.to_string()))?
-        }
-    };
-    Ok(Request {
-        cloud,
-        instruction: observation.instruction.clone(),
-        gripper_open: observation.gripper_open,
-    })
+/// A job whose observation has gone to the policy: what its reply still needs.
+struct Pending {
+    heatmaps: bool,
+    queued: Instant,
+    reply: oneshot::Sender<Vec<u8>>,
 }
 
 fn run_batch(policy: &Policy, batch: Vec<Job>) {
+    use rayon::prelude::*;
     let started = Instant::now();
+    // Fusing each request's cameras is per request: in parallel, off the connections.
+    let prepared: Vec<_> = batch
+        .into_par_iter()
+        .map(|job| {
+            let pending = Pending {
+                heatmaps: job.observation.return_heatmaps,
+                queued: job.queued,
+                reply: job.reply,
+            };
+            (job.observation.into_request(), pending)
+        })
+        .collect();
     let mut ready = Vec::new();
-    let mut jobs = Vec::new();
-    // Fusing each request's cameras is per request: in parallel.
-    let requests: Vec<_> = {
-        use rayon::prelude::*;
-        batch
-            .par_iter()
-            .map(|job| request(&job.observation))
-            .collect()
-    };
-    for (job, request) in batch.into_iter().zip(requests) {
+    let mut waiting = Vec::new();
+    for (request, pending) in prepared {
         match request {
             Ok(r) => {
                 ready.push(r);
-                jobs.push(job);
+                waiting.push(pending);
             }
             Err(e) => {
-                let _ = job.reply.send(error_reply(&e));
+                let _ = pending.reply.send(encode_error(&e));
             }
         }
     }
     let predictions = policy.act_batch(ready);
     let infer_ms = started.elapsed().as_secs_f64() * 1e3;
-    for (job, prediction) in jobs.into_iter().zip(predictions) {
+    for (job, prediction) in waiting.into_iter().zip(predictions) {
         let queue_ms = started.duration_since(job.queued).as_secs_f64() * 1e3;
         let bytes = match prediction {
-            Ok(p) => prediction_reply(&p, job.observation.return_heatmaps, infer_ms, queue_ms),
-            Err(e) => error_reply(&crate::answer::policy_error(e)),
+            Ok(p) => prediction_reply(&p, job.heatmaps, infer_ms, queue_ms),
+            Err(e) => encode_error(&policy_error(e)),
         };
         // A client that left costs nothing: its reply is dropped.
         let _ = job.reply.send(bytes);
