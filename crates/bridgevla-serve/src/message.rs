@@ -60,18 +60,21 @@ fn wrong(message: String) -> WireError {
 
 /// Decodes one binary frame (at most `max_bytes`) into an observation.
 pub fn decode_observation(bytes: &[u8], max_bytes: usize) -> Result<ObservationMessage, WireError> {
-    if bytes.len() > max_bytes {
-        return Err(WireError::new(
-            ErrorKind::TooLarge,
-            format!(
-                "the message is {} bytes, over the {max_bytes}-byte limit",
-                bytes.len()
-            ),
-        ));
-    }
+    check_size(bytes.len(), max_bytes)?;
     let value = rmpv::decode::read_value_with_max_depth(&mut &bytes[..], MAX_DEPTH)
         .map_err(|e| WireError::new(ErrorKind::NotMsgpack, format!("not msgpack: {e}")))?;
     decode_observation_value(&value, max_bytes)
+}
+
+/// Refuses a message (or body) of `len` bytes over `max_bytes`.
+pub fn check_size(len: usize, max_bytes: usize) -> Result<(), WireError> {
+    if len > max_bytes {
+        return Err(WireError::new(
+            ErrorKind::TooLarge,
+            format!("the message is {len} bytes, over the {max_bytes}-byte limit"),
+        ));
+    }
+    Ok(())
 }
 
 /// An observation already parsed (from msgpack, or from a JSON body whose arrays are

@@ -41,12 +41,9 @@ impl Shared {
 
     /// The reply to an observation parsed from a JSON body of `len` bytes.
     async fn handle_value(&self, value: &rmpv::Value, len: usize) -> Vec<u8> {
-        if len > self.max_bytes {
-            let limit = self.max_bytes;
-            let message = format!("the body is {len} bytes, over the {limit}-byte limit");
-            return encode_error(&WireError::new(ErrorKind::TooLarge, message));
-        }
-        match crate::message::decode_observation_value(value, self.max_bytes) {
+        let decoded = crate::message::check_size(len, self.max_bytes)
+            .and_then(|()| crate::message::decode_observation_value(value, self.max_bytes));
+        match decoded {
             Ok(o) => self.run(o).await,
             Err(e) => encode_error(&e),
         }
