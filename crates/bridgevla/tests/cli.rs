@@ -45,6 +45,26 @@ impl Run for Command {
     }
 }
 
+/// `gen` of one push_buttons demo with `size`-pixel cameras into `data`.
+fn gen_one_demo(data: &std::path::Path, size: &str) -> Command {
+    let mut cmd = bridgevla();
+    cmd.args(["gen", "--tasks", "push_buttons", "--episodes", "1"])
+        .args(["--image-size", size, "--out"])
+        .arg(data);
+    cmd
+}
+
+/// `train` of the tiny preset for two steps on `data` into `out`.
+fn train_tiny(data: &std::path::Path, out: &std::path::Path) -> Command {
+    let mut cmd = bridgevla();
+    cmd.args(["train", "--tasks", "push_buttons", "--preset", "tiny"])
+        .args(["--steps", "2", "--batch", "2", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(out);
+    cmd
+}
+
 #[test]
 fn help_lists_only_built_commands() {
     let out = bridgevla().arg("--help").succeeds();
@@ -389,15 +409,8 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
     let tmp = temp_dir("mistakes");
     let dir = tmp.path();
     let data = dir.join("data");
-    let gen_demos = |size: &str| {
-        let mut cmd = bridgevla();
-        cmd.args(["gen", "--tasks", "push_buttons", "--episodes", "1"])
-            .args(["--image-size", size, "--out"])
-            .arg(&data);
-        cmd
-    };
-    gen_demos("32").succeeds();
-    let err = gen_demos("64").fails();
+    gen_one_demo(&data, "32").succeeds();
+    let err = gen_one_demo(&data, "64").fails();
     assert!(err.contains("--image-size 32, not 64"), "{err}");
 
     // A new run never goes over a folder that is not a run.
@@ -407,15 +420,7 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
         .arg(&model)
         .succeeds();
     let before = std::fs::read(model.join("config.json")).unwrap();
-    let train = |out: &std::path::Path| {
-        let mut cmd = bridgevla();
-        cmd.args(["train", "--tasks", "push_buttons", "--preset", "tiny"])
-            .args(["--steps", "2", "--batch", "2", "--data"])
-            .arg(&data)
-            .arg("--out")
-            .arg(out);
-        cmd
-    };
+    let train = |out: &std::path::Path| train_tiny(&data, out);
     let err = train(&model).fails();
     assert!(err.contains("not a bridgevla run"), "{err}");
     assert_eq!(std::fs::read(model.join("config.json")).unwrap(), before);
@@ -573,35 +578,9 @@ fn a_served_checkpoint_evaluates_as_the_local_one() {
     let tmp = temp_dir("serve");
     let dir = tmp.path();
     let data = dir.join("data");
-    bridgevla()
-        .args([
-            "gen",
-            "--tasks",
-            "push_buttons",
-            "--episodes",
-            "1",
-            "--image-size",
-            "32",
-        ])
-        .arg("--out")
-        .arg(&data)
-        .succeeds();
+    gen_one_demo(&data, "32").succeeds();
     let run = dir.join("run");
-    bridgevla()
-        .args([
-            "train",
-            "--tasks",
-            "push_buttons",
-            "--preset",
-            "tiny",
-            "--steps",
-            "2",
-        ])
-        .args(["--batch", "2", "--data"])
-        .arg(&data)
-        .arg("--out")
-        .arg(&run)
-        .succeeds();
+    train_tiny(&data, &run).succeeds();
     let config = dir.join("serve.toml");
     std::fs::write(&config, "max_batch = 1\n").unwrap();
     let mut server = bridgevla()
