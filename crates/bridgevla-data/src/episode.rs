@@ -129,6 +129,9 @@ struct EpisodeMeta {
     seed: u64,
     cameras: Vec<String>,
     frames: Vec<FrameMeta>,
+    /// Where an imported episode came from (absent for generated ones).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    source: Option<String>,
 }
 
 const FORMAT: &str = "bridgevla-episode-1";
@@ -188,8 +191,8 @@ fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
 }
 
 /// Writes frame `i` of camera `name` (RGB, 24-bit depth and mask PNGs, each in its
-/// `<name>_<kind>/` folder) and returns what `episode.json` records of the camera.
-fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Result<CameraMeta> {
+/// `<name>_<kind>/` folder).
+fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Result<()> {
     let (w, h) = (c.camera.width, c.camera.height);
     let n = w * h;
     if c.rgb.data.len() != n || c.depth.data.len() != n || c.mask.len() != n {
@@ -214,25 +217,24 @@ fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Resu
         std::fs::create_dir_all(&folder).map_err(|e| io_err(&folder, e))?;
         save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
     }
-    let extrinsics = c
-        .camera
-        .extrinsics
-        .to_matrix()
-        .transpose()
-        .to_cols_array_2d();
-    Ok(CameraMeta {
-        width: w,
-        height: h,
-        intrinsics: c.camera.intrinsics.to_matrix(),
-        extrinsics,
-        near: c.camera.near,
-        far: c.camera.far,
-    })
+    Ok(())
+}
+
+/// What `episode.json` records of a camera.
+fn camera_meta(c: &Camera) -> CameraMeta {
+    CameraMeta {
+        width: c.width,
+        height: c.height,
+        intrinsics: c.intrinsics.to_matrix(),
+        extrinsics: c.extrinsics.to_matrix().transpose().to_cols_array_2d(),
+        near: c.near,
+        far: c.far,
+    }
 }
 
 /// Writes an episode into `dir` (created if missing).
 pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
-    let mut frames = Vec::with_capacity(episode.frames.len());
+    let mut cameras = Vec::with_capacity(episode.frames.len());
     for (i, f) in episode.frames.iter().enumerate() {
         if f.cameras.len() != episode.camera_names.len() {
             return Err(DataError::Invalid(format!(
@@ -241,18 +243,47 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
                 episode.camera_names.len()
             )));
         }
-        let cams = episode
-            .camera_names
-            .iter()
-            .zip(&f.cameras)
-            .map(|(name, c)| write_camera_frame(dir, i, name, c))
-            .collect::<Result<Vec<_>>>()?;
+        for (name, c) in episode.camera_names.iter().zip(&f.cameras) {
+            write_camera_frame(dir, i, name, c)?;
+        }
+        cameras.push(f.cameras.iter().map(|c| c.camera.clone()).collect());
+    }
+    write_episode_json(dir, episode, &cameras, None)
+}
+
+/// Writes `episode.json` for an episode whose images are already in `dir` (as an
+/// importer that copies them does): `cameras[i]` are frame `i`'s camera models, in the
+/// order of [`Episode::camera_names`]; the frames' own `cameras` are not read; `source`
+/// says where an imported episode came from. Written last and atomically: an episode
+/// folder with an `episode.json` is complete.
+pub fn write_episode_json(
+    dir: &Path,
+    episode: &Episode,
+    cameras: &[Vec<Camera>],
+    source: Option<&str>,
+) -> Result<()> {
+    if cameras.len() != episode.frames.len() {
+        return Err(DataError::Invalid(format!(
+            "{} frames but camera models for {}",
+            episode.frames.len(),
+            cameras.len()
+        )));
+    }
+    let mut frames = Vec::with_capacity(episode.frames.len());
+    for (i, (f, cams)) in episode.frames.iter().zip(cameras).enumerate() {
+        if cams.len() != episode.camera_names.len() {
+            return Err(DataError::Invalid(format!(
+                "frame {i} has {} cameras, the episode names {}",
+                cams.len(),
+                episode.camera_names.len()
+            )));
+        }
         frames.push(FrameMeta {
             gripper_pose: f.gripper_pose.to_xyz_quat(),
             gripper_open: f.gripper_open,
             joint_velocities: f.joint_velocities.clone(),
             ignore_collisions: f.ignore_collisions,
-            cameras: cams,
+            cameras: cams.iter().map(camera_meta).collect(),
         });
     }
     let meta = EpisodeMeta {
@@ -263,13 +294,13 @@ pub fn write_episode(dir: &Path, episode: &Episode) -> Result<()> {
         seed: episode.seed,
         cameras: episode.camera_names.clone(),
         frames,
+        source: source.map(String::from),
     };
     let path = dir.join("episode.json");
     let text = serde_json::to_string(&meta).map_err(|source| DataError::Json {
         path: path.clone(),
         source,
     })?;
-    // Written last and atomically: an episode folder with an episode.json is complete.
     bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(|e| io_err(&path, e))
 }
 
@@ -290,6 +321,8 @@ pub struct LazyEpisode {
     pub dir: PathBuf,
     /// Every frame, with empty `cameras`.
     pub episode: Episode,
+    /// Where an imported episode came from.
+    pub source: Option<String>,
     cameras: Vec<Vec<Camera>>,
 }
 
@@ -431,6 +464,7 @@ impl LazyEpisode {
         }
         Ok(Self {
             dir: dir.to_path_buf(),
+            source: meta.source,
             episode: Episode {
                 task: meta.task,
                 variation: meta.variation,

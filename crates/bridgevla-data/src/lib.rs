@@ -12,6 +12,7 @@ pub mod picture;
 pub use action::Action;
 pub use episode::{
     CameraFrame, Episode, Frame, LazyEpisode, fused_cloud, read_episode, write_episode,
+    write_episode_json,
 };
 pub use error::DataError;
 pub use keyframes::{keyframes, training_pairs};

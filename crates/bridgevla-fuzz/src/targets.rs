@@ -18,7 +18,7 @@ pub trait Target {
 }
 
 /// The names [`by_name`] knows.
-pub const NAMES: [&str; 4] = ["ply", "episode", "checkpoint", "message"];
+pub const NAMES: [&str; 5] = ["ply", "episode", "checkpoint", "message", "pickle"];
 
 /// The target called `name`, set up in a scratch folder under `scratch`.
 pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
@@ -29,6 +29,7 @@ pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
         "episode" => Box::new(EpisodeFiles::new(dir)?),
         "checkpoint" => Box::new(Checkpoint::new(dir)?),
         "message" => Box::new(Message::new()),
+        "pickle" => Box::new(Pickle::new()?),
         other => anyhow::bail!("unknown target {other:?} (known: {})", NAMES.join(", ")),
     })
 }
@@ -263,5 +264,40 @@ impl Target for Message {
     }
     fn run(&self, input: &[u8]) {
         let _ = bridgevla_serve::decode_observation(input, MESSAGE_LIMIT);
+    }
+}
+
+/// `bridgevla_rlbench::demo::read_demo`: RLBench's `low_dim_obs.pkl` of every pickle
+/// protocol, from the importer's fixture.
+pub struct Pickle {
+    seeds: Vec<Vec<u8>>,
+}
+
+impl Pickle {
+    fn new() -> anyhow::Result<Self> {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../bridgevla-rlbench/tests/fixtures/rlbench");
+        let seeds = [
+            "peract/open_drawer/all_variations/episodes/episode0/low_dim_obs.pkl",
+            "peract/open_drawer/all_variations/episodes/episode1/low_dim_obs.pkl",
+            "upstream/push_buttons/variation2/episodes/episode0/low_dim_obs.pkl",
+            "upstream/push_buttons/variation2/episodes/episode1/low_dim_obs.pkl",
+        ]
+        .iter()
+        .map(|p| std::fs::read(root.join(p)))
+        .collect::<std::io::Result<_>>()?;
+        Ok(Self { seeds })
+    }
+}
+
+impl Target for Pickle {
+    fn name(&self) -> &'static str {
+        "pickle"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        self.seeds.clone()
+    }
+    fn run(&self, input: &[u8]) {
+        let _ = bridgevla_rlbench::demo::read_demo(input);
     }
 }

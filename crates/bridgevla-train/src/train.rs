@@ -209,11 +209,21 @@ impl<'a> RunLog<'a> {
         write_metrics(run, &metrics)?;
         let successes = read_successes(run, step)?;
         write_lines(&run.join("success.jsonl"), &successes)?;
-        let eval_tasks = cfg
-            .tasks
-            .iter()
-            .map(|t| bridgevla_sim::tasks::by_name(t))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+        // Only evaluation needs the tasks in the benchmark: imported data may have others.
+        let eval_tasks = match cfg.eval_every {
+            None => vec![],
+            Some(_) => cfg
+                .tasks
+                .iter()
+                .map(|t| {
+                    bridgevla_sim::tasks::by_name(t).map_err(|e| {
+                        TrainError::Invalid(format!(
+                            "--eval-every evaluates in the benchmark: {e}; train on this task without it"
+                        ))
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?,
+        };
         Ok(Self {
             run,
             metrics,

@@ -1,41 +1,67 @@
-//! `check`: a dataset read through before anything is trained on it.
+//! `check`: a dataset read through before anything is trained on it; `import`: other
+//! tools' datasets into it; and which tasks a dataset holds.
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
+use bridgevla_rlbench::import::Outcome;
+use bridgevla_rlbench::{ImportOptions, import_rlbench};
 use bridgevla_train::samples::Dataset;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// The tasks `spec` names in the episode root `data`: `all` is every task folder there
+/// (generated or imported, in or out of the benchmark); names must each have a folder.
+pub fn dataset_tasks(spec: &str, data: &Path) -> Result<Vec<String>> {
+    let mut present: Vec<String> = std::fs::read_dir(data)
+        .with_context(|| format!("cannot read the episode root {}", data.display()))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join("all_variations").is_dir())
+        .filter_map(|e| e.file_name().to_str().map(String::from))
+        .collect();
+    present.sort();
+    let tasks: Vec<String> = match spec.trim() {
+        "all" => present.clone(),
+        names => names
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(String::from)
+            .collect(),
+    };
+    if let Some(missing) = tasks.iter().find(|t| !present.contains(t)) {
+        bail!(
+            "no task {missing:?} under {} (it has: {})",
+            data.display(),
+            if present.is_empty() {
+                "no task folders".to_string()
+            } else {
+                present.join(", ")
+            }
+        );
+    }
+    if tasks.is_empty() {
+        bail!(
+            "no task folders under {} (expected <task>/all_variations/episodes/episode<N>/, \
+             as `bridgevla gen` and `bridgevla import` write)",
+            data.display()
+        );
+    }
+    Ok(tasks)
+}
 
 #[derive(Debug, clap::Args)]
 pub struct CheckArgs {
     /// Episode root (`<data>/<task>/all_variations/episodes/episode<N>/`), as `gen` writes.
     #[arg(long)]
     data: PathBuf,
-    /// Tasks to check: comma-separated names or `all` (default: every task folder found).
-    #[arg(long)]
-    tasks: Option<String>,
+    /// Tasks to check: comma-separated names or `all` (every task folder found).
+    #[arg(long, default_value = "all")]
+    tasks: String,
 }
 
 /// Reads every episode file and every image header under `--data`, in parallel, as
 /// `train` does before its first step; exits 1 naming the first bad file.
 pub fn run_check(args: &CheckArgs) -> Result<()> {
-    let tasks: Vec<String> = match &args.tasks {
-        Some(spec) => crate::sim_cmds::parse_tasks(spec)?
-            .iter()
-            .map(|t| t.name().to_string())
-            .collect(),
-        None => bridgevla_sim::all_tasks()
-            .iter()
-            .map(|t| t.name().to_string())
-            .filter(|t| args.data.join(t).is_dir())
-            .collect(),
-    };
-    if tasks.is_empty() {
-        bail!(
-            "no task folders under {} (expected <task>/all_variations/episodes/episode<N>; \
-             `bridgevla tasks` lists the names)",
-            args.data.display()
-        );
-    }
+    let tasks = dataset_tasks(&args.tasks, &args.data)?;
     let started = Instant::now();
     println!(
         "{:<30} {:>8} {:>8} {:>8}",
@@ -55,6 +81,77 @@ pub fn run_check(args: &CheckArgs) -> Result<()> {
     println!(
         "ok: {images} images and their episode files checked in {:.1} s",
         started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ImportArgs {
+    #[command(subcommand)]
+    pub source: ImportSource,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ImportSource {
+    /// RLBench demonstrations (PerAct's `<task>/all_variations/episodes/episode<N>/` or
+    /// upstream's `<task>/variation<K>/episodes/episode<N>/`), read without Python.
+    Rlbench(RlbenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RlbenchArgs {
+    /// The dataset root: one folder per task.
+    #[arg(long)]
+    src: PathBuf,
+    /// Episode root to write (`<out>/<task>/all_variations/episodes/episode<N>/`); a rerun
+    /// into it keeps the episodes already imported.
+    #[arg(long)]
+    out: PathBuf,
+    /// Tasks to import, comma-separated (default: every task folder under --src).
+    #[arg(long, value_delimiter = ',')]
+    tasks: Option<Vec<String>>,
+    /// Cameras to keep, comma-separated; each episode must have them all (default: those
+    /// of front, left_shoulder, right_shoulder and wrist each episode has).
+    #[arg(long, value_delimiter = ',')]
+    cameras: Option<Vec<String>>,
+}
+
+/// Imports a dataset; broken episodes are listed with their reasons and skipped.
+pub fn run_import(args: &ImportArgs) -> Result<()> {
+    let ImportSource::Rlbench(args) = &args.source;
+    let options = ImportOptions {
+        tasks: args.tasks.clone(),
+        cameras: args.cameras.clone(),
+    };
+    let pb = indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} importing [{bar:30}] {pos}/{len} episodes ETA {eta} {msg}",
+        )
+        .context("progress bar template")?
+        .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let report = import_rlbench(
+        &args.src,
+        &args.out,
+        &options,
+        |done, total, source, outcome| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+            pb.set_message(source.relative(&args.src));
+            if let Outcome::Skipped { reason } = outcome {
+                pb.suspend(|| eprintln!("skipped {}: {reason}", source.dir.display()));
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    println!(
+        "imported {} episodes, kept {} already there, skipped {} ({:.1} s) into {}",
+        report.imported(),
+        report.kept(),
+        report.skipped(),
+        started.elapsed().as_secs_f64(),
+        args.out.display()
     );
     Ok(())
 }

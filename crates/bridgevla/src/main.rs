@@ -84,6 +84,8 @@ enum Command {
     Gen(sim_cmds::GenArgs),
     /// Read every episode file and image header of a dataset, as `train` does before step 1.
     Check(data_cmds::CheckArgs),
+    /// Convert another tool's dataset into episodes (`import rlbench`).
+    Import(data_cmds::ImportArgs),
     /// Draw a contact sheet of an episode's cameras at every keyframe.
     Show(sim_cmds::ShowArgs),
     /// Stage 1: pre-train the heatmap grounding on generated labelled scenes ("the red block").
@@ -126,6 +128,7 @@ fn main() -> std::process::ExitCode {
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),
         Command::Check(args) => data_cmds::run_check(&args),
+        Command::Import(args) => data_cmds::run_import(&args),
         Command::Serve(args) => serve_cmd::run_serve(&args),
     };
     match result {

@@ -85,7 +85,7 @@ pub struct TrainArgs {
     /// Episode root written by `bridgevla gen`.
     #[arg(long, required_unless_present = "resume")]
     data: Option<PathBuf>,
-    /// Tasks to train on: comma-separated names or `all`.
+    /// Tasks to train on: comma-separated names or `all` (every task folder under --data).
     #[arg(long, default_value = "all")]
     tasks: String,
     #[command(flatten)]
@@ -259,10 +259,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
         bail!("--data and --out are required for a new run");
     };
-    let tasks = parse_tasks(&args.tasks)?
-        .iter()
-        .map(|t| t.name().to_string())
-        .collect();
+    let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
     // Absolute, so that `--resume` works from any directory.
     let absolute = |p: &Path| {
         std::path::absolute(p).with_context(|| format!("cannot resolve {}", p.display()))
@@ -474,10 +471,6 @@ pub struct ValidateArgs {
 }
 
 pub fn run_validate(args: &ValidateArgs) -> Result<()> {
-    let tasks: Vec<String> = parse_tasks(&args.tasks)?
-        .iter()
-        .map(|t| t.name().to_string())
-        .collect();
     let policy = load_policy(&args.checkpoint)?;
     if let Some(scenes) = args.grounding_scenes {
         let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
@@ -503,6 +496,7 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
     let Some(data) = &args.data else {
         bail!("pass --data DIR (held-out demos) or --grounding-scenes N");
     };
+    let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
     let data = Dataset::open(data, &tasks, args.episodes)?;
     let pb = bar("{spinner} validating [{bar:30}] {pos}/{len} keyframes ETA {eta}")?;
     let observations = (0..data.episodes.len()).map(|e| data.first_chain(e).len());

@@ -54,10 +54,15 @@ fn gen_one_demo(data: &std::path::Path, size: &str) -> Command {
     cmd
 }
 
-/// `train` of the tiny preset for two steps on `data` into `out`.
+/// `train` of the tiny preset for two steps on push_buttons in `data` into `out`.
 fn train_tiny(data: &std::path::Path, out: &std::path::Path) -> Command {
+    train_tiny_on("push_buttons", data, out)
+}
+
+/// The same on `task`.
+fn train_tiny_on(task: &str, data: &std::path::Path, out: &std::path::Path) -> Command {
     let mut cmd = bridgevla();
-    cmd.args(["train", "--tasks", "push_buttons", "--preset", "tiny"])
+    cmd.args(["train", "--tasks", task, "--preset", "tiny"])
         .args(["--steps", "2", "--batch", "2", "--data"])
         .arg(data)
         .arg("--out")
@@ -631,4 +636,74 @@ fn a_served_checkpoint_evaluates_as_the_local_one() {
         .status()
         .unwrap();
     assert!(server.wait().unwrap().success());
+}
+
+/// Copies a folder tree.
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn imported_rlbench_demos_check_show_render_and_train() {
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../bridgevla-rlbench/tests/fixtures/rlbench/upstream/push_buttons");
+    let tmp = temp_dir("rlbench");
+    // A task the benchmark does not have: imported data trains all the same.
+    let src = tmp.path().join("rlbench");
+    copy_tree(&fixture, &src.join("close_jar"));
+    let data = tmp.path().join("data");
+    let import = || {
+        let mut cmd = bridgevla();
+        cmd.args(["import", "rlbench", "--src"])
+            .arg(&src)
+            .arg("--out")
+            .arg(&data);
+        cmd
+    };
+    let out = import().succeeds();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("imported 2 episodes, kept 0"), "{stdout}");
+    let out = import().succeeds();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("imported 0 episodes, kept 2"));
+    let out = bridgevla().args(["check", "--data"]).arg(&data).succeeds();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("close_jar") && stdout.contains("ok:"),
+        "{stdout}"
+    );
+    let episode = data.join("close_jar/all_variations/episodes/episode0");
+    bridgevla()
+        .args(["show", "--episode"])
+        .arg(&episode)
+        .arg("--out")
+        .arg(tmp.path().join("sheet.png"))
+        .succeeds();
+    bridgevla()
+        .args(["render", "--size", "32", "--episode"])
+        .arg(&episode)
+        .arg("--out")
+        .arg(tmp.path().join("views"))
+        .succeeds();
+    let run = tmp.path().join("run");
+    train_tiny_on("close_jar", &data, &run).succeeds();
+    assert!(run.join("checkpoint").is_dir());
+    let err = bridgevla()
+        .args(["train", "--tasks", "open_jar", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(tmp.path().join("run2"))
+        .fails();
+    assert!(
+        err.contains("no task \"open_jar\"") && err.contains("close_jar"),
+        "{err}"
+    );
 }

@@ -13,6 +13,8 @@ const LAYERS: &[(&str, &[&str])] = &[
     ("bridgevla-data", &["bridgevla-geom"]),
     ("bridgevla-model", &["bridgevla-geom"]),
     ("bridgevla-sim", &["bridgevla-geom", "bridgevla-data"]),
+    // Other tools' datasets in and out: beside the simulator, on the data layer.
+    ("bridgevla-rlbench", &["bridgevla-geom", "bridgevla-data"]),
     (
         "bridgevla-policy",
         &["bridgevla-geom", "bridgevla-data", "bridgevla-model"],
@@ -46,6 +48,7 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-policy",
             "bridgevla-train",
             "bridgevla-serve",
+            "bridgevla-rlbench",
         ],
     ),
     // The fuzzer of the readers of user files sits beside the program, over every stage.
@@ -58,6 +61,7 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-sim",
             "bridgevla-policy",
             "bridgevla-serve",
+            "bridgevla-rlbench",
         ],
     ),
 ];
@@ -74,6 +78,8 @@ const ENGINES: &[(&str, &[&str])] = &[
             "bridgevla-policy",
             "bridgevla-serve",
             "bridgevla-fuzz",
+            // For candle's pickle machine only.
+            "bridgevla-rlbench",
         ],
     ),
     ("candle-nn", &["bridgevla-model", "bridgevla-train"]),

@@ -1,0 +1,20 @@
+//! RLBench's demonstrations in and out of BridgeVLA's episode format, from Rust alone.
+//!
+//! - [`pickle`]: Python pickles as plain values (candle's pickle machine, nothing executed).
+//! - [`demo`]: RLBench's `Demo` and `Observation` objects, and its CoppeliaSim cameras
+//!   turned into this project's pinhole cameras.
+//! - [`layout`]: where the episodes are, in PerAct's `all_variations` layout and in
+//!   upstream RLBench's `variationK` one.
+//! - [`import`]: episodes in, resumable, one broken episode skipped and reported.
+
+pub mod demo;
+mod error;
+pub mod import;
+pub mod layout;
+pub mod pickle;
+
+pub use error::RlbenchError;
+pub use import::{ImportOptions, ImportReport, import_rlbench};
+
+/// Result type of this crate.
+pub type Result<T, E = RlbenchError> = std::result::Result<T, E>;
