@@ -6,14 +6,18 @@
 //! - [`layout`]: where the episodes are, in PerAct's `all_variations` layout and in
 //!   upstream RLBench's `variationK` one.
 //! - [`import`]: episodes in, resumable, one broken episode skipped and reported.
+//! - [`export`]: episodes out: RLBench's pickles beside their PNGs ([`pickler`] writes them).
 
 pub mod demo;
 mod error;
+pub mod export;
 pub mod import;
 pub mod layout;
 pub mod pickle;
+pub mod pickler;
 
 pub use error::RlbenchError;
+pub use export::export_episode;
 pub use import::{ImportOptions, ImportReport, import_rlbench};
 
 /// Result type of this crate.

@@ -155,3 +155,53 @@ pub fn run_import(args: &ImportArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    #[command(subcommand)]
+    pub target: ExportTarget,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ExportTarget {
+    /// RLBench's pickles (`low_dim_obs.pkl`, `variation_number.pkl`,
+    /// `variation_descriptions.pkl`) beside each episode's PNGs: the folders become
+    /// PerAct-layout RLBench episodes for the reference's own loaders.
+    Rlbench(ExportRlbenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExportRlbenchArgs {
+    /// Episode root (`<data>/<task>/all_variations/episodes/episode<N>/`); written in place.
+    #[arg(long)]
+    data: PathBuf,
+    /// Tasks to export: comma-separated names or `all` (every task folder found).
+    #[arg(long, default_value = "all")]
+    tasks: String,
+}
+
+/// Writes RLBench's pickles into every episode of the named tasks.
+pub fn run_export(args: &ExportArgs) -> Result<()> {
+    let ExportTarget::Rlbench(args) = &args.target;
+    let tasks = dataset_tasks(&args.tasks, &args.data)?;
+    let data = Dataset::open(&args.data, &tasks, None)?;
+    let pb = indicatif::ProgressBar::new(data.episodes().len() as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} exporting [{bar:30}] {pos}/{len} episodes ETA {eta}",
+        )
+        .context("progress bar template")?
+        .progress_chars("=> "),
+    );
+    for episode in data.episodes() {
+        bridgevla_rlbench::export_episode(&episode.dir)?;
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    println!(
+        "wrote RLBench's pickles into {} episodes of {} under {}",
+        data.episodes().len(),
+        tasks.join(", "),
+        args.data.display()
+    );
+    Ok(())
+}

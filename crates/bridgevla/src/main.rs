@@ -86,6 +86,8 @@ enum Command {
     Check(data_cmds::CheckArgs),
     /// Convert another tool's dataset into episodes (`import rlbench`).
     Import(data_cmds::ImportArgs),
+    /// Write episodes in another tool's format (`export rlbench`).
+    Export(data_cmds::ExportArgs),
     /// Draw a contact sheet of an episode's cameras at every keyframe.
     Show(sim_cmds::ShowArgs),
     /// Stage 1: pre-train the heatmap grounding on generated labelled scenes ("the red block").
@@ -129,6 +131,7 @@ fn main() -> std::process::ExitCode {
         Command::Show(args) => sim_cmds::run_show(&args),
         Command::Check(args) => data_cmds::run_check(&args),
         Command::Import(args) => data_cmds::run_import(&args),
+        Command::Export(args) => data_cmds::run_export(&args),
         Command::Serve(args) => serve_cmd::run_serve(&args),
     };
     match result {

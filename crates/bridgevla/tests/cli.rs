@@ -653,7 +653,7 @@ fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
 }
 
 #[test]
-fn imported_rlbench_demos_check_show_render_and_train() {
+fn imported_rlbench_demos_check_show_render_export_and_train() {
     let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../bridgevla-rlbench/tests/fixtures/rlbench/upstream/push_buttons");
     let tmp = temp_dir("rlbench");
@@ -693,6 +693,14 @@ fn imported_rlbench_demos_check_show_render_and_train() {
         .arg("--out")
         .arg(tmp.path().join("views"))
         .succeeds();
+    let out = bridgevla()
+        .args(["export", "rlbench", "--data"])
+        .arg(&data)
+        .succeeds();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("into 2 episodes of close_jar"));
+    assert!(
+        episode.join("low_dim_obs.pkl").is_file() && episode.join("variation_number.pkl").is_file()
+    );
     let run = tmp.path().join("run");
     train_tiny_on("close_jar", &data, &run).succeeds();
     assert!(run.join("checkpoint").is_dir());
