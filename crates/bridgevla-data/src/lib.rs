@@ -1,11 +1,12 @@
 //! BridgeVLA's data on disk and in memory: keyframe [`Action`]s, episodes in the
 //! RLBench/PerAct layout,
-//! the reference's keyframe heuristic, the (start, keyframe) training pairs, and
-//! pictures written crash-safely.
+//! the reference's keyframe heuristic, the (start, keyframe) training pairs, 2D grounding
+//! datasets (RoboPoint, COCO, JSONL), and pictures written crash-safely.
 
 pub mod action;
 pub mod episode;
 mod error;
+pub mod grounding;
 pub mod keyframes;
 pub mod picture;
 

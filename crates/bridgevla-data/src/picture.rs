@@ -38,7 +38,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let img = RgbImage::from_pixel(4, 3, image::Rgb([9, 8, 7]));
         // This build writes PNG only (the image crate's "png" feature).
-        for name in ["k.xyz", "k", "k.jpg"] {
+        for name in ["k.xyz", "k", "k.gif"] {
             let path = dir.join(name);
             std::fs::write(&path, b"precious").unwrap();
             assert!(save_rgb(&path, &img).is_err(), "{name}");

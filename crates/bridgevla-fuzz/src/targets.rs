@@ -18,7 +18,14 @@ pub trait Target {
 }
 
 /// The names [`by_name`] knows.
-pub const NAMES: [&str; 5] = ["ply", "episode", "checkpoint", "message", "pickle"];
+pub const NAMES: [&str; 6] = [
+    "ply",
+    "episode",
+    "checkpoint",
+    "message",
+    "pickle",
+    "grounding",
+];
 
 /// The target called `name`, set up in a scratch folder under `scratch`.
 pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
@@ -30,6 +37,7 @@ pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
         "checkpoint" => Box::new(Checkpoint::new(dir)?),
         "message" => Box::new(Message::new()),
         "pickle" => Box::new(Pickle::new()?),
+        "grounding" => Box::new(Grounding::new(dir)?),
         other => anyhow::bail!("unknown target {other:?} (known: {})", NAMES.join(", ")),
     })
 }
@@ -299,5 +307,65 @@ impl Target for Pickle {
     }
     fn run(&self, input: &[u8]) {
         let _ = bridgevla_rlbench::demo::read_demo(input);
+    }
+}
+
+/// `bridgevla_data::grounding::read_grounding` and `letterbox`: RoboPoint, COCO and JSONL
+/// files of the data crate's fixture, over its images (copied into the scratch folder).
+pub struct Grounding {
+    dir: PathBuf,
+    seeds: Vec<Vec<u8>>,
+}
+
+impl Grounding {
+    fn new(dir: PathBuf) -> anyhow::Result<Self> {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../bridgevla-data/tests/fixtures/grounding");
+        let images = dir.join("images");
+        std::fs::create_dir_all(&images)?;
+        for entry in std::fs::read_dir(root.join("images"))? {
+            let entry = entry?;
+            std::fs::copy(entry.path(), images.join(entry.file_name()))?;
+        }
+        // The first byte picks the file kind: even JSON, odd JSONL.
+        let seed = |kind: u8, file: &str| -> anyhow::Result<Vec<u8>> {
+            let mut bytes = vec![kind];
+            bytes.extend(std::fs::read(root.join(file))?);
+            Ok(bytes)
+        };
+        let seeds = vec![
+            seed(0, "robopoint.json")?,
+            seed(2, "coco/instances_val.json")?,
+            seed(1, "records.jsonl")?,
+        ];
+        Ok(Self { dir, seeds })
+    }
+}
+
+impl Target for Grounding {
+    fn name(&self) -> &'static str {
+        "grounding"
+    }
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        self.seeds.clone()
+    }
+    fn run(&self, input: &[u8]) {
+        let Some((&kind, body)) = input.split_first() else {
+            return;
+        };
+        let name = if kind % 2 == 0 {
+            "records.json"
+        } else {
+            "records.jsonl"
+        };
+        let path = self.dir.join(name);
+        if std::fs::write(&path, body).is_err() {
+            return;
+        }
+        if let Ok(set) = bridgevla_data::grounding::read_grounding(&path)
+            && let Some(record) = set.records.first()
+        {
+            let _ = bridgevla_data::grounding::letterbox(record, 16);
+        }
     }
 }

@@ -12,6 +12,7 @@ fn every_target_survives_a_short_campaign() {
         ("checkpoint", 1_000),
         ("message", 20_000),
         ("pickle", 5_000),
+        ("grounding", 3_000),
     ] {
         let target = targets::by_name(name, scratch.path()).expect("the target sets up");
         let budget = Budget {

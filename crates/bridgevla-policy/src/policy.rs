@@ -118,6 +118,25 @@ impl Policy {
         Ok(p.bounds.to_world(point))
     }
 
+    /// Stage 1's 2D grounding: the peak `(col, row)` of the heatmap of one `size` x
+    /// `size` image (the preset's view size) under `phrase`.
+    pub fn locate_in_image(&self, rgb: &[[u8; 3]], phrase: &str) -> Result<(usize, usize)> {
+        let p = &self.preparer;
+        let size = p.renderer.size();
+        let pixels = bridgevla_model::PaliGemma::pixels_from_rgb(rgb, size, &p.device)?;
+        let out = self.model.pass(
+            &pixels.unsqueeze(0)?.unsqueeze(0)?,
+            &[p.tokenizer.encode(phrase)?],
+        )?;
+        let Translation::Heatmaps(heatmaps) = &out.translation else {
+            return Err(PolicyError::Observation(
+                "2D grounding needs a heatmap translation head, not regression".into(),
+            ));
+        };
+        let logits: Vec<f32> = heatmaps.flatten_all()?.to_vec1()?;
+        Ok(Heatmap::new(size, logits)?.argmax())
+    }
+
     /// The action for RGB-D `cameras` (fused into one base-frame cloud) under
     /// `instruction`, seen with the gripper open (`gripper_open`) or closed.
     pub fn act(

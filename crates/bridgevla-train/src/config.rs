@@ -68,6 +68,12 @@ pub struct TrainConfig {
     /// ([`bridgevla_model::BridgeVlaConfig::gripper_state_prompt`]); `None` keeps the
     /// preset's (or the `init` checkpoint's) choice.
     pub gripper_state_prompt: Option<bool>,
+    /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
+    /// for the grounding steps, beside or instead of the generated 3D scenes.
+    pub grounding_data: Option<PathBuf>,
+    /// The share of grounding steps made of those records (the rest: generated scenes);
+    /// `None` with `grounding_data` is all of them.
+    pub grounding_mix: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -95,6 +101,8 @@ impl Default for TrainConfig {
             init: None,
             grounding_every: None,
             gripper_state_prompt: None,
+            grounding_data: None,
+            grounding_mix: None,
         }
     }
 }
@@ -130,9 +138,32 @@ impl TrainConfig {
                 .is_some_and(|k| (step + 1).is_multiple_of(k))
     }
 
+    /// The share of grounding steps made of 2D records (0 without any).
+    pub fn records_share(&self) -> f64 {
+        match &self.grounding_data {
+            None => 0.0,
+            Some(_) => self.grounding_mix.unwrap_or(1.0),
+        }
+    }
+
     /// Refuses settings no run can use, naming each by its command-line flag.
     pub(crate) fn check(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Invalid(m));
+        if let Some(mix) = self.grounding_mix {
+            if self.grounding_data.is_none() {
+                return bad("--grounding-mix needs grounding records (--data FILE_OR_DIR)".into());
+            }
+            if !(0.0..=1.0).contains(&mix) {
+                return bad(format!(
+                    "--grounding-mix must be between 0 and 1, got {mix}"
+                ));
+            }
+        }
+        if self.grounding_data.is_some() && self.translation == TranslationHead::Regression {
+            return bad(
+                "2D grounding records train heatmaps; --translation regression has none".into(),
+            );
+        }
         if self.tasks.is_empty() && self.stage == Stage::Actions {
             return bad("no tasks to train on".into());
         }
@@ -209,6 +240,8 @@ impl TrainConfig {
             init,
             grounding_every,
             gripper_state_prompt,
+            grounding_data,
+            grounding_mix,
         } = self;
         let s = stored;
         let found = [
@@ -232,6 +265,12 @@ impl TrainConfig {
                 gripper_state_prompt,
                 &s.gripper_state_prompt,
             ),
+            differs(
+                "--data (grounding records)",
+                grounding_data,
+                &s.grounding_data,
+            ),
+            differs("--grounding-mix", grounding_mix, &s.grounding_mix),
         ];
         match found.into_iter().flatten().next() {
             Some(message) => Err(TrainError::Invalid(format!(
@@ -292,6 +331,28 @@ mod tests {
     }
 
     #[test]
+    fn grounding_records_settings_are_checked() {
+        let mut cfg = TrainConfig::grounding("tiny");
+        cfg.grounding_mix = Some(0.5);
+        let err = cfg.check().unwrap_err().to_string();
+        assert!(
+            err.contains("--grounding-mix needs grounding records"),
+            "{err}"
+        );
+        cfg.grounding_data = Some("/records.jsonl".into());
+        assert!(cfg.check().is_ok());
+        assert_eq!(cfg.records_share(), 0.5);
+        cfg.grounding_mix = Some(1.5);
+        let err = cfg.check().unwrap_err().to_string();
+        assert!(err.contains("between 0 and 1, got 1.5"), "{err}");
+        cfg.grounding_mix = None;
+        assert_eq!(cfg.records_share(), 1.0);
+        cfg.translation = TranslationHead::Regression;
+        let err = cfg.check().unwrap_err().to_string();
+        assert!(err.contains("--translation regression"), "{err}");
+    }
+
+    #[test]
     fn a_run_continues_only_under_the_config_that_made_it() {
         let stored = started();
         let mut longer = started();
@@ -301,7 +362,11 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 8] = [
+        let changes: [(&str, Change); 10] = [
+            ("--data (grounding records)", |c| {
+                c.grounding_data = Some("/r.jsonl".into())
+            }),
+            ("--grounding-mix", |c| c.grounding_mix = Some(0.5)),
             ("--seed", |c| c.seed = 1),
             ("--batch", |c| c.batch = 4),
             ("--tasks", |c| c.tasks.push("turn_tap".into())),

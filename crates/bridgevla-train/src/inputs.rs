@@ -9,11 +9,13 @@ pub use bridgevla_policy::{Preparer, SIGMA};
 
 use crate::Result;
 use crate::samples::Sample;
-use bridgevla_geom::heatmap::target_heatmaps;
+use bridgevla_data::grounding::{GroundingRecord, letterbox};
+use bridgevla_geom::heatmap::{Heatmap, PRETRAIN_SIGMA, target_heatmaps};
 use bridgevla_geom::{
     Cube, CubePoint, DQuat, PixelCoord, PointCloud, Pose, RigidAugmentation, World, WorldPoint,
     Zoom,
 };
+use bridgevla_model::PaliGemma;
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -84,6 +86,9 @@ pub trait TrainingInputs {
         phrase: &str,
         seed: u64,
     ) -> Result<GroundingInputs>;
+    /// A 2D grounding record as one view: the image letterboxed to the view size, the
+    /// target the average of Gaussians at its boxes' centres (the reference's stage 1).
+    fn grounding_record(&self, record: &GroundingRecord) -> Result<GroundingInputs>;
 }
 
 impl TrainingInputs for Preparer {
@@ -130,6 +135,24 @@ impl TrainingInputs for Preparer {
             targets: targets(self, target)?,
             position: target,
             prompt: self.tokenizer.encode(phrase)?,
+        })
+    }
+
+    fn grounding_record(&self, record: &GroundingRecord) -> Result<GroundingInputs> {
+        let size = self.renderer.size();
+        let view = letterbox(record, size)?;
+        let centres: Vec<PixelCoord> = view
+            .centres()
+            .into_iter()
+            .map(|(u, v)| PixelCoord { u, v })
+            .collect();
+        let map = Heatmap::multi_target(size, &centres, PRETRAIN_SIGMA)?;
+        Ok(GroundingInputs {
+            pixels: PaliGemma::pixels_from_rgb(&view.rgb, size, &self.device)?.unsqueeze(0)?,
+            targets: Tensor::from_vec(map.into_values(), (1, size, size), &self.device)?,
+            // Unused: records train heatmaps only (the config refuses regression with them).
+            position: CubePoint(glam::Vec3::splat(0.5)),
+            prompt: self.tokenizer.encode(&record.prompt)?,
         })
     }
 }

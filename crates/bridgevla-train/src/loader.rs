@@ -8,6 +8,7 @@ use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer, Tr
 use crate::samples::Dataset;
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
+use bridgevla_data::grounding::GroundingSet;
 use bridgevla_geom::WorldPoint;
 use bridgevla_sim::grounding::grounding_scene;
 use rand::seq::SliceRandom;
@@ -76,26 +77,56 @@ fn grounding_items(
     Ok(items)
 }
 
+/// The items of a grounding step made of 2D records: `cfg.batch` of them, drawn with
+/// replacement.
+fn record_items(
+    records: &GroundingSet,
+    prep: &Preparer,
+    cfg: &TrainConfig,
+    step: usize,
+) -> Result<Vec<GroundingInputs>> {
+    (0..cfg.batch)
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, i));
+            let record = &records.records[rng.random_range(0..records.records.len())];
+            prep.grounding_record(record)
+        })
+        .collect()
+}
+
+/// Whether grounding step `step` is made of 2D records rather than generated scenes.
+fn uses_records(cfg: &TrainConfig, step: usize) -> bool {
+    let share = cfg.records_share();
+    let draw = mix(cfg.seed ^ 0x5eed, step, usize::MAX) as f64 / u64::MAX as f64;
+    share >= 1.0 || draw < share
+}
+
 /// One step's batch.
 pub(crate) enum Work {
     Actions(Batch),
     Grounding(GroundingBatch),
 }
 
-/// The batch of step `step`; `demos` is `None` only in stage 1, which never reads it.
-fn make_batch(
-    demos: Option<&Dataset>,
-    prep: &Preparer,
-    cfg: &TrainConfig,
-    step: usize,
-) -> Result<Work> {
-    match demos {
-        Some(data) if !cfg.is_grounding_step(step) => {
+/// What batches are made of: demos (`None` only in stage 1, which never reads them) and
+/// the 2D grounding records, if any.
+#[derive(Clone, Copy)]
+pub(crate) struct Sources<'a> {
+    pub demos: Option<&'a Dataset>,
+    pub records: Option<&'a GroundingSet>,
+}
+
+/// The batch of step `step`.
+fn make_batch(sources: Sources, prep: &Preparer, cfg: &TrainConfig, step: usize) -> Result<Work> {
+    match (sources.demos, sources.records) {
+        (Some(data), _) if !cfg.is_grounding_step(step) => {
             let items = (0..cfg.batch)
                 .map(|i| make_item(data, prep, cfg.seed, step, i))
                 .collect::<Result<Vec<_>>>()?;
             Ok(Work::Actions(Batch::stack(&items)?))
         }
+        (_, Some(records)) if uses_records(cfg, step) => Ok(Work::Grounding(
+            GroundingBatch::stack(&record_items(records, prep, cfg, step)?)?,
+        )),
         _ => Ok(Work::Grounding(GroundingBatch::stack(&grounding_items(
             prep, cfg, step,
         )?)?)),
@@ -114,7 +145,7 @@ impl Loader {
     /// Starts the workers; they stop when the loader is dropped.
     pub(crate) fn spawn<'scope>(
         scope: &'scope Scope<'scope, '_>,
-        demos: Option<&'scope Dataset>,
+        sources: Sources<'scope>,
         prep: &'scope Preparer,
         cfg: &'scope TrainConfig,
         first: usize,
@@ -125,7 +156,10 @@ impl Loader {
             let tx = tx.clone();
             scope.spawn(move || {
                 for step in (first + w..cfg.steps).step_by(workers) {
-                    if tx.send((step, make_batch(demos, prep, cfg, step))).is_err() {
+                    if tx
+                        .send((step, make_batch(sources, prep, cfg, step)))
+                        .is_err()
+                    {
                         break;
                     }
                 }
@@ -149,5 +183,23 @@ impl Loader {
                 .map_err(|_| TrainError::Invalid("the data loaders stopped early".into()))?;
             self.waiting.insert(s, batch);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_records_share_of_grounding_steps_is_the_mix() {
+        let mut cfg = TrainConfig::grounding("tiny");
+        assert!(!(0..100).any(|s| uses_records(&cfg, s)));
+        cfg.grounding_data = Some("/r.jsonl".into());
+        assert!((0..100).all(|s| uses_records(&cfg, s)));
+        cfg.grounding_mix = Some(0.3);
+        let n = (0..1000).filter(|&s| uses_records(&cfg, s)).count();
+        assert!((240..360).contains(&n), "{n} of 1000");
+        cfg.grounding_mix = Some(0.0);
+        assert!(!(0..100).any(|s| uses_records(&cfg, s)));
     }
 }

@@ -10,7 +10,7 @@ pub use crate::run::{
 
 use crate::inputs::Preparer;
 use crate::learner::{actions_step, fresh, grounding_step, restore};
-use crate::loader::{Loader, Work};
+use crate::loader::{Loader, Sources, Work};
 use crate::run::{append_line, open_checkpoint, plot, save_checkpoint, write_lines, write_metrics};
 use crate::samples::Dataset;
 use crate::validate::{GROUNDING_SERIES, grounding_accuracy};
@@ -42,11 +42,19 @@ pub fn train(
     progress: &mut dyn Progress,
 ) -> Result<Vec<StepMetrics>> {
     cfg.check()?;
+    // Read before anything is written: a file without a usable record leaves no run.
+    let records = match &cfg.grounding_data {
+        Some(path) => Some(bridgevla_data::grounding::read_grounding(path)?),
+        None => None,
+    };
     std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
     let mut state = open_learner(run, cfg, resume, device)?;
     let cfg_path = run.join("config.json");
     let json = serde_json::to_string_pretty(cfg).map_err(|e| TrainError::json(&cfg_path, e))?;
     bridgevla_geom::atomic::write(&cfg_path, json.as_bytes())?;
+    if let Some(set) = &records {
+        log_grounding_records(run, cfg, set)?;
+    }
     let demos = match cfg.stage {
         Stage::Actions => {
             let demos = Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?;
@@ -61,7 +69,11 @@ pub fn train(
     progress.start(state.step, cfg.steps);
     std::thread::scope(|scope| {
         // Dropped when this closure returns, early or not, which stops the workers.
-        let mut loader = Loader::spawn(scope, demos.as_ref(), &prep, cfg, state.step);
+        let sources = Sources {
+            demos: demos.as_ref(),
+            records: records.as_ref(),
+        };
+        let mut loader = Loader::spawn(scope, sources, &prep, cfg, state.step);
         while state.step < cfg.steps {
             let work = loader.batch(state.step)?;
             let started = Instant::now();
@@ -92,6 +104,27 @@ pub fn train(
         Ok::<(), TrainError>(())
     })?;
     Ok(log.metrics)
+}
+
+/// Says what a run's 2D grounding records are (and what was skipped, by reason) on
+/// stderr and in the run folder's `grounding_data.json`.
+fn log_grounding_records(
+    run: &Path,
+    cfg: &TrainConfig,
+    set: &bridgevla_data::grounding::GroundingSet,
+) -> Result<()> {
+    let source = cfg.grounding_data.as_deref().unwrap_or(Path::new(""));
+    eprintln!("grounding data {}: {}", source.display(), set.summary());
+    let log = serde_json::json!({
+        "source": source,
+        "records": set.records.len(),
+        "skipped": set.skipped,
+        "share_of_grounding_steps": cfg.records_share(),
+    });
+    let log_path = run.join("grounding_data.json");
+    let text = serde_json::to_string_pretty(&log).map_err(|e| TrainError::json(&log_path, e))?;
+    bridgevla_geom::atomic::write(&log_path, text.as_bytes())?;
+    Ok(())
 }
 
 /// What the run's policy sees: the benchmark's workspace and the cameras of its demos

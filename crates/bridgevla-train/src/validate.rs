@@ -372,3 +372,36 @@ mod tests {
         assert_eq!(report.weakest_colours(5).len(), 3);
     }
 }
+
+/// How well a checkpoint grounds held-out 2D records ([`bridgevla_data::grounding`]).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RecordReport {
+    pub records: usize,
+    /// The share whose heatmap peak falls inside one of the record's boxes.
+    pub inside: f64,
+    /// What the file held that could not be used, by reason.
+    pub skipped: BTreeMap<String, usize>,
+}
+
+/// The share of `set`'s records whose heatmap peak (the image letterboxed to the
+/// preset's view size) falls inside a target box.
+pub fn record_accuracy(
+    policy: &Policy,
+    set: &bridgevla_data::grounding::GroundingSet,
+) -> Result<RecordReport> {
+    let size = policy.preparer.renderer.size();
+    let hits = set
+        .records
+        .par_iter()
+        .map(|r| {
+            let view = bridgevla_data::grounding::letterbox(r, size)?;
+            let (col, row) = policy.locate_in_image(&view.rgb, &r.prompt)?;
+            Ok(view.inside(col, row))
+        })
+        .collect::<Result<Vec<bool>>>()?;
+    Ok(RecordReport {
+        records: hits.len(),
+        inside: hits.iter().filter(|&&h| h).count() as f64 / hits.len().max(1) as f64,
+        skipped: set.skipped.clone(),
+    })
+}

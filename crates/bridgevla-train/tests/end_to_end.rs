@@ -305,3 +305,35 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
         std::fs::remove_dir_all(dir).ok();
     }
 }
+
+/// Stage 1 on 2D grounding records (the JSONL fixture of
+/// `scripts/make_grounding_fixture.py`): the loss goes down, the run logs what it
+/// skipped, and the checkpoint's heatmaps are scored on held-out records.
+#[test]
+fn pretraining_on_2d_records_lowers_the_loss() {
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../bridgevla-data/tests/fixtures/grounding");
+    let mut cfg = tiny_stage1(30, 4);
+    cfg.eval_every = None;
+    cfg.lr = 3e-3;
+    cfg.warmup = 5;
+    cfg.grounding_data = Some(fixture.join("records.jsonl"));
+    let run = temp("records");
+    let metrics = train(&run, &cfg, false, &Device::Cpu, &mut run_on()).unwrap();
+    let mean = |m: &[StepMetrics]| m.iter().map(|m| m.loss).sum::<f32>() / m.len() as f32;
+    let (first, last) = (mean(&metrics[..5]), mean(&metrics[25..]));
+    assert!(last < first - 0.2, "loss {first} -> {last}");
+    let log: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("grounding_data.json")).unwrap())
+            .unwrap();
+    assert_eq!(log["records"], 20);
+    assert_eq!(log["skipped"]["malformed JSON line"], 1);
+    let policy = Policy::from_checkpoint(&run.join("checkpoint"), &Device::Cpu).unwrap();
+    let held_out =
+        bridgevla_data::grounding::read_grounding(&fixture.join("coco/instances_val.json"))
+            .unwrap();
+    let report = bridgevla_train::validate::record_accuracy(&policy, &held_out).unwrap();
+    assert_eq!(report.records, 20);
+    assert!((0.0..=1.0).contains(&report.inside));
+    std::fs::remove_dir_all(&run).ok();
+}

@@ -286,13 +286,22 @@ pub struct PretrainArgs {
     /// Held-out scenes per measurement.
     #[arg(long, default_value_t = TrainConfig::grounding(&defaults().preset).eval_episodes)]
     eval_scenes: usize,
+    /// 2D grounding records to train on (the paper's stage 1): RoboPoint's detection
+    /// JSON, a COCO instances file, a JSONL of {image, prompt, boxes, units}, or a folder
+    /// of them. Without it, the benchmark's generated 3D scenes.
+    #[arg(long, value_name = "FILE_OR_DIR")]
+    data: Option<PathBuf>,
+    /// With --data: the share of steps made of its records, the rest of generated
+    /// scenes (default 1: records only).
+    #[arg(long, value_name = "F", requires = "data")]
+    grounding_mix: Option<f64>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
     /// Continue the interrupted run in this folder from its last checkpoint, under the
     /// config it was started with; only --steps, --save-every, --workers, --eval-every
     /// and --eval-scenes may be given with it.
-    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "data", "grounding_mix", "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
     resume: Option<PathBuf>,
 }
 
@@ -310,6 +319,8 @@ pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<(
     args.schedule.apply(&mut cfg);
     cfg.eval_every = args.eval_every;
     cfg.eval_episodes = args.eval_scenes;
+    cfg.grounding_data = args.data.as_deref().map(std::path::absolute).transpose()?;
+    cfg.grounding_mix = args.grounding_mix;
     run_training(out, &cfg, false)
 }
 
@@ -455,11 +466,15 @@ pub struct ValidateArgs {
     #[arg(long)]
     checkpoint: PathBuf,
     /// Held-out demos (`bridgevla gen --seed` other than the training demos').
-    #[arg(long, required_unless_present = "grounding_scenes")]
+    #[arg(long, required_unless_present_any = ["grounding_scenes", "grounding"])]
     data: Option<PathBuf>,
     /// Instead of demos: measure stage-1 grounding on this many held-out labelled scenes.
     #[arg(long, conflicts_with = "data")]
     grounding_scenes: Option<usize>,
+    /// Instead of demos: the share of these held-out 2D grounding records (RoboPoint,
+    /// COCO or JSONL, as `pretrain --data` reads) whose heatmap peak is inside a box.
+    #[arg(long, value_name = "FILE_OR_DIR", conflicts_with_all = ["data", "grounding_scenes"])]
+    grounding: Option<PathBuf>,
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Episodes per task to score (default: all on disk).
@@ -493,8 +508,25 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         }
         return Ok(());
     }
+    if let Some(path) = &args.grounding {
+        let set = bridgevla_data::grounding::read_grounding(path)?;
+        let r = bridgevla_train::validate::record_accuracy(&policy, &set)?;
+        println!(
+            "grounding on {} held-out records of {}: {:.1}% with the heatmap peak inside a box",
+            r.records,
+            path.display(),
+            100.0 * r.inside
+        );
+        if !r.skipped.is_empty() {
+            println!("  skipped: {}", set.summary());
+        }
+        if let Some(json) = &args.json {
+            crate::write_json(json, &r)?;
+        }
+        return Ok(());
+    }
     let Some(data) = &args.data else {
-        bail!("pass --data DIR (held-out demos) or --grounding-scenes N");
+        bail!("pass --data DIR (held-out demos), --grounding FILE or --grounding-scenes N");
     };
     let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
     let data = Dataset::open(data, &tasks, args.episodes)?;

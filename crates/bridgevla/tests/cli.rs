@@ -468,7 +468,7 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
 
     // A picture with an unsupported extension fails before the file is touched.
     let episode = data.join("push_buttons/all_variations/episodes/episode0");
-    let kept = dir.join("k.jpg");
+    let kept = dir.join("k.gif");
     std::fs::write(&kept, b"precious").unwrap();
     let err = bridgevla()
         .args(["show", "--episode"])
@@ -476,7 +476,7 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
         .arg("--out")
         .arg(&kept)
         .fails();
-    assert!(err.contains("k.jpg"), "{err}");
+    assert!(err.contains("k.gif"), "{err}");
     assert_eq!(std::fs::read(&kept).unwrap(), b"precious");
     // An episode without frames is an error naming the file, not a panic.
     let json_path = episode.join("episode.json");
@@ -714,4 +714,52 @@ fn imported_rlbench_demos_check_show_render_export_and_train() {
         err.contains("no task \"open_jar\"") && err.contains("close_jar"),
         "{err}"
     );
+}
+
+#[test]
+fn pretraining_on_grounding_records_and_scoring_them() {
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../bridgevla-data/tests/fixtures/grounding");
+    let tmp = temp_dir("records");
+    let run = tmp.path().join("stage1");
+    let out = bridgevla()
+        .args([
+            "pretrain", "--preset", "tiny", "--steps", "2", "--batch", "2", "--data",
+        ])
+        .arg(fixture.join("robopoint.json"))
+        .args(["--grounding-mix", "0.5", "--out"])
+        .arg(&run)
+        .succeeds();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("1 image missing or unreadable"), "{stderr}");
+    let out = bridgevla()
+        .args(["validate", "--checkpoint"])
+        .arg(&run)
+        .arg("--grounding")
+        .arg(fixture.join("records.jsonl"))
+        .succeeds();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("grounding on 20 held-out records"),
+        "{stdout}"
+    );
+    let empty = tmp.path().join("nothing.jsonl");
+    std::fs::write(
+        &empty,
+        "{\"image\": \"gone.png\", \"prompt\": \"x\", \"boxes\": [], \"units\": \"pixels\"}\n",
+    )
+    .unwrap();
+    let err = bridgevla()
+        .args(["pretrain", "--preset", "tiny", "--data"])
+        .arg(&empty)
+        .arg("--out")
+        .arg(tmp.path().join("never"))
+        .fails();
+    assert!(err.contains("no usable grounding record"), "{err}");
+    assert!(!tmp.path().join("never").exists());
+    let err = bridgevla()
+        .args(["pretrain", "--grounding-mix", "0.5", "--out"])
+        .arg(tmp.path().join("never"))
+        .fails_with(2);
+    assert!(err.contains("--data"), "{err}");
 }
