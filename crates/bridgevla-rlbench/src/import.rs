@@ -317,6 +317,52 @@ fn camera_of(
         .map_err(|e| format!("frame {i} camera {name}: {e}"))
 }
 
+/// One frame's record (without images) and its cameras' models, in the order of `names`
+/// (whose images are `sizes`).
+fn frame_of(
+    o: &demo::Observation,
+    i: usize,
+    names: &[String],
+    sizes: &[(usize, usize)],
+) -> std::result::Result<(Frame, Vec<Camera>), String> {
+    let cameras = names
+        .iter()
+        .zip(sizes)
+        .map(|(name, &size)| {
+            let params = o.cameras.iter().find(|(c, _)| c == name).map(|(_, p)| p);
+            camera_of(params, size, name, i)
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let frame = Frame {
+        gripper_pose: Pose::from_xyz_quat(o.gripper_pose.map(|x| x as f32))
+            .map_err(|e| format!("frame {i} gripper_pose: {e}"))?,
+        gripper_open: o.gripper_open,
+        joint_velocities: o.joint_velocities.iter().map(|&v| v as f32).collect(),
+        ignore_collisions: o.ignore_collisions.unwrap_or(false),
+        cameras: vec![],
+    };
+    Ok((frame, cameras))
+}
+
+/// Copies the `frames` PNGs of each camera's three folders from `from` into `to`.
+fn copy_images(from: &Path, to: &Path, names: &[String], frames: usize) -> Result<()> {
+    for name in names {
+        for kind in ["rgb", "depth", "mask"] {
+            let (src, dst) = (
+                from.join(format!("{name}_{kind}")),
+                to.join(format!("{name}_{kind}")),
+            );
+            std::fs::create_dir_all(&dst).map_err(|e| RlbenchError::io(&dst, e))?;
+            for i in 0..frames {
+                let file = format!("{i}.png");
+                std::fs::copy(src.join(&file), dst.join(&file))
+                    .map_err(|e| RlbenchError::io(src.join(&file), e))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Imports one episode into `out_dir`; returns its frame count.
 fn import_episode(
     source: &SourceEpisode,
@@ -325,60 +371,32 @@ fn import_episode(
     options: &ImportOptions,
 ) -> Result<usize> {
     let demo = read_demo(&source.dir)?;
-    let variation = variation(source, &demo)?;
-    let instructions = instructions(source)?;
     let names = camera_names(source, &demo, options)?;
     let n = demo.observations.len();
     let sizes = names
         .iter()
         .map(|c| check_camera_images(&source.dir, c, n))
         .collect::<Result<Vec<_>>>()?;
-    let pickle_path = source.dir.join(layout::LOW_DIM_PICKLE);
-    let bad = |m: String| RlbenchError::invalid(&pickle_path, m);
-    let mut frames = Vec::with_capacity(n);
-    let mut cameras = Vec::with_capacity(n);
-    for (i, o) in demo.observations.iter().enumerate() {
-        let cams = names
-            .iter()
-            .zip(&sizes)
-            .map(|(name, &size)| {
-                let params = o.cameras.iter().find(|(c, _)| c == name).map(|(_, p)| p);
-                camera_of(params, size, name, i)
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(bad)?;
-        cameras.push(cams);
-        let pose = o.gripper_pose.map(|x| x as f32);
-        frames.push(Frame {
-            gripper_pose: Pose::from_xyz_quat(pose)
-                .map_err(|e| bad(format!("frame {i} gripper_pose: {e}")))?,
-            gripper_open: o.gripper_open,
-            joint_velocities: o.joint_velocities.iter().map(|&v| v as f32).collect(),
-            ignore_collisions: o.ignore_collisions.unwrap_or(false),
-            cameras: vec![],
-        });
-    }
+    let (frames, cameras): (Vec<Frame>, Vec<Vec<Camera>>) = demo
+        .observations
+        .iter()
+        .enumerate()
+        .map(|(i, o)| frame_of(o, i, &names, &sizes))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|m| RlbenchError::invalid(source.dir.join(layout::LOW_DIM_PICKLE), m))?
+        .into_iter()
+        .unzip();
     let episode = Episode {
         task: source.task.clone(),
-        variation,
-        instructions,
+        variation: variation(source, &demo)?,
+        instructions: instructions(source)?,
+        // RLBench keeps numpy's random state, not a seed; imported episodes record 0.
         seed: 0,
         camera_names: names.clone(),
         frames,
     };
     atomic::replace_dir(out_dir, |tmp: &Path| -> Result<()> {
-        for name in &names {
-            for kind in ["rgb", "depth", "mask"] {
-                let from = source.dir.join(format!("{name}_{kind}"));
-                let to = tmp.join(format!("{name}_{kind}"));
-                std::fs::create_dir_all(&to).map_err(|e| RlbenchError::io(&to, e))?;
-                for i in 0..n {
-                    let file = format!("{i}.png");
-                    std::fs::copy(from.join(&file), to.join(&file))
-                        .map_err(|e| RlbenchError::io(from.join(&file), e))?;
-                }
-            }
-        }
+        copy_images(&source.dir, tmp, &names, n)?;
         bridgevla_data::write_episode_json(tmp, &episode, &cameras, Some(origin))?;
         Ok(())
     })?;

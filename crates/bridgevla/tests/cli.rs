@@ -704,6 +704,13 @@ fn imported_rlbench_demos_check_show_render_export_and_train() {
     let run = tmp.path().join("run");
     train_tiny_on("close_jar", &data, &run).succeeds();
     assert!(run.join("checkpoint").is_dir());
+    let out = bridgevla()
+        .args(["validate", "--checkpoint"])
+        .arg(&run)
+        .arg("--data")
+        .arg(&data)
+        .succeeds();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("close_jar"));
     let err = bridgevla()
         .args(["train", "--tasks", "open_jar", "--data"])
         .arg(&data)
