@@ -638,20 +638,6 @@ fn a_served_checkpoint_evaluates_as_the_local_one() {
     assert!(server.wait().unwrap().success());
 }
 
-/// Copies a folder tree.
-fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 #[test]
 fn imported_rlbench_demos_check_show_render_export_and_train() {
     let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -659,7 +645,8 @@ fn imported_rlbench_demos_check_show_render_export_and_train() {
     let tmp = temp_dir("rlbench");
     // A task the benchmark does not have: imported data trains all the same.
     let src = tmp.path().join("rlbench");
-    copy_tree(&fixture, &src.join("close_jar"));
+    std::fs::create_dir_all(&src).unwrap();
+    std::os::unix::fs::symlink(&fixture, src.join("close_jar")).unwrap();
     let data = tmp.path().join("data");
     let import = || {
         let mut cmd = bridgevla();
