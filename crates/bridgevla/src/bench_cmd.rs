@@ -15,6 +15,8 @@ use std::time::Instant;
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
     /// A run or checkpoint folder; without it a randomly initialised `--preset` (same cost).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -134,7 +136,10 @@ fn backbone_step_ms(
 /// gradients of a cheap loss (their values do not change the cost).
 fn optimizer_ms(learner: &Learner, cfg: &TrainConfig, calls: usize) -> Result<f64> {
     let trainable = learner.params.trainable.clone();
-    let mut total = Tensor::zeros((), DType::F32, &Device::Cpu)?;
+    let device = trainable
+        .first()
+        .map_or(Device::Cpu, |(_, var)| var.device().clone());
+    let mut total = Tensor::zeros((), DType::F32, &device)?;
     for (_, var) in &trainable {
         total = (total + var.as_tensor().sqr()?.sum_all()?)?;
     }
@@ -150,7 +155,7 @@ fn optimizer_ms(learner: &Learner, cfg: &TrainConfig, calls: usize) -> Result<f6
 /// Training-step timings on real inputs: the benchmark's first observation of `--task`
 /// through the training data path.
 fn run_training_bench(args: &BenchArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = args.device.open()?;
     let data = PathBuf::from("(synthetic)");
     let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
     cfg.batch = args.batch;
@@ -219,9 +224,9 @@ fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
 
 /// The checkpoint's policy, or the preset's with random weights (the same cost).
 fn bench_policy(args: &BenchArgs) -> Result<Policy> {
-    let device = Device::Cpu;
+    let device = args.device.open()?;
     Ok(match &args.checkpoint {
-        Some(dir) => crate::train_cmds::load_policy(dir)?,
+        Some(dir) => crate::train_cmds::load_policy(dir, &device)?,
         None => {
             let config = preset::preset(&args.preset)?;
             let (model, _) = BridgeVla::random(&config, 0, &device, false)?;

@@ -3,6 +3,7 @@
 mod bench_cmd;
 mod bench_serve;
 mod data_cmds;
+mod device;
 mod model_cmds;
 mod render;
 mod serve_cmd;

@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result, bail};
 use bridgevla_model::{BridgeVla, PaliGemma, PromptTokenizer, preset};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -29,6 +29,8 @@ pub fn run_preset(args: &PresetArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct VlmHiddenArgs {
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
     /// Checkpoint folder (config.json, model.safetensors or shards + index, tokenizer.json),
     /// or a run folder that `train` wrote (its action heads are left aside).
     #[arg(long, value_name = "DIR")]
@@ -50,7 +52,7 @@ pub struct VlmHiddenArgs {
 }
 
 pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = args.device.open()?;
     if args.images.len() != BridgeVla::VIEWS {
         bail!(
             "--images takes {} images (top, front, right views), got {}",

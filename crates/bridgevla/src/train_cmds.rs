@@ -1,5 +1,6 @@
 //! `train`, `eval` and `quickstart`: learn from demos, act in the benchmark, report.
 
+use crate::device::DeviceArgs;
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
@@ -82,6 +83,8 @@ impl ScheduleArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Episode root written by `bridgevla gen`.
     #[arg(long, required_unless_present = "resume")]
     data: Option<PathBuf>,
@@ -171,11 +174,11 @@ fn bar(template: &str) -> Result<ProgressBar> {
         .with_style(ProgressStyle::with_template(template)?.progress_chars("=> ")))
 }
 
-fn run_training(run: &Path, cfg: &TrainConfig, resume: bool) -> Result<()> {
+fn run_training(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) -> Result<()> {
     let mut progress = Bar(bar(
         "{spinner} training [{bar:30}] step {pos}/{len} ETA {eta} {msg}",
     )?);
-    let metrics = train(run, cfg, resume, &Device::Cpu, &mut progress)?;
+    let metrics = train(run, cfg, resume, device, &mut progress)?;
     progress.0.finish_and_clear();
     // The last fine-tuning step (not an interleaved grounding step, whose other terms read 0).
     let last = metrics
@@ -211,14 +214,14 @@ fn given(matches: &clap::ArgMatches, id: &str) -> bool {
 
 /// Continues the run in `run` with the config it was started with, changed only where
 /// the user gave one of the flags that do not change what it learns.
-fn resume_run(run: &Path, overrides: impl FnOnce(&mut TrainConfig)) -> Result<()> {
+fn resume_run(run: &Path, device: &Device, overrides: impl FnOnce(&mut TrainConfig)) -> Result<()> {
     let path = run.join("config.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{} is not a run folder (no config.json)", run.display()))?;
     let mut cfg: TrainConfig =
         serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
     overrides(&mut cfg);
-    run_training(run, &cfg, true)
+    run_training(run, &cfg, true, device)
 }
 
 impl ScheduleArgs {
@@ -252,7 +255,7 @@ impl ScheduleArgs {
 pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
         let evaluation = (args.eval_every, ("eval_episodes", args.eval_episodes));
-        return resume_run(run, |cfg| {
+        return resume_run(run, &args.device.open()?, |cfg| {
             args.schedule.override_given(cfg, matches, evaluation);
         });
     }
@@ -272,11 +275,13 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.init = args.init.as_deref().map(absolute).transpose()?;
     cfg.grounding_every = args.grounding_every;
     cfg.gripper_state_prompt = args.gripper_state_prompt;
-    run_training(out, &cfg, false)
+    run_training(out, &cfg, false, &args.device.open()?)
 }
 
 #[derive(Debug, clap::Args)]
 pub struct PretrainArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
     #[command(flatten)]
     schedule: ScheduleArgs,
     /// Measure grounding accuracy on held-out scenes at every checkpoint that is a
@@ -308,7 +313,7 @@ pub struct PretrainArgs {
 pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     if let Some(run) = &args.resume {
         let evaluation = (args.eval_every, ("eval_scenes", args.eval_scenes));
-        return resume_run(run, |cfg| {
+        return resume_run(run, &args.device.open()?, |cfg| {
             args.schedule.override_given(cfg, matches, evaluation);
         });
     }
@@ -321,11 +326,13 @@ pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<(
     cfg.eval_episodes = args.eval_scenes;
     cfg.grounding_data = args.data.as_deref().map(std::path::absolute).transpose()?;
     cfg.grounding_mix = args.grounding_mix;
-    run_training(out, &cfg, false)
+    run_training(out, &cfg, false, &args.device.open()?)
 }
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long, required_unless_present_any = ["policy", "remote"])]
     checkpoint: Option<PathBuf>,
@@ -405,9 +412,9 @@ fn run_evaluation(
 }
 
 /// Loads the policy of a run folder (its checkpoint/) or of a checkpoint folder.
-pub fn load_policy(dir: &Path) -> Result<Policy> {
+pub fn load_policy(dir: &Path, device: &Device) -> Result<Policy> {
     let dir = resolve_checkpoint(dir);
-    Policy::from_checkpoint(&dir, &Device::Cpu)
+    Policy::from_checkpoint(&dir, device)
         .with_context(|| format!("cannot load the checkpoint {}", dir.display()))
 }
 
@@ -417,7 +424,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let remote;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
-            policy = load_policy(dir)?;
+            policy = load_policy(dir, &args.device.open()?)?;
             Agent::Model(&policy)
         }
         (None, None) if args.remote.is_some() => {
@@ -462,6 +469,8 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct ValidateArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long)]
     checkpoint: PathBuf,
@@ -486,7 +495,7 @@ pub struct ValidateArgs {
 }
 
 pub fn run_validate(args: &ValidateArgs) -> Result<()> {
-    let policy = load_policy(&args.checkpoint)?;
+    let policy = load_policy(&args.checkpoint, &args.device.open()?)?;
     if let Some(scenes) = args.grounding_scenes {
         let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
         println!(
@@ -573,6 +582,8 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
 
 #[derive(Debug, clap::Args)]
 pub struct QuickstartArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Folder for the demos, both runs and `eval.json`.
     #[arg(long, default_value = "runs/quickstart")]
     out: PathBuf,
@@ -638,6 +649,7 @@ fn quickstart_configs(
 }
 
 pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
+    let device = args.device.open()?;
     let tasks = parse_tasks(&args.tasks)?;
     let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
     // Absolute, so that the runs' configs (and `train --resume`) work from any directory.
@@ -677,7 +689,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
                 stage1.display()
             );
             // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
-            run_training(stage1, grounding, true)?;
+            run_training(stage1, grounding, true, &device)?;
         }
         None => println!("2/4 stage 1 skipped (--pretrain-steps 0)"),
     }
@@ -687,9 +699,9 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         args.steps,
         run.display()
     );
-    run_training(&run, &cfg, true)?;
+    run_training(&run, &cfg, true, &device)?;
     println!("4/4 evaluating ({QUICKSTART_EPISODES} episodes per task, 1 seed)");
-    let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu)?;
+    let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &device)?;
     run_evaluation(
         &Agent::Model(&policy),
         &tasks,

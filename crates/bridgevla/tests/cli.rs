@@ -757,3 +757,24 @@ fn pretraining_on_grounding_records_and_scoring_them() {
         .fails_with(2);
     assert!(err.contains("--data"), "{err}");
 }
+
+#[test]
+fn a_device_this_build_cannot_use_is_named() {
+    let err = bridgevla().args(["bench", "--device", "gpu"]).fails_with(2);
+    assert!(err.contains("cpu, cuda or cuda:N"), "{err}");
+    if !cfg!(feature = "cuda") {
+        for command in [
+            &["bench", "--calls", "1"][..],
+            &["pretrain", "--out", "/nonexistent/never"],
+        ] {
+            let err = bridgevla()
+                .args(command)
+                .args(["--device", "cuda:1"])
+                .fails();
+            assert!(
+                err.contains("--device cuda:1") && err.contains("--features cuda"),
+                "{err}"
+            );
+        }
+    }
+}

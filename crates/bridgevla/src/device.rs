@@ -1,0 +1,84 @@
+//! `--device`: where the model runs, for every command that runs it.
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+
+/// A device named on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceSpec {
+    Cpu,
+    /// A CUDA GPU by ordinal.
+    Cuda(usize),
+}
+
+impl std::str::FromStr for DeviceSpec {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            other => other
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| format!("{other:?} is not cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct DeviceArgs {
+    /// Where the model runs: cpu, cuda (the first GPU) or cuda:N. CUDA needs a binary
+    /// built with `--features cuda`; off the CPU each fused kernel falls back to
+    /// candle's composition.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda|cuda:N")]
+    pub device: DeviceSpec,
+}
+
+impl DeviceArgs {
+    /// The candle device, or an error naming the flag.
+    pub fn open(&self) -> Result<Device> {
+        match self.device {
+            DeviceSpec::Cpu => Ok(Device::Cpu),
+            DeviceSpec::Cuda(n) if !cfg!(feature = "cuda") => bail!(
+                "--device cuda:{n}: this bridgevla was built without CUDA; build it with \
+                 `cargo build --release --features cuda` (README, GPUs)"
+            ),
+            DeviceSpec::Cuda(n) => Device::new_cuda(n)
+                .with_context(|| format!("--device cuda:{n}: the GPU cannot be opened")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_names_parse_or_say_what_is_accepted() {
+        assert_eq!("cpu".parse(), Ok(DeviceSpec::Cpu));
+        assert_eq!("cuda".parse(), Ok(DeviceSpec::Cuda(0)));
+        assert_eq!("cuda:3".parse(), Ok(DeviceSpec::Cuda(3)));
+        for bad in ["gpu", "cuda:", "cuda:x", "CPU"] {
+            let err = bad.parse::<DeviceSpec>().unwrap_err();
+            assert!(err.contains("cpu, cuda or cuda:N"), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_build_without_cuda_says_so_for_a_gpu() {
+        let args = DeviceArgs {
+            device: DeviceSpec::Cuda(1),
+        };
+        if let Err(e) = args.open() {
+            assert!(e.to_string().contains("--device cuda:1"), "{e}");
+        }
+        if !cfg!(feature = "cuda") {
+            assert!(args.open().is_err());
+        }
+        let cpu = DeviceArgs {
+            device: DeviceSpec::Cpu,
+        };
+        assert!(cpu.open().unwrap().is_cpu());
+    }
+}
