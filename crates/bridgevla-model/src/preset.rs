@@ -129,9 +129,113 @@ pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::
     Ok(written)
 }
 
+/// Writes a checkpoint of preset `name` with random weights (from `seed`) into `dir`:
+/// `config.json`, the backbone's tensors in `dtype` as Google's original checkpoint
+/// lays them out (sharded safetensors with an index, shards of at most
+/// `max_shard_bytes`), and the small presets' `tokenizer.json` as a stand-in tokenizer
+/// (the real checkpoint brings Gemma's). What it costs to load and run is what the real
+/// weights cost; what it predicts is noise. Returns the files written.
+pub fn write_random_checkpoint(
+    name: &str,
+    dir: &std::path::Path,
+    dtype: candle_core::DType,
+    seed: u64,
+    max_shard_bytes: usize,
+) -> Result<Vec<std::path::PathBuf>> {
+    let config = preset(name)?;
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    let (_, params) = crate::BridgeVla::random(&config, seed, &candle_core::Device::Cpu, false)?;
+    let mut written = params.save_sharded(dir, dtype, max_shard_bytes)?;
+    drop(params);
+    let config_path = dir.join("config.json");
+    bridgevla_geom::atomic::write(&config_path, config.to_json().as_bytes())
+        .map_err(|e| ModelError::io(&config_path, e))?;
+    let tok_path = dir.join("tokenizer.json");
+    crate::tokenizer::instruction_tokenizer()?
+        .save(&tok_path, true)
+        .map_err(|source| ModelError::TokenizerFile {
+            path: tok_path.clone(),
+            source,
+        })?;
+    written.extend([config_path, tok_path]);
+    Ok(written)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_random_checkpoint_in_google_layout_loads_back() {
+        let dir =
+            std::env::temp_dir().join(format!("bridgevla-random-ckpt-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        // Shards of 64 KiB: the tiny preset splits into several.
+        let files =
+            write_random_checkpoint("tiny", &dir, candle_core::DType::BF16, 3, 1 << 16).unwrap();
+        let shards = files
+            .iter()
+            .filter(|f| f.extension().is_some_and(|x| x == "safetensors"))
+            .count();
+        assert!(shards > 1, "{files:?}");
+        let index: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("model.safetensors.index.json")).unwrap(),
+        )
+        .unwrap();
+        let map = index["weight_map"].as_object().unwrap();
+        assert!(
+            map.keys()
+                .any(|k| k.starts_with("vision_tower.vision_model.")),
+            "{map:?}"
+        );
+        assert!(map.keys().all(|k| crate::weights::is_backbone(&k.replacen(
+            "vision_model.",
+            "",
+            1
+        ))));
+        let (written, _) = crate::BridgeVla::random(
+            &preset("tiny").unwrap(),
+            3,
+            &candle_core::Device::Cpu,
+            false,
+        )
+        .unwrap();
+        let (loaded, params) =
+            crate::BridgeVla::from_dir(&dir, &candle_core::Device::Cpu, false, 3).unwrap();
+        assert_eq!(loaded.config(), written.config());
+        // The backbone's tensors are the random ones, rounded to bf16.
+        let (_, original) = crate::BridgeVla::random(
+            &preset("tiny").unwrap(),
+            3,
+            &candle_core::Device::Cpu,
+            false,
+        )
+        .unwrap();
+        for ((name, a), (_, b)) in original
+            .all
+            .iter()
+            .zip(&params.all)
+            .filter(|((n, _), _)| crate::weights::is_backbone(n))
+        {
+            let diff = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let scale = a
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff <= scale / 128.0 + 1e-6, "{name}: {diff} of {scale}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn presets_are_valid_and_unknown_names_are_errors() {

@@ -333,6 +333,84 @@ impl LoadedParams {
     }
 }
 
+/// A canonical name as Google's original `paligemma-3b-pt-224` files spell it.
+pub fn original_name(canonical: &str) -> String {
+    match canonical.strip_prefix("vision_tower.") {
+        Some(rest) => format!("vision_tower.vision_model.{rest}"),
+        None => canonical.to_string(),
+    }
+}
+
+/// The tensors of a PaliGemma checkpoint (not BridgeVLA's heads), by canonical name.
+pub fn is_backbone(canonical: &str) -> bool {
+    ["vision_tower.", "language_model.", "multi_modal_projector."]
+        .iter()
+        .any(|p| canonical.starts_with(p))
+}
+
+impl LoadedParams {
+    /// Writes the backbone's tensors as Google's original checkpoint lays them out:
+    /// `model-0000K-of-0000N.safetensors` shards of at most `max_shard_bytes` each (in
+    /// `dtype`), names in the original layout, and `model.safetensors.index.json` (its
+    /// `weight_map` and `metadata.total_size`), written last. Returns the files.
+    pub fn save_sharded(
+        &self,
+        dir: &Path,
+        dtype: DType,
+        max_shard_bytes: usize,
+    ) -> Result<Vec<PathBuf>> {
+        let tensors: Vec<&(String, Tensor)> =
+            self.all.iter().filter(|(n, _)| is_backbone(n)).collect();
+        let bytes = |t: &Tensor| t.elem_count() * dtype.size_in_bytes();
+        let mut shards: Vec<Vec<&(String, Tensor)>> = vec![vec![]];
+        let mut size = 0;
+        for entry in tensors {
+            let b = bytes(&entry.1);
+            if size + b > max_shard_bytes && !shards.last().is_some_and(Vec::is_empty) {
+                shards.push(vec![]);
+                size = 0;
+            }
+            size += b;
+            if let Some(s) = shards.last_mut() {
+                s.push(entry);
+            }
+        }
+        let n = shards.len();
+        let mut weight_map = serde_json::Map::new();
+        let mut written = Vec::with_capacity(n + 1);
+        let mut total = 0usize;
+        for (k, shard) in shards.iter().enumerate() {
+            let name = format!("model-{:05}-of-{n:05}.safetensors", k + 1);
+            let mut map = HashMap::with_capacity(shard.len());
+            for (canonical, t) in shard {
+                total += bytes(t);
+                weight_map.insert(
+                    original_name(canonical),
+                    serde_json::Value::String(name.clone()),
+                );
+                map.insert(original_name(canonical), t.to_dtype(dtype)?);
+            }
+            let path = dir.join(&name);
+            let partial = dir.join(format!(".{name}.partial"));
+            let file_err = |source| ModelError::TensorFile {
+                path: path.clone(),
+                source: Box::new(source),
+            };
+            candle_core::safetensors::save(&map, &partial).map_err(file_err)?;
+            std::fs::rename(&partial, &path).map_err(|e| ModelError::io(&path, e))?;
+            written.push(path);
+        }
+        let index =
+            serde_json::json!({"metadata": {"total_size": total}, "weight_map": weight_map});
+        let path = dir.join("model.safetensors.index.json");
+        let text = serde_json::to_string_pretty(&index).unwrap_or_default();
+        bridgevla_geom::atomic::write(&path, text.as_bytes())
+            .map_err(|e| ModelError::io(&path, e))?;
+        written.push(path);
+        Ok(written)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -14,9 +14,50 @@ pub struct PresetArgs {
     /// Output folder for config.json (and tokenizer.json for small presets).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
+    /// Also write the weights, random, as a checkpoint of the real size in Google's
+    /// original layout (sharded safetensors with an index) and a stand-in tokenizer: what
+    /// the real model costs to load and run, without its weights.
+    #[arg(long)]
+    random_weights: bool,
+    /// The weights' type in the files.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"], requires = "random_weights")]
+    dtype: String,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 0, requires = "random_weights")]
+    seed: u64,
 }
 
+/// Shards of at most this many bytes (Google's 3B checkpoint comes in three).
+const SHARD_BYTES: usize = 2 << 30;
+
 pub fn run_preset(args: &PresetArgs) -> Result<()> {
+    if args.random_weights {
+        let dtype = match args.dtype.as_str() {
+            "bf16" => candle_core::DType::BF16,
+            _ => candle_core::DType::F32,
+        };
+        let started = std::time::Instant::now();
+        println!(
+            "writing {} with random {} weights into {} ...",
+            args.name,
+            args.dtype,
+            args.out.display()
+        );
+        let written =
+            preset::write_random_checkpoint(&args.name, &args.out, dtype, args.seed, SHARD_BYTES)?;
+        let bytes: u64 = written
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum();
+        println!(
+            "wrote {} files, {:.2} GB, in {:.0} s",
+            written.len(),
+            bytes as f64 / 1e9,
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
     let written = preset::write_preset(&args.name, &args.out)?;
     for path in &written {
         println!("wrote {}", path.display());
