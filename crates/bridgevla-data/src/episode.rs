@@ -605,10 +605,6 @@ mod tests {
         }
     }
 
-    fn temp(name: &str) -> PathBuf {
-        std::env::temp_dir().join(format!("bridgevla-ep-{}-{name}", std::process::id()))
-    }
-
     #[test]
     fn depth_code_matches_rlbench_formula() {
         let c = encode_depth(1.0, 0.0, 2.0);
@@ -622,7 +618,8 @@ mod tests {
     #[test]
     fn round_trip_is_exact() {
         let ep = episode();
-        let dir = Episode::dir(&temp("rt"), &ep.task, 0);
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = Episode::dir(tmp.path(), &ep.task, 0);
         std::fs::create_dir_all(&dir).unwrap();
         write_episode(&dir, &ep).unwrap();
         assert!(dir.join("front_depth/2.png").exists());
@@ -646,7 +643,6 @@ mod tests {
                     .abs_diff_eq(b.cameras[0].camera.extrinsics.translation, 1e-5)
             );
         }
-        std::fs::remove_dir_all(temp("rt")).ok();
     }
 
     #[test]
@@ -667,7 +663,8 @@ mod tests {
     #[test]
     fn truncated_and_inconsistent_episodes_name_the_problem() {
         let ep = episode();
-        let dir = temp("bad");
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("bad");
         std::fs::create_dir_all(&dir).unwrap();
         write_episode(&dir, &ep).unwrap();
         let json = std::fs::read_to_string(dir.join("episode.json")).unwrap();
@@ -683,13 +680,13 @@ mod tests {
             .unwrap();
         let e = read_episode(&dir).unwrap_err().to_string();
         assert!(e.contains("3x3") && e.contains("8x6"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
     fn episodes_missing_what_every_reader_needs_are_refused_naming_the_file() {
         let ep = episode();
-        let dir = temp("empty");
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("empty");
         std::fs::create_dir_all(&dir).unwrap();
         write_episode(&dir, &ep).unwrap();
         let json = std::fs::read_to_string(dir.join("episode.json")).unwrap();
@@ -738,6 +735,5 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("front_mask/2.png"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -34,8 +34,8 @@ mod tests {
 
     #[test]
     fn an_unsupported_extension_fails_before_the_file_is_touched() {
-        let dir = std::env::temp_dir().join("bridgevla-picture");
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let img = RgbImage::from_pixel(4, 3, image::Rgb([9, 8, 7]));
         // This build writes PNG only (the image crate's "png" feature).
         for name in ["k.xyz", "k", "k.gif"] {
@@ -47,6 +47,5 @@ mod tests {
         let path = dir.join("k.png");
         save_rgb(&path, &img).unwrap();
         assert_eq!(image::open(&path).unwrap().width(), 4);
-        std::fs::remove_dir_all(dir).ok();
     }
 }

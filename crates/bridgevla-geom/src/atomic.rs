@@ -190,13 +190,6 @@ pub fn recover_dir(target: &Path) -> io::Result<bool> {
 mod tests {
     use super::*;
 
-    fn temp(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("bridgevla-atomic-{name}"));
-        std::fs::remove_dir_all(&dir).ok();
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
-    }
-
     fn fill_with(text: &'static str) -> impl FnOnce(&Path) -> io::Result<()> {
         move |dir| {
             std::fs::write(dir.join("a"), text)?;
@@ -212,7 +205,8 @@ mod tests {
 
     #[test]
     fn a_kill_at_any_step_of_a_folder_swap_keeps_a_whole_folder() {
-        let root = temp("dir");
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().to_path_buf();
         let target = root.join("checkpoint");
         let mut killed_steps = 0;
         for n in 1.. {
@@ -240,12 +234,12 @@ mod tests {
         }
         // WritePartial, Seal, MoveAside, Install, RemoveOld.
         assert_eq!(killed_steps, 5);
-        std::fs::remove_dir_all(root).ok();
     }
 
     #[test]
     fn a_folder_moved_aside_without_a_new_one_is_moved_back() {
-        let root = temp("aside");
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().to_path_buf();
         let target = root.join("c");
         replace_dir(&target, fill_with("old")).unwrap();
         std::fs::rename(&target, root.join("c.old")).unwrap();
@@ -254,12 +248,12 @@ mod tests {
         assert_eq!(read(&target), "old");
         assert!(!root.join("c.partial").exists());
         assert!(!recover_dir(&root.join("none")).unwrap());
-        std::fs::remove_dir_all(root).ok();
     }
 
     #[test]
     fn a_kill_at_any_step_of_a_file_write_keeps_a_whole_file() {
-        let root = temp("file");
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().to_path_buf();
         let path = root.join("metrics.jsonl");
         for n in 1..=2 {
             write(&path, b"old\nold\n").unwrap();
@@ -273,6 +267,5 @@ mod tests {
         let r = write_with(&path, |_| Err(io::Error::other("encoder failed")));
         assert!(r.unwrap_err().to_string().contains("encoder failed"));
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "new\n");
-        std::fs::remove_dir_all(root).ok();
     }
 }

@@ -398,8 +398,8 @@ element face 1\nproperty list uchar int vertex_indices\nend_header\n\
 
     #[test]
     fn binary_round_trip_and_float_colours() {
-        let dir = std::env::temp_dir().join(format!("bridgevla-ply-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let mut c = PointCloud::<World>::default();
         c.push(Vec3::new(0.5, -0.25, 1.0), [1, 2, 3]);
         c.push(Vec3::new(f32::MAX, 0.0, -7.0), [250, 128, 0]);
@@ -421,7 +421,6 @@ property float z\r\nproperty float red\r\nproperty float green\r\nproperty float
         let c = parse(&bytes).unwrap();
         assert_eq!(c.points(), &[Vec3::new(0.25, 0.5, 0.75)]);
         assert_eq!(c.colors(), &[[255, 0, 128]]);
-        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -167,9 +167,8 @@ mod tests {
 
     #[test]
     fn a_random_checkpoint_in_google_layout_loads_back() {
-        let dir =
-            std::env::temp_dir().join(format!("bridgevla-random-ckpt-{}", std::process::id()));
-        std::fs::remove_dir_all(&dir).ok();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("checkpoint");
         // Shards of 64 KiB: the tiny preset splits into several.
         let files =
             write_random_checkpoint("tiny", &dir, candle_core::DType::BF16, 3, 1 << 16).unwrap();
@@ -234,7 +233,6 @@ mod tests {
                 .unwrap();
             assert!(diff <= scale / 128.0 + 1e-6, "{name}: {diff} of {scale}");
         }
-        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

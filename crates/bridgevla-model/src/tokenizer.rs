@@ -201,8 +201,8 @@ mod tests {
         assert_eq!(tok.token_to_id("<image>"), Some(BYTE_IMAGE));
         assert_eq!(tok.token_to_id("<bos>"), Some(BYTE_BOS));
 
-        let dir = std::env::temp_dir().join(format!("bridgevla-tok-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let path = dir.join("tokenizer.json");
         tok.save(&path, false).unwrap();
         let cfg = crate::preset::preset("tiny").unwrap();
@@ -214,7 +214,6 @@ mod tests {
             tok.encode("open the drawer\n", false).unwrap().get_ids()[..]
         );
         assert_eq!(ids.len(), 5);
-        std::fs::remove_dir_all(&dir).ok();
         let e =
             PromptTokenizer::from_file(Path::new("/nonexistent/tokenizer.json"), &cfg).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/tokenizer.json"));
@@ -223,8 +222,8 @@ mod tests {
     #[test]
     fn a_malformed_decoder_section_is_an_error_not_a_panic() {
         let tok = instruction_tokenizer().unwrap();
-        let dir = std::env::temp_dir().join(format!("bridgevla-tok-bad-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let path = dir.join("tokenizer.json");
         tok.save(&path, false).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
@@ -239,6 +238,5 @@ mod tests {
             e.contains("tokenizer.json") && e.contains("not valid JSON"),
             "{e}"
         );
-        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -484,8 +484,8 @@ mod tests {
     #[test]
     fn integer_tensors_are_refused_not_converted() {
         let dev = Device::Cpu;
-        let dir = std::env::temp_dir().join(format!("bridgevla-weights-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let map = HashMap::from([
             ("a".to_string(), Tensor::ones(3, DType::F32, &dev).unwrap()),
             ("b".to_string(), Tensor::ones(3, DType::U32, &dev).unwrap()),
@@ -496,6 +496,5 @@ mod tests {
             e.contains("tensor b is U32") && e.contains("model.safetensors"),
             "{e}"
         );
-        std::fs::remove_dir_all(dir).ok();
     }
 }

@@ -97,8 +97,8 @@ fn padded_prompts_do_not_change_the_unpadded_sample() {
 #[test]
 fn bad_checkpoints_are_errors_naming_the_problem() {
     let device = Device::Cpu;
-    let dir = std::env::temp_dir().join(format!("bridgevla-badckpt-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().to_path_buf();
     for f in ["config.json", "tokenizer.json"] {
         std::fs::copy(fixture().join(f), dir.join(f)).unwrap();
     }
@@ -144,7 +144,6 @@ fn bad_checkpoints_are_errors_naming_the_problem() {
         e.contains("language_model.model.norm.weight") && e.contains("missing"),
         "{e}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -152,8 +151,8 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
     // The original google/paligemma-3b-pt-224 files: bf16, two shards with an index,
     // `vision_tower.vision_model.*` names.
     let device = Device::Cpu;
-    let dir = std::env::temp_dir().join(format!("bridgevla-shards-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().to_path_buf();
     for f in ["config.json", "tokenizer.json"] {
         std::fs::copy(fixture().join(f), dir.join(f)).unwrap();
     }
@@ -207,5 +206,4 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
             .unwrap())
     .sqrt();
     assert!(rel < 0.05, "bf16 copy differs by {rel}");
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -163,7 +163,8 @@ fn checkpoints_round_trip() {
     let device = Device::Cpu;
     let config = preset("tiny").unwrap();
     let (model, params) = BridgeVla::random(&config, 9, &device, false).unwrap();
-    let dir = std::env::temp_dir().join(format!("bridgevla-ckpt-{}", std::process::id()));
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("checkpoint");
     model.save(&params, &dir).unwrap();
     let (back, _) = BridgeVla::from_dir(&dir, &device, false, 0).unwrap();
     let b = batch(&model, 2, &device);
@@ -177,5 +178,4 @@ fn checkpoints_round_trip() {
     let (a, c) = (heatmaps(&model), heatmaps(&back));
     let diff = bridgevla_model::max_abs_diff(&a, &c).unwrap();
     assert_eq!(diff, 0.0);
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -456,10 +456,8 @@ mod tests {
         }
         let v: Vec<f32> = x.as_tensor().to_vec1().unwrap();
         assert!((v[0] - 3.0).abs() < 0.05, "{v:?}");
-        let path = std::env::temp_dir().join(format!(
-            "bridgevla-adamw-{}.safetensors",
-            std::process::id()
-        ));
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("adamw.safetensors");
         opt.save(&path).unwrap();
         let y = Var::new(&[0f32], &Device::Cpu).unwrap();
         let mut back = AdamW::new(vec![("x".into(), y)], 0.0).unwrap();
@@ -477,6 +475,5 @@ mod tests {
                 .to_string()
                 .contains("shape")
         );
-        std::fs::remove_file(&path).ok();
     }
 }

@@ -439,8 +439,8 @@ mod tests {
 
     #[test]
     fn curves_have_labelled_axes() {
-        let dir = std::env::temp_dir().join(format!("bridgevla-plot-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let losses = dir.join("loss.png");
         let falling: Vec<f32> = (0..300).map(|i| 30.0 / (1.0 + i as f32 / 20.0)).collect();
         loss_curves(&losses, &[("total", [0, 0, 0], falling)]).unwrap();
@@ -464,6 +464,5 @@ mod tests {
                 path.display()
             );
         }
-        std::fs::remove_dir_all(dir).ok();
     }
 }

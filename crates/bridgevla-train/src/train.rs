@@ -367,14 +367,6 @@ mod tests {
     use super::*;
     use crate::run::{save_checkpoint_with_hook, write_lines_with_hook};
     use bridgevla_geom::atomic::kill_at;
-    use std::path::PathBuf;
-
-    fn temp(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("bridgevla-train-{name}"));
-        std::fs::remove_dir_all(&dir).ok();
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
-    }
 
     fn tiny() -> TrainConfig {
         TrainConfig {
@@ -390,7 +382,8 @@ mod tests {
         let mut learner = Learner::new(&cfg, &device).unwrap();
         let mut steps_killed = 0;
         for n in 1.. {
-            let run = temp("swap");
+            let run_tmp = tempfile::tempdir().unwrap();
+            let run = run_tmp.path().to_path_buf();
             learner.step = 1;
             save_checkpoint(&run, &learner).unwrap();
             learner.step = 2;
@@ -412,7 +405,8 @@ mod tests {
 
     #[test]
     fn a_kill_while_resume_cuts_the_metrics_back_loses_no_history() {
-        let run = temp("metrics");
+        let run_tmp = tempfile::tempdir().unwrap();
+        let run = run_tmp.path().to_path_buf();
         let m = |step| StepMetrics {
             step,
             loss: 1.0,
@@ -444,7 +438,8 @@ mod tests {
     fn resume_refuses_a_checkpoint_without_its_state() {
         let cfg = tiny();
         let device = Device::Cpu;
-        let run = temp("nostate");
+        let run_tmp = tempfile::tempdir().unwrap();
+        let run = run_tmp.path().to_path_buf();
         let learner = Learner::new(&cfg, &device).unwrap();
         save_checkpoint(&run, &learner).unwrap();
         std::fs::remove_file(checkpoint_dir(&run).join("state.json")).unwrap();
@@ -456,7 +451,8 @@ mod tests {
     fn a_new_run_never_goes_over_another_folder() {
         let cfg = tiny();
         let device = Device::Cpu;
-        let model = temp("model-folder");
+        let model_tmp = tempfile::tempdir().unwrap();
+        let model = model_tmp.path().to_path_buf();
         std::fs::write(model.join("config.json"), r#"{"model_type": "paligemma"}"#).unwrap();
         std::fs::write(model.join("model.safetensors"), b"weights").unwrap();
         for resume in [false, true] {
@@ -467,7 +463,8 @@ mod tests {
             std::fs::read(model.join("model.safetensors")).unwrap(),
             b"weights"
         );
-        let run = temp("a-run");
+        let run_tmp = tempfile::tempdir().unwrap();
+        let run = run_tmp.path().to_path_buf();
         let learner = Learner::new(&cfg, &device).unwrap();
         save_checkpoint(&run, &learner).unwrap();
         let err = open_learner(&run, &cfg, false, &device).err().unwrap();
@@ -477,7 +474,8 @@ mod tests {
     #[test]
     fn init_from_weights_of_another_preset_is_refused() {
         let device = Device::Cpu;
-        let stage1 = temp("init-tiny");
+        let stage1_tmp = tempfile::tempdir().unwrap();
+        let stage1 = stage1_tmp.path().to_path_buf();
         save_checkpoint(&stage1, &Learner::new(&tiny(), &device).unwrap()).unwrap();
         let cfg = TrainConfig {
             init: Some(stage1.clone()),

@@ -39,12 +39,6 @@ fn small_cameras() -> GenSettings {
     }
 }
 
-fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bridgevla-e2e-{}-{name}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    dir
-}
-
 /// A stage-1 run of the tiny preset for `steps` steps, checkpointed and measured (on 2
 /// scenes) once at the end.
 fn tiny_stage1(steps: usize, batch: usize) -> TrainConfig {
@@ -60,7 +54,8 @@ fn tiny_stage1(steps: usize, batch: usize) -> TrainConfig {
 
 #[test]
 fn train_checkpoint_resume_evaluate() {
-    let data = temp("data");
+    let data_tmp = tempfile::tempdir().unwrap();
+    let data = data_tmp.path().join("data");
     let tasks = ["push_buttons", "stack_blocks"];
     let list: Vec<_> = tasks.iter().map(|t| task_by_name(t).unwrap()).collect();
     let report = generate(&list, 2, &small_cameras(), &data, &|_, _| {}).unwrap();
@@ -76,7 +71,8 @@ fn train_checkpoint_resume_evaluate() {
     let device = Device::Cpu;
 
     // Uninterrupted.
-    let whole = temp("whole");
+    let whole_tmp = tempfile::tempdir().unwrap();
+    let whole = whole_tmp.path().join("whole");
     let all = train(&whole, &cfg, false, &device, &mut run_on()).unwrap();
     assert_eq!(all.len(), 6);
     assert!(all.iter().all(|m| m.loss.is_finite() && m.loss > 0.0));
@@ -102,7 +98,8 @@ fn train_checkpoint_resume_evaluate() {
     }
 
     // Interrupted after 5 steps (the last checkpoint is at 4), then resumed to 6.
-    let part = temp("part");
+    let part_tmp = tempfile::tempdir().unwrap();
+    let part = part_tmp.path().join("part");
     let cut = train(&part, &cfg, false, &device, &mut Quiet { stop_after: 4 }).unwrap();
     assert_eq!(cut.len(), 5);
     // A second fresh start on a used folder is refused.
@@ -137,7 +134,8 @@ fn train_checkpoint_resume_evaluate() {
 
     // The checkpoint acts in the benchmark.
     let policy = Policy::from_checkpoint(&checkpoint_dir(&part), &device).unwrap();
-    let pictures = temp("pictures");
+    let pictures_tmp = tempfile::tempdir().unwrap();
+    let pictures = pictures_tmp.path().join("pictures");
     std::fs::create_dir_all(&pictures).unwrap();
     let report = evaluate(
         &Agent::Model(&policy),
@@ -169,7 +167,8 @@ fn train_checkpoint_resume_evaluate() {
 fn regression_ablation_trains_and_acts() {
     let mut stage1 = tiny_stage1(2, 2);
     stage1.translation = TranslationHead::Regression;
-    let pre = temp("reg-grounding");
+    let pre_tmp = tempfile::tempdir().unwrap();
+    let pre = pre_tmp.path().join("reg-grounding");
     let grounding = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
     assert!(
         grounding
@@ -178,7 +177,8 @@ fn regression_ablation_trains_and_acts() {
     );
     assert_eq!(read_successes(&pre, usize::MAX).unwrap().len(), 1);
 
-    let data = temp("reg-data");
+    let data_tmp = tempfile::tempdir().unwrap();
+    let data = data_tmp.path().join("reg-data");
     let list = [task_by_name("push_buttons").unwrap()];
     generate(&list, 1, &small_cameras(), &data, &|_, _| {}).unwrap();
     let mut cfg = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
@@ -188,7 +188,8 @@ fn regression_ablation_trains_and_acts() {
     cfg.translation = TranslationHead::Regression;
     cfg.init = Some(pre.clone());
     cfg.grounding_every = Some(2);
-    let run = temp("reg-run");
+    let run_tmp = tempfile::tempdir().unwrap();
+    let run = run_tmp.path().join("reg-run");
     let metrics = train(&run, &cfg, false, &Device::Cpu, &mut run_on()).unwrap();
     assert_eq!(metrics.len(), 3);
     assert_eq!(
@@ -218,7 +219,8 @@ fn regression_ablation_trains_and_acts() {
 #[test]
 fn grounding_pretraining_then_fine_tuning_from_it() {
     let stage1 = tiny_stage1(3, 6);
-    let pre = temp("grounding");
+    let pre_tmp = tempfile::tempdir().unwrap();
+    let pre = pre_tmp.path().join("grounding");
     let metrics = train(&pre, &stage1, false, &Device::Cpu, &mut run_on()).unwrap();
     assert_eq!(metrics.len(), 3);
     assert!(metrics.iter().all(|m| m.translation.is_finite()
@@ -229,7 +231,8 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     assert_eq!(curve.len(), 1);
     assert!((0.0..=1.0).contains(&curve[0].tasks["grounding"]));
 
-    let data = temp("grounded-data");
+    let data_tmp = tempfile::tempdir().unwrap();
+    let data = data_tmp.path().join("grounded-data");
     let list = [task_by_name("push_buttons").unwrap()];
     generate(&list, 1, &small_cameras(), &data, &|_, _| {}).unwrap();
     let mut stage2 = TrainConfig::new(data.clone(), vec!["push_buttons".into()], "tiny");
@@ -265,7 +268,8 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     stage2.gripper_state_prompt = Some(false);
     // A schedule longer than the run: it stops part-way down the cosine.
     stage2.schedule_steps = Some(400);
-    let run = temp("grounded-run");
+    let run_tmp = tempfile::tempdir().unwrap();
+    let run = run_tmp.path().join("grounded-run");
     let steps = train(&run, &stage2, false, &Device::Cpu, &mut run_on()).unwrap();
     let kinds: Vec<bool> = steps.iter().map(|m| m.grounding).collect();
     assert_eq!(kinds, [false, true, false, true]);
@@ -281,7 +285,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     assert!(!policy.model.config().bridgevla.gripper_state_prompt);
     stage2.schedule_steps = Some(3);
     let short = train(
-        &temp("short-schedule"),
+        &run_tmp.path().join("short-schedule"),
         &stage2,
         false,
         &Device::Cpu,
@@ -293,7 +297,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     stage2.grounding_every = Some(1);
     assert!(
         train(
-            &temp("grounding-every-1"),
+            &run_tmp.path().join("grounding-every-1"),
             &stage2,
             false,
             &Device::Cpu,
@@ -318,7 +322,8 @@ fn pretraining_on_2d_records_lowers_the_loss() {
     cfg.lr = 3e-3;
     cfg.warmup = 5;
     cfg.grounding_data = Some(fixture.join("records.jsonl"));
-    let run = temp("records");
+    let run_tmp = tempfile::tempdir().unwrap();
+    let run = run_tmp.path().join("records");
     let metrics = train(&run, &cfg, false, &Device::Cpu, &mut run_on()).unwrap();
     let mean = |m: &[StepMetrics]| m.iter().map(|m| m.loss).sum::<f32>() / m.len() as f32;
     let (first, last) = (mean(&metrics[..5]), mean(&metrics[25..]));
@@ -335,5 +340,4 @@ fn pretraining_on_2d_records_lowers_the_loss() {
     let report = bridgevla_train::validate::record_accuracy(&policy, &held_out).unwrap();
     assert_eq!(report.records, 20);
     assert!((0.0..=1.0).contains(&report.inside));
-    std::fs::remove_dir_all(&run).ok();
 }
