@@ -7,7 +7,7 @@ use crate::heads::{HeatmapHead, Mlp, RotationHead, view_features};
 use crate::weights::LoadedParams;
 use crate::{ModelError, PaliGemma, PaliGemmaConfig, Result, Weights};
 use bridgevla_geom::PixelCoord;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use std::path::Path;
 
 /// Backbone + heads.
@@ -146,8 +146,20 @@ impl BridgeVla {
         train: bool,
         seed: u64,
     ) -> Result<(Self, LoadedParams)> {
+        Self::from_dir_as(dir, device, train, seed, DType::F32)
+    }
+
+    /// [`BridgeVla::from_dir`] with the backbone in `dtype` (bf16 halves its memory and,
+    /// on GPUs, its time); the heads stay f32. Training needs f32.
+    pub fn from_dir_as(
+        dir: &Path,
+        device: &Device,
+        train: bool,
+        seed: u64,
+        dtype: DType,
+    ) -> Result<(Self, LoadedParams)> {
         let config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
-        let mut w = Weights::from_dir(dir, device)?;
+        let mut w = Weights::from_dir(dir, device)?.with_backbone_dtype(dtype);
         if train {
             w = w.with_trainable(Self::trainable(&config));
         }
@@ -188,7 +200,11 @@ impl BridgeVla {
     /// image tokens.
     pub fn pass(&self, pixels: &Tensor, prompts: &[Vec<u32>]) -> Result<PassOutputs> {
         let (b, v, _, _, _) = pixels.dims5()?;
-        let hidden = self.backbone.forward(pixels, prompts)?;
+        // The heads run in f32 whatever the backbone's type.
+        let hidden = self
+            .backbone
+            .forward(pixels, prompts)?
+            .to_dtype(DType::F32)?;
         let g = self.config.vision.grid();
         let d = self.config.text.hidden_size;
         // The backbone's image tokens are channels-last already: the heatmap head's layout.

@@ -99,7 +99,8 @@ impl Gemma {
         let pos = Tensor::new(pos.as_slice(), device)?.reshape((s, 1))?;
         let freqs = pos.broadcast_mul(&inv)?;
         let emb = Tensor::cat(&[&freqs, &freqs], D::Minus1)?;
-        Ok((emb.cos()?, emb.sin()?))
+        let dtype = self.embed_tokens.dtype();
+        Ok((emb.cos()?.to_dtype(dtype)?, emb.sin()?.to_dtype(dtype)?))
     }
 
     /// The last hidden state `[B, S, D]` (after the final norm) of input embeddings

@@ -115,17 +115,17 @@ impl PaliGemma {
         let device = pixels.device();
         let ids = Tensor::from_vec(ids, (b, longest), device)?;
         let text = self.gemma.embed(&ids)?;
+        let pixels = pixels.to_dtype(self.dtype())?;
         let images = self
             .image_embeds(&pixels.reshape((b * v, c, h, wd))?)?
             .reshape((b, v * vc.num_patches(), self.config.text.hidden_size))?;
         let embeds = Tensor::cat(&[&images, &text], 1)?;
         let padded = prompts.iter().any(|p| p.len() < longest);
         let key_bias = if padded || text_bias != 0.0 {
-            Some(Tensor::from_vec(
-                bias,
-                (b, 1, 1, v * vc.num_patches() + longest),
-                device,
-            )?)
+            Some(
+                Tensor::from_vec(bias, (b, 1, 1, v * vc.num_patches() + longest), device)?
+                    .to_dtype(self.dtype())?,
+            )
         } else {
             None
         };

@@ -51,6 +51,8 @@ pub struct Weights {
     /// Where set, tensors the checkpoint lacks are initialised randomly (a new model).
     random: Option<ChaCha8Rng>,
     device: Device,
+    /// The type the backbone's tensors are handed out in (the heads stay f32).
+    backbone_dtype: DType,
 }
 
 impl std::fmt::Debug for Weights {
@@ -143,6 +145,7 @@ impl Weights {
             train: None,
             random: None,
             device: device.clone(),
+            backbone_dtype: DType::F32,
         }
     }
 
@@ -174,6 +177,14 @@ impl Weights {
     /// Tensors for which `trainable(name)` holds become `Var`s (see [`Weights::finish`]).
     pub fn with_trainable(mut self, trainable: impl Fn(&str) -> bool + 'static) -> Self {
         self.train = Some(Box::new(trainable));
+        self
+    }
+
+    /// Hands the backbone's tensors out in `dtype` (bf16 for inference on GPUs); the
+    /// heads stay f32. Trainable tensors are not allowed in anything but f32 (no master
+    /// weights are kept), which [`Weights::finish`] checks.
+    pub fn with_backbone_dtype(mut self, dtype: DType) -> Self {
+        self.backbone_dtype = dtype;
         self
     }
 
@@ -254,6 +265,10 @@ impl Weights {
     }
 
     fn register(&mut self, name: &str, t: Tensor) -> Result<Tensor> {
+        let t = match is_backbone(name) && t.dtype() != self.backbone_dtype {
+            true => t.to_dtype(self.backbone_dtype)?,
+            false => t,
+        };
         let t = match &self.train {
             Some(f) if f(name) => {
                 let var = Var::from_tensor(&t)?;
@@ -276,6 +291,12 @@ impl Weights {
     /// Ends loading: errors on tensors no layer took (except known unused ones), and
     /// returns every tensor the model holds plus the trainable `Var`s, in load order.
     pub fn finish(self) -> Result<LoadedParams> {
+        if let Some((name, var)) = self.trainable.iter().find(|(_, v)| v.dtype() != DType::F32) {
+            return Err(ModelError::Input(format!(
+                "{name} would train in {:?}; training keeps f32 weights (use --dtype f32)",
+                var.dtype()
+            )));
+        }
         let mut unknown: Vec<&String> = self
             .tensors
             .keys()

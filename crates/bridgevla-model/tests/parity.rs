@@ -207,3 +207,69 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
     .sqrt();
     assert!(rel < 0.05, "bf16 copy differs by {rel}");
 }
+
+/// The backbone in bf16 (the GPU configuration) against f32 on the fixture: the last
+/// hidden state within 3e-2 and BridgeVLA's heatmap logits (heads in f32) within 6e-2 relative (L2
+/// over all elements; bf16 keeps 8 significant bits, so rounding the weights alone moves
+/// each layer's output by about 0.4 %); training in bf16 is refused.
+#[test]
+fn the_backbone_in_bf16_stays_near_f32() {
+    use bridgevla_model::{BridgeVla, Translation};
+    use candle_core::DType;
+    let device = Device::Cpu;
+    let load = |dtype| {
+        BridgeVla::from_dir_as(&fixture(), &device, false, 0, dtype)
+            .unwrap()
+            .0
+    };
+    let (full, half) = (load(DType::F32), load(DType::BF16));
+    assert_eq!(half.backbone().dtype(), DType::BF16);
+    let tokenizer =
+        PromptTokenizer::from_file(&fixture().join("tokenizer.json"), full.config()).unwrap();
+    let prompt = tokenizer.encode("open the drawer").unwrap();
+    let pixels = load_views(full.config().vision.image_size, &device)
+        .unsqueeze(0)
+        .unwrap();
+    let pixels = pixels.squeeze(0).unwrap();
+    // ||a - b|| / ||a||, over all elements.
+    let relative = |a: &Tensor, b: &Tensor| {
+        let b = b.to_dtype(DType::F32).unwrap();
+        let norm = |t: &Tensor| {
+            t.sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .sqrt()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        norm(&(a - &b).unwrap()) / norm(a)
+    };
+    let a = full
+        .backbone()
+        .forward(&pixels, std::slice::from_ref(&prompt))
+        .unwrap();
+    let b = half
+        .backbone()
+        .forward(&pixels, std::slice::from_ref(&prompt))
+        .unwrap();
+    assert_eq!(b.dtype(), DType::BF16);
+    let hidden = relative(&a, &b);
+    assert!(hidden < 3e-2, "last hidden state: {hidden}");
+    let maps = |m: &BridgeVla| match m
+        .pass(&pixels, std::slice::from_ref(&prompt))
+        .unwrap()
+        .translation
+    {
+        Translation::Heatmaps(h) => h,
+        Translation::Position(_) => panic!("the fixture's heads are heatmaps"),
+    };
+    let heat = relative(&maps(&full), &maps(&half));
+    assert!(heat < 6e-2, "heatmap logits: {heat}");
+    eprintln!("bf16 against f32: last hidden state {hidden:.5}, heatmap logits {heat:.5}");
+    let err = BridgeVla::from_dir_as(&fixture(), &device, true, 0, DType::BF16)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("training keeps f32"), "{err}");
+}

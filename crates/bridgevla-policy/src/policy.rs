@@ -50,7 +50,16 @@ impl Policy {
 
     /// Loads a checkpoint folder (`config.json`, `model.safetensors`, `tokenizer.json`).
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let (model, _) = BridgeVla::from_dir(dir, device, false, 0)?;
+        Self::from_checkpoint_as(dir, device, candle_core::DType::F32)
+    }
+
+    /// [`Policy::from_checkpoint`] with the backbone in `dtype` (f32 or bf16).
+    pub fn from_checkpoint_as(
+        dir: &Path,
+        device: &Device,
+        dtype: candle_core::DType,
+    ) -> Result<Self> {
+        let (model, _) = BridgeVla::from_dir_as(dir, device, false, 0, dtype)?;
         let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
         Self::new(model, tokenizer, device)
     }

@@ -16,6 +16,8 @@ use std::time::Instant;
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
     #[command(flatten)]
+    precision: crate::device::DtypeArgs,
+    #[command(flatten)]
     device: crate::device::DeviceArgs,
     /// A run or checkpoint folder; without it a randomly initialised `--preset` (same cost).
     #[arg(long)]
@@ -155,6 +157,9 @@ fn optimizer_ms(learner: &Learner, cfg: &TrainConfig, calls: usize) -> Result<f6
 /// Training-step timings on real inputs: the benchmark's first observation of `--task`
 /// through the training data path.
 fn run_training_bench(args: &BenchArgs) -> Result<()> {
+    if args.precision.dtype() != candle_core::DType::F32 {
+        anyhow::bail!("--training keeps f32 weights; --dtype bf16 is for inference");
+    }
     let device = args.device.open()?;
     let data = PathBuf::from("(synthetic)");
     let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
@@ -225,8 +230,13 @@ fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
 /// The checkpoint's policy, or the preset's with random weights (the same cost).
 fn bench_policy(args: &BenchArgs) -> Result<Policy> {
     let device = args.device.open()?;
+    let dtype = args.precision.dtype();
     Ok(match &args.checkpoint {
-        Some(dir) => crate::train_cmds::load_policy(dir, &device)?,
+        Some(dir) => crate::train_cmds::load_policy(dir, &device, dtype)?,
+        None if dtype != candle_core::DType::F32 => anyhow::bail!(
+            "--dtype {} needs --checkpoint (`bridgevla preset NAME --random-weights --out DIR` writes one)",
+            args.precision.dtype
+        ),
         None => {
             let config = preset::preset(&args.preset)?;
             let (model, _) = BridgeVla::random(&config, 0, &device, false)?;

@@ -35,6 +35,24 @@ pub struct DeviceArgs {
     pub device: DeviceSpec,
 }
 
+/// `--dtype`: the backbone's type for the commands that only run the model forward.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DtypeArgs {
+    /// The backbone's weights and activations: f32, or bf16 (half the memory; the GPU
+    /// configuration). The heads stay f32.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+    pub dtype: String,
+}
+
+impl DtypeArgs {
+    pub fn dtype(&self) -> candle_core::DType {
+        match self.dtype.as_str() {
+            "bf16" => candle_core::DType::BF16,
+            _ => candle_core::DType::F32,
+        }
+    }
+}
+
 impl DeviceArgs {
     /// The candle device, or an error naming the flag.
     pub fn open(&self) -> Result<Device> {

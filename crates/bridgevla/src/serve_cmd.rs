@@ -10,6 +10,8 @@ use std::sync::Mutex;
 #[derive(Debug, clap::Args)]
 pub struct ServeArgs {
     #[command(flatten)]
+    precision: crate::device::DtypeArgs,
+    #[command(flatten)]
     device: crate::device::DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long)]
@@ -36,7 +38,11 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
     if let Some(port) = args.port {
         config.port = port;
     }
-    let policy = crate::train_cmds::load_policy(&args.checkpoint, &args.device.open()?)?;
+    let policy = crate::train_cmds::load_policy(
+        &args.checkpoint,
+        &args.device.open()?,
+        args.precision.dtype(),
+    )?;
     let name = args.checkpoint.display().to_string();
     let server = Server::start(policy, &name, &config, true)
         .with_context(|| format!("cannot serve on {}:{}", config.host, config.port))?;

@@ -332,6 +332,8 @@ pub fn run_pretrain(args: &PretrainArgs, matches: &clap::ArgMatches) -> Result<(
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
     #[command(flatten)]
+    precision: crate::device::DtypeArgs,
+    #[command(flatten)]
     device: DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long, required_unless_present_any = ["policy", "remote"])]
@@ -412,9 +414,9 @@ fn run_evaluation(
 }
 
 /// Loads the policy of a run folder (its checkpoint/) or of a checkpoint folder.
-pub fn load_policy(dir: &Path, device: &Device) -> Result<Policy> {
+pub fn load_policy(dir: &Path, device: &Device, dtype: candle_core::DType) -> Result<Policy> {
     let dir = resolve_checkpoint(dir);
-    Policy::from_checkpoint(&dir, device)
+    Policy::from_checkpoint_as(&dir, device, dtype)
         .with_context(|| format!("cannot load the checkpoint {}", dir.display()))
 }
 
@@ -424,7 +426,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let remote;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
-            policy = load_policy(dir, &args.device.open()?)?;
+            policy = load_policy(dir, &args.device.open()?, args.precision.dtype())?;
             Agent::Model(&policy)
         }
         (None, None) if args.remote.is_some() => {
@@ -470,6 +472,8 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
 #[derive(Debug, clap::Args)]
 pub struct ValidateArgs {
     #[command(flatten)]
+    precision: crate::device::DtypeArgs,
+    #[command(flatten)]
     device: DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long)]
@@ -495,7 +499,11 @@ pub struct ValidateArgs {
 }
 
 pub fn run_validate(args: &ValidateArgs) -> Result<()> {
-    let policy = load_policy(&args.checkpoint, &args.device.open()?)?;
+    let policy = load_policy(
+        &args.checkpoint,
+        &args.device.open()?,
+        args.precision.dtype(),
+    )?;
     if let Some(scenes) = args.grounding_scenes {
         let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
         println!(

@@ -759,6 +759,38 @@ fn pretraining_on_grounding_records_and_scoring_them() {
 }
 
 #[test]
+fn a_random_checkpoint_benches_in_bf16() {
+    let tmp = temp_dir("bf16");
+    let ckpt = tmp.path().join("tiny-random");
+    let out = bridgevla()
+        .args([
+            "preset",
+            "tiny",
+            "--random-weights",
+            "--dtype",
+            "bf16",
+            "--out",
+        ])
+        .arg(&ckpt)
+        .succeeds();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("wrote 4 files"));
+    assert!(ckpt.join("model.safetensors.index.json").is_file());
+    let out = bridgevla()
+        .args(["bench", "--calls", "2", "--dtype", "bf16", "--checkpoint"])
+        .arg(&ckpt)
+        .succeeds();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("median"));
+    let err = bridgevla()
+        .args(["bench", "--calls", "2", "--dtype", "bf16"])
+        .fails();
+    assert!(err.contains("needs --checkpoint"), "{err}");
+    let err = bridgevla()
+        .args(["bench", "--training", "--dtype", "bf16"])
+        .fails();
+    assert!(err.contains("--training keeps f32"), "{err}");
+}
+
+#[test]
 fn a_device_this_build_cannot_use_is_named() {
     let err = bridgevla().args(["bench", "--device", "gpu"]).fails_with(2);
     assert!(err.contains("cpu, cuda or cuda:N"), "{err}");

@@ -377,7 +377,9 @@ pub mod reference {
             }
             None => scores,
         };
-        candle_nn::ops::softmax(&scores, D::Minus1)?.matmul(v)
+        // The softmax in f32 whatever the inputs' type, as transformers' eager attention.
+        let probs = candle_nn::ops::softmax(&scores.to_dtype(candle_core::DType::F32)?, D::Minus1)?;
+        probs.to_dtype(v.dtype())?.matmul(v)
     }
 }
 
