@@ -122,7 +122,9 @@ impl Weights {
                         ),
                     });
                 }
-                tensors.insert(canonical_name(&name), t.to_dtype(DType::F32)?);
+                // Kept in the file's type until a layer takes it (then the backbone's
+                // type or f32): a bf16 checkpoint never sits in memory twice over.
+                tensors.insert(canonical_name(&name), t);
             }
         }
         Ok(Self::from_tensors(dir.to_path_buf(), tensors, device))
@@ -226,7 +228,7 @@ impl Weights {
     /// statistics): always a `Var`, never trainable, saved with the checkpoint.
     pub fn take_state(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Var> {
         let t = match self.tensors.remove(name) {
-            Some(t) if t.dims() == shape => t,
+            Some(t) if t.dims() == shape => t.to_dtype(DType::F32)?,
             Some(t) => {
                 return Err(ModelError::Shape {
                     name: name.to_string(),
@@ -265,9 +267,13 @@ impl Weights {
     }
 
     fn register(&mut self, name: &str, t: Tensor) -> Result<Tensor> {
-        let t = match is_backbone(name) && t.dtype() != self.backbone_dtype {
-            true => t.to_dtype(self.backbone_dtype)?,
-            false => t,
+        let dtype = match is_backbone(name) {
+            true => self.backbone_dtype,
+            false => DType::F32,
+        };
+        let t = match t.dtype() == dtype {
+            true => t,
+            false => t.to_dtype(dtype)?,
         };
         let t = match &self.train {
             Some(f) if f(name) => {
