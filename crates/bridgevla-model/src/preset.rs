@@ -117,16 +117,21 @@ pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::
         .map_err(|e| ModelError::io(&config_path, e))?;
     let mut written = vec![config_path];
     if config.image_token_index == BYTE_IMAGE {
-        let tok_path = dir.join("tokenizer.json");
-        crate::tokenizer::instruction_tokenizer()?
-            .save(&tok_path, true)
-            .map_err(|source| ModelError::TokenizerFile {
-                path: tok_path.clone(),
-                source,
-            })?;
-        written.push(tok_path);
+        written.push(write_instruction_tokenizer(dir)?);
     }
     Ok(written)
+}
+
+/// Writes the small presets' word tokenizer as `dir/tokenizer.json`.
+fn write_instruction_tokenizer(dir: &std::path::Path) -> Result<std::path::PathBuf> {
+    let path = dir.join("tokenizer.json");
+    crate::tokenizer::instruction_tokenizer()?
+        .save(&path, true)
+        .map_err(|source| ModelError::TokenizerFile {
+            path: path.clone(),
+            source,
+        })?;
+    Ok(path)
 }
 
 /// Writes a checkpoint of preset `name` with random weights (from `seed`) into `dir`:
@@ -150,14 +155,7 @@ pub fn write_random_checkpoint(
     let config_path = dir.join("config.json");
     bridgevla_geom::atomic::write(&config_path, config.to_json().as_bytes())
         .map_err(|e| ModelError::io(&config_path, e))?;
-    let tok_path = dir.join("tokenizer.json");
-    crate::tokenizer::instruction_tokenizer()?
-        .save(&tok_path, true)
-        .map_err(|source| ModelError::TokenizerFile {
-            path: tok_path.clone(),
-            source,
-        })?;
-    written.extend([config_path, tok_path]);
+    written.extend([config_path, write_instruction_tokenizer(dir)?]);
     Ok(written)
 }
 
@@ -216,21 +214,8 @@ mod tests {
             .zip(&params.all)
             .filter(|((n, _), _)| crate::weights::is_backbone(n))
         {
-            let diff = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let scale = a
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::nn::max_abs_diff(a, b).unwrap();
+            let scale = crate::nn::max_abs_diff(a, &a.zeros_like().unwrap()).unwrap();
             assert!(diff <= scale / 128.0 + 1e-6, "{name}: {diff} of {scale}");
         }
     }
