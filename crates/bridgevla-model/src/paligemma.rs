@@ -50,9 +50,16 @@ impl PaliGemma {
     /// a BridgeVLA checkpoint's action heads left aside (any other tensor is an error).
     /// For inference: no tensor is trainable.
     pub fn from_dir(dir: &Path, device: &Device) -> Result<(Self, LoadedParams)> {
+        Self::from_dir_as(dir, device, DType::F32)
+    }
+
+    /// [`PaliGemma::from_dir`] with the weights in `dtype` (f32 or bf16).
+    pub fn from_dir_as(dir: &Path, device: &Device, dtype: DType) -> Result<(Self, LoadedParams)> {
         let config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
         // A BridgeVLA checkpoint's action heads (`bridgevla.*`) are not the backbone's.
-        let mut w = Weights::from_dir(dir, device)?.without("bridgevla.");
+        let mut w = Weights::from_dir(dir, device)?
+            .without("bridgevla.")
+            .with_backbone_dtype(dtype);
         let model = Self::load(&mut w, &config)?;
         Ok((model, w.finish()?))
     }

@@ -71,6 +71,8 @@ pub fn run_preset(args: &PresetArgs) -> Result<()> {
 #[derive(Debug, clap::Args)]
 pub struct VlmHiddenArgs {
     #[command(flatten)]
+    precision: crate::device::DtypeArgs,
+    #[command(flatten)]
     device: crate::device::DeviceArgs,
     /// Checkpoint folder (config.json, model.safetensors or shards + index, tokenizer.json),
     /// or a run folder that `train` wrote (its action heads are left aside).
@@ -102,7 +104,7 @@ pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
         );
     }
     let dir = bridgevla_train::train::resolve_checkpoint(&args.model);
-    let (model, _) = PaliGemma::from_dir(&dir, &device)
+    let (model, _) = PaliGemma::from_dir_as(&dir, &device, args.precision.dtype())
         .with_context(|| format!("cannot load the backbone of {}", dir.display()))?;
     let size = model.config().vision.image_size;
     let mut views = Vec::new();
@@ -124,7 +126,10 @@ pub fn run_vlm_hidden(args: &VlmHiddenArgs) -> Result<()> {
     let pixels = Tensor::stack(&views, 0)?.unsqueeze(0)?;
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let prompt = tokenizer.encode(&args.prompt)?;
-    let hidden = model.forward(&pixels, &[prompt])?;
+    // Written in f32 whatever the backbone's type, for comparing implementations.
+    let hidden = model
+        .forward(&pixels, &[prompt])?
+        .to_dtype(candle_core::DType::F32)?;
     let map: HashMap<String, Tensor> = [("hidden".to_string(), hidden.clone())].into();
     candle_core::safetensors::save(&map, &args.out)
         .with_context(|| format!("cannot write {}", args.out.display()))?;

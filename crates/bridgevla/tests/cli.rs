@@ -198,6 +198,28 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
         candle_core::safetensors::load(fixture().join("expected.safetensors"), &dev).unwrap();
     let diff = bridgevla_model::max_abs_diff(&got["hidden"], &want["hidden"]).unwrap();
     assert!(diff < 1e-3, "{diff}");
+    // In bf16, written as f32, near transformers' f32 (8 significant bits per weight).
+    let half_file = dir.join("hidden-bf16.safetensors");
+    bridgevla()
+        .args(["vlm-hidden", "--dtype", "bf16", "--model"])
+        .arg(fixture())
+        .args(["--images", &images.join(","), "--prompt", &prompt, "--out"])
+        .arg(&half_file)
+        .succeeds();
+    let half = candle_core::safetensors::load(&half_file, &dev).unwrap();
+    assert_eq!(half["hidden"].dtype(), candle_core::DType::F32);
+    let norm = |t: &candle_core::Tensor| {
+        t.sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let relative = norm(&(&half["hidden"] - &want["hidden"]).unwrap()) / norm(&want["hidden"]);
+    assert!(relative < 3e-2, "bf16: {relative}");
     // A wrong image size is refused with the file's name.
     let err = bridgevla()
         .args(["vlm-hidden", "--model"])
