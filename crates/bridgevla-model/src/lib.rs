@@ -29,7 +29,7 @@ pub use config::{
     prompt_text,
 };
 pub use error::ModelError;
-pub use nn::max_abs_diff;
+pub use nn::{max_abs_diff, relative_l2};
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;
 pub use weights::Weights;

@@ -13,6 +13,15 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
         .to_scalar()?)
 }
 
+/// `||a - b|| / ||a||` over all elements, in f32 (`b` may be of another float type): how
+/// far a lower-precision run of a computation is from the reference one.
+pub fn relative_l2(a: &Tensor, b: &Tensor) -> Result<f32> {
+    let a = a.to_dtype(DType::F32)?;
+    let b = b.to_dtype(DType::F32)?;
+    let norm = |t: &Tensor| -> Result<f32> { Ok(t.sqr()?.sum_all()?.sqrt()?.to_scalar()?) };
+    Ok(norm(&(&a - &b)?)? / norm(&a)?)
+}
+
 /// `y = x W^T + b` with `W` of shape `[out, in]` (PyTorch's layout).
 #[derive(Debug, Clone)]
 pub struct Linear {

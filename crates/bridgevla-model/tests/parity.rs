@@ -227,25 +227,8 @@ fn the_backbone_in_bf16_stays_near_f32() {
     let tokenizer =
         PromptTokenizer::from_file(&fixture().join("tokenizer.json"), full.config()).unwrap();
     let prompt = tokenizer.encode("open the drawer").unwrap();
-    let pixels = load_views(full.config().vision.image_size, &device)
-        .unsqueeze(0)
-        .unwrap();
-    let pixels = pixels.squeeze(0).unwrap();
-    // ||a - b|| / ||a||, over all elements.
-    let relative = |a: &Tensor, b: &Tensor| {
-        let b = b.to_dtype(DType::F32).unwrap();
-        let norm = |t: &Tensor| {
-            t.sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .sqrt()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        norm(&(a - &b).unwrap()) / norm(a)
-    };
+    let pixels = load_views(full.config().vision.image_size, &device);
+    let relative = |a: &Tensor, b: &Tensor| bridgevla_model::relative_l2(a, b).unwrap();
     let a = full
         .backbone()
         .forward(&pixels, std::slice::from_ref(&prompt))

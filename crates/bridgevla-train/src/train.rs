@@ -44,7 +44,7 @@ pub fn train(
     cfg.check()?;
     // Read before anything is written: a file without a usable record leaves no run.
     let records = match &cfg.grounding_data {
-        Some(path) => Some(bridgevla_data::grounding::read_grounding(path)?),
+        Some(path) => Some((path, bridgevla_data::grounding::read_grounding(path)?)),
         None => None,
     };
     std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
@@ -52,8 +52,8 @@ pub fn train(
     let cfg_path = run.join("config.json");
     let json = serde_json::to_string_pretty(cfg).map_err(|e| TrainError::json(&cfg_path, e))?;
     bridgevla_geom::atomic::write(&cfg_path, json.as_bytes())?;
-    if let Some(set) = &records {
-        log_grounding_records(run, cfg, set)?;
+    if let Some((source, set)) = &records {
+        log_grounding_records(run, source, cfg.records_share(), set)?;
     }
     let demos = match cfg.stage {
         Stage::Actions => {
@@ -71,7 +71,7 @@ pub fn train(
         // Dropped when this closure returns, early or not, which stops the workers.
         let sources = Sources {
             demos: demos.as_ref(),
-            records: records.as_ref(),
+            records: records.as_ref().map(|(_, set)| set),
         };
         let mut loader = Loader::spawn(scope, sources, &prep, cfg, state.step);
         while state.step < cfg.steps {
@@ -110,16 +110,16 @@ pub fn train(
 /// stderr and in the run folder's `grounding_data.json`.
 fn log_grounding_records(
     run: &Path,
-    cfg: &TrainConfig,
+    source: &Path,
+    share: f64,
     set: &bridgevla_data::grounding::GroundingSet,
 ) -> Result<()> {
-    let source = cfg.grounding_data.as_deref().unwrap_or(Path::new(""));
     eprintln!("grounding data {}: {}", source.display(), set.summary());
     let log = serde_json::json!({
         "source": source,
         "records": set.records.len(),
         "skipped": set.skipped,
-        "share_of_grounding_steps": cfg.records_share(),
+        "share_of_grounding_steps": share,
     });
     let log_path = run.join("grounding_data.json");
     let text = serde_json::to_string_pretty(&log).map_err(|e| TrainError::json(&log_path, e))?;

@@ -208,17 +208,7 @@ fn vlm_hidden_reproduces_the_transformers_fixture() {
         .succeeds();
     let half = candle_core::safetensors::load(&half_file, &dev).unwrap();
     assert_eq!(half["hidden"].dtype(), candle_core::DType::F32);
-    let norm = |t: &candle_core::Tensor| {
-        t.sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .sqrt()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
-    let relative = norm(&(&half["hidden"] - &want["hidden"]).unwrap()) / norm(&want["hidden"]);
+    let relative = bridgevla_model::relative_l2(&want["hidden"], &half["hidden"]).unwrap();
     assert!(relative < 3e-2, "bf16: {relative}");
     // A wrong image size is refused with the file's name.
     let err = bridgevla()
