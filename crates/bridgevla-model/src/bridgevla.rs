@@ -130,7 +130,19 @@ impl BridgeVla {
         device: &Device,
         train: bool,
     ) -> Result<(Self, LoadedParams)> {
-        let mut w = Weights::random(seed, device);
+        Self::random_as(config, seed, device, train, DType::F32)
+    }
+
+    /// [`BridgeVla::random`] with the backbone's frozen parts in `dtype`
+    /// ([`Weights::with_backbone_dtype`]).
+    pub fn random_as(
+        config: &PaliGemmaConfig,
+        seed: u64,
+        device: &Device,
+        train: bool,
+        dtype: DType,
+    ) -> Result<(Self, LoadedParams)> {
+        let mut w = Weights::random(seed, device).with_backbone_dtype(dtype);
         if train {
             w = w.with_trainable(Self::trainable(config));
         }
@@ -150,7 +162,8 @@ impl BridgeVla {
     }
 
     /// [`BridgeVla::from_dir`] with the backbone in `dtype` (bf16 halves its memory and,
-    /// on GPUs, its time); the heads stay f32. Training needs f32.
+    /// on GPUs, its time); the heads stay f32, and so do trained tensors when `train`
+    /// (mixed precision: [`Weights::with_backbone_dtype`]).
     pub fn from_dir_as(
         dir: &Path,
         device: &Device,

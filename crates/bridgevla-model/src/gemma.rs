@@ -81,11 +81,13 @@ impl Gemma {
         })
     }
 
-    /// Token embeddings `[B, S, D]` of `ids [B, S]` (unscaled).
+    /// Token embeddings `[B, S, D]` of `ids [B, S]` (unscaled), in the layers' type.
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
         let (b, s) = ids.dims2()?;
         let flat = self.embed_tokens.index_select(&ids.flatten_all()?, 0)?;
-        Ok(flat.reshape((b, s, self.config.hidden_size))?)
+        Ok(flat
+            .reshape((b, s, self.config.hidden_size))?
+            .to_dtype(self.dtype())?)
     }
 
     /// RoPE tables `cos, sin [S, head_dim]` for positions `1..=S` (PaliGemma counts from 1).
@@ -99,7 +101,7 @@ impl Gemma {
         let pos = Tensor::new(pos.as_slice(), device)?.reshape((s, 1))?;
         let freqs = pos.broadcast_mul(&inv)?;
         let emb = Tensor::cat(&[&freqs, &freqs], D::Minus1)?;
-        let dtype = self.embed_tokens.dtype();
+        let dtype = self.dtype();
         Ok((emb.cos()?.to_dtype(dtype)?, emb.sin()?.to_dtype(dtype)?))
     }
 
@@ -150,7 +152,9 @@ impl Gemma {
         &self.config
     }
 
+    /// The type activations run in: the decoder layers' (in mixed-precision training
+    /// the frozen embeddings are bf16 and the trained layers f32).
     pub fn dtype(&self) -> DType {
-        self.embed_tokens.dtype()
+        self.norm.weight.dtype()
     }
 }

@@ -32,7 +32,7 @@ pub use error::ModelError;
 pub use nn::{max_abs_diff, relative_l2};
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;
-pub use weights::Weights;
+pub use weights::{Precision, Weights};
 
 /// Result type of this crate.
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;

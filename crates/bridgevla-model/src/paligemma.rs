@@ -70,9 +70,13 @@ impl PaliGemma {
 
     /// Vision tokens projected into the text space, `[B * V, T, D]`, scaled for merging.
     fn image_embeds(&self, pixels: &Tensor) -> Result<Tensor> {
+        // Each part runs in its weights' type (mixed precision: a frozen bf16 tower
+        // feeding a trained f32 projector and decoder).
         let feats = self.vision.forward(pixels)?;
-        let proj = self.projector.forward(&feats)?;
-        Ok((proj / (self.config.text.hidden_size as f64).sqrt())?)
+        let proj = self
+            .projector
+            .forward(&feats.to_dtype(self.projector.weight.dtype())?)?;
+        Ok((proj / (self.config.text.hidden_size as f64).sqrt())?.to_dtype(self.dtype())?)
     }
 
     /// The last hidden state `[B, V * T + L, D]` for images `[B, V, C, H, W]` (pixel
@@ -122,7 +126,6 @@ impl PaliGemma {
         let device = pixels.device();
         let ids = Tensor::from_vec(ids, (b, longest), device)?;
         let text = self.gemma.embed(&ids)?;
-        let pixels = pixels.to_dtype(self.dtype())?;
         let images = self
             .image_embeds(&pixels.reshape((b * v, c, h, wd))?)?
             .reshape((b, v * vc.num_patches(), self.config.text.hidden_size))?;

@@ -4,7 +4,7 @@
 use crate::kernels::attention;
 use crate::nn::{LayerNorm, Linear};
 use crate::{Result, VisionConfig, Weights};
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 
 #[derive(Debug, Clone)]
 struct EncoderLayer {
@@ -85,10 +85,17 @@ impl SiglipVision {
         })
     }
 
-    /// `pixels [B, C, H, W]` (normalised to [-1, 1]) -> tokens `[B, num_patches, hidden]`.
+    /// The type its weights and activations are in.
+    pub fn dtype(&self) -> DType {
+        self.patch_weight.dtype()
+    }
+
+    /// `pixels [B, C, H, W]` (normalised to [-1, 1]) -> tokens `[B, num_patches, hidden]`
+    /// in [`SiglipVision::dtype`].
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
         let c = &self.config;
         let (b, _, _, _) = pixels.dims4()?;
+        let pixels = pixels.to_dtype(self.dtype())?;
         // The stride-p, p x p patch convolution as a matmul over flattened patches
         // (same values; candle's convolution backward is slow on the CPU).
         let (g, p, ch) = (c.grid(), c.patch_size, c.num_channels);

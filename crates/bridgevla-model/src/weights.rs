@@ -182,9 +182,11 @@ impl Weights {
         self
     }
 
-    /// Hands the backbone's tensors out in `dtype` (bf16 for inference on GPUs); the
-    /// heads stay f32. Trainable tensors are not allowed in anything but f32 (no master
-    /// weights are kept), which [`Weights::finish`] checks.
+    /// Hands the backbone's frozen tensors out in `dtype` (bf16 on GPUs); the heads and
+    /// every trainable tensor stay f32, so training in bf16 is mixed precision: bf16
+    /// weights and activations for the frozen parts, f32 master weights (and optimiser
+    /// state) for the trained ones. Without [`Weights::with_trainable`] (inference) the
+    /// whole backbone is frozen.
     pub fn with_backbone_dtype(mut self, dtype: DType) -> Self {
         self.backbone_dtype = dtype;
         self
@@ -267,7 +269,8 @@ impl Weights {
     }
 
     fn register(&mut self, name: &str, t: Tensor) -> Result<Tensor> {
-        let dtype = match is_backbone(name) {
+        let trains = self.train.as_ref().is_some_and(|f| f(name));
+        let dtype = match is_backbone(name) && !trains {
             true => self.backbone_dtype,
             false => DType::F32,
         };
@@ -275,13 +278,13 @@ impl Weights {
             true => t,
             false => t.to_dtype(dtype)?,
         };
-        let t = match &self.train {
-            Some(f) if f(name) => {
+        let t = match trains {
+            true => {
                 let var = Var::from_tensor(&t)?;
                 self.trainable.push((name.to_string(), var.clone()));
                 var.as_tensor().clone()
             }
-            _ => t,
+            false => t,
         };
         self.taken.push((name.to_string(), t.clone()));
         Ok(t)
@@ -297,12 +300,6 @@ impl Weights {
     /// Ends loading: errors on tensors no layer took (except known unused ones), and
     /// returns every tensor the model holds plus the trainable `Var`s, in load order.
     pub fn finish(self) -> Result<LoadedParams> {
-        if let Some((name, var)) = self.trainable.iter().find(|(_, v)| v.dtype() != DType::F32) {
-            return Err(ModelError::Input(format!(
-                "{name} would train in {:?}; training keeps f32 weights (use --dtype f32)",
-                var.dtype()
-            )));
-        }
         let mut unknown: Vec<&String> = self
             .tensors
             .keys()
@@ -365,6 +362,46 @@ pub fn original_name(canonical: &str) -> String {
     match canonical.strip_prefix("vision_tower.") {
         Some(rest) => format!("vision_tower.vision_model.{rest}"),
         None => canonical.to_string(),
+    }
+}
+
+/// The backbone's floating-point type, as `--dtype` names it: `f32`, or `bf16` (for
+/// inference the whole backbone; for training its frozen parts, the trained ones keeping
+/// f32 master weights: [`Weights::with_backbone_dtype`]). The heads are always f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    pub fn dtype(self) -> DType {
+        match self {
+            Self::F32 => DType::F32,
+            Self::Bf16 => DType::BF16,
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            other => Err(format!("{other:?} is not f32 or bf16")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        })
     }
 }
 

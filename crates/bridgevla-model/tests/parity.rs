@@ -211,7 +211,7 @@ fn sharded_bf16_checkpoint_in_the_original_layout_loads() {
 /// The backbone in bf16 (the GPU configuration) against f32 on the fixture: the last
 /// hidden state within 3e-2 and BridgeVLA's heatmap logits (heads in f32) within 6e-2 relative (L2
 /// over all elements; bf16 keeps 8 significant bits, so rounding the weights alone moves
-/// each layer's output by about 0.4 %); training in bf16 is refused.
+/// each layer's output by about 0.4 %).
 #[test]
 fn the_backbone_in_bf16_stays_near_f32() {
     use bridgevla_model::{BridgeVla, Translation};
@@ -251,8 +251,88 @@ fn the_backbone_in_bf16_stays_near_f32() {
     let heat = relative(&maps(&full), &maps(&half));
     assert!(heat < 6e-2, "heatmap logits: {heat}");
     eprintln!("bf16 against f32: last hidden state {hidden:.5}, heatmap logits {heat:.5}");
-    let err = BridgeVla::from_dir_as(&fixture(), &device, true, 0, DType::BF16)
-        .err()
+}
+
+/// Training in bf16 is mixed precision: the frozen parts (here the vision tower and the
+/// embeddings, as the paper freezes them) are bf16, every trained tensor is an f32 master
+/// weight, and the gradients are those of f32 arithmetic on the same (bf16-rounded)
+/// frozen weights within 2e-2 relative L2 (rounding the weights alone moves them 5 % on
+/// this random fixture, where the gradients nearly cancel).
+#[test]
+fn mixed_precision_trains_f32_master_weights_beside_a_frozen_bf16_tower() {
+    use bridgevla_model::weights::{LoadedParams, is_backbone};
+    use bridgevla_model::{BridgeVla, PaliGemmaConfig, Translation, Weights};
+    use candle_core::DType;
+    let device = Device::Cpu;
+    let mut config = PaliGemmaConfig::from_file(&fixture().join("config.json")).unwrap();
+    config.bridgevla.freeze_vision = true;
+    config.bridgevla.freeze_embeddings = true;
+    let trained = BridgeVla::trainable(&config);
+    let load = |w: Weights| {
+        let mut w = w.with_trainable(BridgeVla::trainable(&config));
+        let model = BridgeVla::load(&mut w, &config, 0).unwrap();
+        (model, w.finish().unwrap())
+    };
+    let file = || Weights::from_dir(&fixture(), &device).unwrap();
+    let (mixed, mixed_params) = load(file().with_backbone_dtype(DType::BF16));
+    for (name, t) in &mixed_params.all {
+        let want = match is_backbone(name) && !trained(name) {
+            true => DType::BF16,
+            false => DType::F32,
+        };
+        assert_eq!(t.dtype(), want, "{name}");
+    }
+    let frozen = mixed_params.all.iter().filter(|(_, t)| t.dtype() == DType::BF16);
+    assert!(frozen.count() > 10, "the vision tower is frozen");
+    assert!(mixed_params.trainable.iter().all(|(_, v)| v.dtype() == DType::F32));
+    // f32 arithmetic on the frozen weights rounded as the mixed run holds them.
+    let rounded: std::collections::HashMap<String, Tensor> =
+        candle_core::safetensors::load(fixture().join("model.safetensors"), &device)
+            .unwrap()
+            .into_iter()
+            .map(|(name, t)| match is_backbone(&name) && !trained(&name) {
+                true => (name, t.to_dtype(DType::BF16).unwrap().to_dtype(DType::F32).unwrap()),
+                false => (name, t),
+            })
+            .collect();
+    let (exact, exact_params) = load(Weights::from_tensors(fixture(), rounded, &device));
+    let (full, full_params) = load(file());
+    let tokenizer =
+        PromptTokenizer::from_file(&fixture().join("tokenizer.json"), full.config()).unwrap();
+    let prompt = tokenizer.encode("open the drawer").unwrap();
+    let pixels = load_views(full.config().vision.image_size, &device);
+    // The heatmap loss against a target at each view's centre reaches the backbone and
+    // the heatmap head: every trained tensor it reaches, flattened into one vector.
+    let gradients = |m: &BridgeVla, params: &LoadedParams| -> (Vec<String>, Tensor) {
+        let Translation::Heatmaps(maps) = m
+            .pass(&pixels, std::slice::from_ref(&prompt))
+            .unwrap()
+            .translation
+        else {
+            panic!("the fixture's heads are heatmaps")
+        };
+        let (_, v, h, w) = maps.dims4().unwrap();
+        let mut target = vec![0f32; v * h * w];
+        for view in 0..v {
+            target[view * h * w + (h / 2) * w + w / 2] = 1.0;
+        }
+        let target = Tensor::from_vec(target, maps.dims(), &device).unwrap();
+        let loss = bridgevla_model::loss::heatmap_loss(&maps, &target).unwrap();
+        let store = loss.backward().unwrap();
+        let (names, flat): (Vec<String>, Vec<Tensor>) = params
+            .trainable
+            .iter()
+            .filter_map(|(name, v)| Some((name.clone(), store.get(v)?.flatten_all().unwrap())))
+            .unzip();
+        (names, Tensor::cat(&flat, 0).unwrap())
+    };
+    let (names, mixed_grads) = gradients(&mixed, &mixed_params);
+    let (exact_names, exact_grads) = gradients(&exact, &exact_params);
+    assert_eq!(names, exact_names, "the same tensors get gradients");
+    assert!(names.iter().any(|n| n.starts_with("language_model.")));
+    let rel = bridgevla_model::relative_l2(&exact_grads, &mixed_grads).unwrap();
+    let to_f32 = bridgevla_model::relative_l2(&gradients(&full, &full_params).1, &mixed_grads)
         .unwrap();
-    assert!(err.to_string().contains("training keeps f32"), "{err}");
+    eprintln!("mixed precision gradients: {rel:.5} from f32 arithmetic, {to_f32:.5} from f32 weights");
+    assert!(rel < 2e-2, "gradients: {rel}");
 }

@@ -2,7 +2,7 @@
 //! of a config on its own and against the run it would continue.
 
 use crate::{Result, TrainError};
-use bridgevla_model::TranslationHead;
+use bridgevla_model::{Precision, TranslationHead};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -74,6 +74,9 @@ pub struct TrainConfig {
     /// The share of grounding steps made of those records (the rest: generated scenes);
     /// `None` with `grounding_data` is all of them.
     pub grounding_mix: Option<f64>,
+    /// The type of the backbone's frozen parts (bf16: mixed precision, the trained
+    /// parts keep f32 master weights and optimiser state).
+    pub dtype: Precision,
 }
 
 impl Default for TrainConfig {
@@ -103,6 +106,7 @@ impl Default for TrainConfig {
             gripper_state_prompt: None,
             grounding_data: None,
             grounding_mix: None,
+            dtype: Precision::F32,
         }
     }
 }
@@ -242,6 +246,7 @@ impl TrainConfig {
             gripper_state_prompt,
             grounding_data,
             grounding_mix,
+            dtype,
         } = self;
         let s = stored;
         let found = [
@@ -271,6 +276,7 @@ impl TrainConfig {
                 &s.grounding_data,
             ),
             differs("--grounding-mix", grounding_mix, &s.grounding_mix),
+            differs("--dtype", dtype, &s.dtype),
         ];
         match found.into_iter().flatten().next() {
             Some(message) => Err(TrainError::Invalid(format!(

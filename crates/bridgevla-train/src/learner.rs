@@ -42,7 +42,7 @@ impl Learner {
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
-    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    let (model, params) = BridgeVla::from_dir_as(&dir, device, true, cfg.seed, cfg.dtype.dtype())?;
     // The run records its preset: it must be what the weights are.
     if let Some(diff) = preset::preset(&cfg.preset)?.architecture_differs(model.config()) {
         return Err(TrainError::Invalid(format!(
@@ -94,7 +94,8 @@ fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
             tokenizer.get_vocab_size(true)
         )));
     }
-    let (model, params) = BridgeVla::random(&config, cfg.seed, device, true)?;
+    let (model, params) =
+        BridgeVla::random_as(&config, cfg.seed, device, true, cfg.dtype.dtype())?;
     let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
     Ok(Learner {
         tokenizer: PromptTokenizer::new(tokenizer, &config),
@@ -111,7 +112,7 @@ pub(crate) fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
     let saved: CheckpointState =
         serde_json::from_str(&text).map_err(|e| TrainError::json(&state_path, e))?;
-    let (model, params) = BridgeVla::from_dir(&dir, device, true, cfg.seed)?;
+    let (model, params) = BridgeVla::from_dir_as(&dir, device, true, cfg.seed, cfg.dtype.dtype())?;
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
     opt.load(&dir.join("optimizer.safetensors"), saved.step)?;

@@ -19,7 +19,8 @@ pub struct BenchArgs {
     precision: crate::device::DtypeArgs,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
-    /// A run or checkpoint folder; without it a randomly initialised `--preset` (same cost).
+    /// A run or checkpoint folder (with `--training`, the weights the steps start from, of
+    /// `--preset`'s architecture); without it a randomly initialised `--preset` (same cost).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     #[arg(long, default_value = "small")]
@@ -155,15 +156,15 @@ fn optimizer_ms(learner: &Learner, cfg: &TrainConfig, calls: usize) -> Result<f6
 }
 
 /// Training-step timings on real inputs: the benchmark's first observation of `--task`
-/// through the training data path.
+/// through the training data path, from `--checkpoint`'s weights (the preset's
+/// vocabulary and freezing: the 3B one's random-weights checkpoint) or random ones.
 fn run_training_bench(args: &BenchArgs) -> Result<()> {
-    if args.precision.dtype() != candle_core::DType::F32 {
-        anyhow::bail!("--training keeps f32 weights; --dtype bf16 is for inference");
-    }
     let device = args.device.open()?;
     let data = PathBuf::from("(synthetic)");
     let mut cfg = TrainConfig::new(data, vec![args.task.clone()], &args.preset);
     cfg.batch = args.batch;
+    cfg.dtype = args.precision.dtype;
+    cfg.init = args.checkpoint.clone();
     let mut learner = Learner::new(&cfg, &device)?;
     let prep = Preparer::new(learner.model.config(), learner.tokenizer.clone(), &device)?;
     let batch = first_observation_batch(&args.task, args.batch, &prep)?;
@@ -215,6 +216,8 @@ fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
         let json = serde_json::json!({
             "preset": args.preset,
             "batch": args.batch,
+            "dtype": args.precision.dtype,
+            "device": args.device.device.to_string(),
             "backbone_forward_ms": t.backbone_forward_ms,
             "backbone_train_step_ms": t.backbone_train_step_ms,
             "full_train_step_ms": t.full_train_step_ms,

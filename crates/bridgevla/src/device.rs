@@ -1,6 +1,7 @@
 //! `--device`: where the model runs, for every command that runs it.
 
 use anyhow::{Context, Result, bail};
+use bridgevla_model::Precision;
 use candle_core::Device;
 
 /// A device named on the command line.
@@ -26,6 +27,15 @@ impl std::str::FromStr for DeviceSpec {
     }
 }
 
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Cpu => f.write_str("cpu"),
+            Self::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct DeviceArgs {
     /// Where the model runs: cpu, cuda (the first GPU) or cuda:N. CUDA needs a binary
@@ -35,21 +45,19 @@ pub struct DeviceArgs {
     pub device: DeviceSpec,
 }
 
-/// `--dtype`: the backbone's type for the commands that only run the model forward.
+/// `--dtype`: the backbone's type, for every command that runs the model.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DtypeArgs {
     /// The backbone's weights and activations: f32, or bf16 (half the memory; the GPU
-    /// configuration). The heads stay f32.
-    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
-    pub dtype: String,
+    /// configuration). The heads stay f32; in training only the frozen parts turn bf16,
+    /// the trained ones keep f32 master weights (mixed precision).
+    #[arg(long, default_value_t = Precision::default(), value_name = "f32|bf16")]
+    pub dtype: Precision,
 }
 
 impl DtypeArgs {
     pub fn dtype(&self) -> candle_core::DType {
-        match self.dtype.as_str() {
-            "bf16" => candle_core::DType::BF16,
-            _ => candle_core::DType::F32,
-        }
+        self.dtype.dtype()
     }
 }
 

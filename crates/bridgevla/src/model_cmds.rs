@@ -2,7 +2,7 @@
 //! any checkpoint's backbone against another implementation.
 
 use anyhow::{Context, Result, bail};
-use bridgevla_model::{BridgeVla, PaliGemma, PromptTokenizer, preset};
+use bridgevla_model::{BridgeVla, PaliGemma, Precision, PromptTokenizer, preset};
 use candle_core::Tensor;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -20,8 +20,8 @@ pub struct PresetArgs {
     #[arg(long)]
     random_weights: bool,
     /// The weights' type in the files.
-    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"], requires = "random_weights")]
-    dtype: String,
+    #[arg(long, default_value_t = Precision::default(), value_name = "f32|bf16", requires = "random_weights")]
+    dtype: Precision,
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0, requires = "random_weights")]
     seed: u64,
@@ -32,10 +32,7 @@ const SHARD_BYTES: usize = 2 << 30;
 
 pub fn run_preset(args: &PresetArgs) -> Result<()> {
     if args.random_weights {
-        let dtype = match args.dtype.as_str() {
-            "bf16" => candle_core::DType::BF16,
-            _ => candle_core::DType::F32,
-        };
+        let dtype = args.dtype.dtype();
         let started = std::time::Instant::now();
         println!(
             "writing {} with random {} weights into {} ...",

@@ -28,6 +28,8 @@ pub struct ScheduleArgs {
     /// Model preset (`bridgevla preset --help` lists them).
     #[arg(long, default_value_t = defaults().preset)]
     preset: String,
+    #[command(flatten)]
+    precision: crate::device::DtypeArgs,
     /// `heatmap` (BridgeVLA) or `regression`: the paper's table-1 ablation, an MLP on
     /// the pooled image tokens regressing the position (MSE loss).
     #[arg(long, default_value_t = defaults().translation)]
@@ -67,6 +69,7 @@ pub struct ScheduleArgs {
 impl ScheduleArgs {
     fn apply(&self, cfg: &mut TrainConfig) {
         cfg.preset = self.preset.clone();
+        cfg.dtype = self.precision.dtype;
         cfg.translation = self.translation;
         cfg.steps = self.steps;
         cfg.schedule_steps = self.schedule_steps;
@@ -122,7 +125,8 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt",
-        "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed",
+        "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
+        "seed",
     ])]
     resume: Option<PathBuf>,
 }
@@ -306,7 +310,7 @@ pub struct PretrainArgs {
     /// Continue the interrupted run in this folder from its last checkpoint, under the
     /// config it was started with; only --steps, --save-every, --workers, --eval-every
     /// and --eval-scenes may be given with it.
-    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "data", "grounding_mix", "preset", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "data", "grounding_mix", "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
     resume: Option<PathBuf>,
 }
 
@@ -592,6 +596,8 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
 pub struct QuickstartArgs {
     #[command(flatten)]
     device: DeviceArgs,
+    #[command(flatten)]
+    precision: crate::device::DtypeArgs,
     /// Folder for the demos, both runs and `eval.json`.
     #[arg(long, default_value = "runs/quickstart")]
     out: PathBuf,
@@ -642,12 +648,14 @@ fn quickstart_configs(
     cfg.demos = Some(args.demos);
     cfg.steps = args.steps;
     cfg.seed = args.seed;
+    cfg.dtype = args.precision.dtype;
     if args.pretrain_steps == 0 {
         return (None, cfg);
     }
     let mut grounding = TrainConfig::grounding("small");
     grounding.steps = args.pretrain_steps;
     grounding.seed = args.seed;
+    grounding.dtype = args.precision.dtype;
     grounding.lr = args.pretrain_lr;
     grounding.save_every = 200;
     let stage1 = out.join("stage1");
@@ -709,7 +717,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
     );
     run_training(&run, &cfg, true, &device)?;
     println!("4/4 evaluating ({QUICKSTART_EPISODES} episodes per task, 1 seed)");
-    let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &device)?;
+    let policy = load_policy(&checkpoint_dir(&run), &device, args.precision.dtype())?;
     run_evaluation(
         &Agent::Model(&policy),
         &tasks,

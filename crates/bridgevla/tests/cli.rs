@@ -450,6 +450,11 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
         .arg(&run)
         .fails_with(2);
     assert!(err.contains("--seed"), "{err}");
+    let err = bridgevla()
+        .args(["train", "--dtype", "bf16", "--resume"])
+        .arg(&run)
+        .fails_with(2);
+    assert!(err.contains("--dtype"), "{err}");
     bridgevla()
         .args(["train", "--steps", "3", "--resume"])
         .arg(&run)
@@ -796,10 +801,18 @@ fn a_random_checkpoint_benches_in_bf16() {
         .args(["bench", "--calls", "2", "--dtype", "bf16"])
         .fails();
     assert!(err.contains("needs --checkpoint"), "{err}");
-    let err = bridgevla()
-        .args(["bench", "--training", "--dtype", "bf16"])
-        .fails();
-    assert!(err.contains("--training keeps f32"), "{err}");
+    // Mixed-precision training steps from the same checkpoint.
+    let json = tmp.path().join("training.json");
+    bridgevla()
+        .args(["bench", "--training", "--preset", "tiny", "--batch", "1", "--calls", "1"])
+        .args(["--dtype", "bf16", "--checkpoint"])
+        .arg(&ckpt)
+        .arg("--json")
+        .arg(&json)
+        .succeeds();
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["dtype"], "bf16", "{v}");
+    assert!(v["full_train_step_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
 }
 
 #[test]
