@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Builds the CUDA binaries on a machine without a GPU or a CUDA install: nvcc comes from
+# PyPI into a virtual environment, and everything lands in one folder to copy to the
+# GPU machine (`scripts/gpu_checks.sh` runs them there).
+#
+#   scripts/build_cuda.sh [OUT]        (default OUT: target/cuda-bundle)
+#
+# CUDA_VERSION (default 13.0) must not be newer than what the GPU's driver supports:
+# candle's kernels are PTX that the driver compiles when they are first loaded.
+# CUDA_COMPUTE_CAP (default 90: H100/H200; 89: RTX 4090) picks the PTX target.
+# CUDA_TOOLS (default target/cuda-tools) is the virtual environment holding nvcc, and
+# CUDA_TARGET_DIR (default target/cuda) cargo's target folder for this build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-target/cuda-bundle}
+version=${CUDA_VERSION:-13.0}
+tools=${CUDA_TOOLS:-target/cuda-tools}
+export CUDA_COMPUTE_CAP=${CUDA_COMPUTE_CAP:-90}
+
+if [ ! -x "$tools/bin/python" ]; then
+    python3 -m venv "$tools"
+fi
+"$tools/bin/pip" install -q "nvidia-cuda-nvcc==$version.*" "nvidia-cuda-crt==$version.*" \
+    "nvidia-nvvm==$version.*" "nvidia-cuda-cccl==$version.*" "nvidia-cuda-runtime==$version.*"
+CUDA_HOME=$("$tools/bin/python" -c 'import nvidia, os; print(os.path.join(nvidia.__path__[0], "cu13"))')
+export CUDA_HOME PATH="$CUDA_HOME/bin:$PATH"
+nvcc --version | tail -1
+
+# Its own target folder: the CPU build's artefacts stay as they are.
+export CARGO_TARGET_DIR=${CUDA_TARGET_DIR:-target/cuda}
+cargo build --release --locked -p bridgevla --features cuda
+# The GPU-against-CPU parity test, as a binary of its own.
+tests=$(cargo test --release --locked -p bridgevla-model --features cuda --test cuda_parity \
+    --no-run --message-format=json |
+    "$tools/bin/python" -c 'import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "cuda_parity":
+        print(m["executable"])')
+
+mkdir -p "$out"
+cp "$CARGO_TARGET_DIR/release/bridgevla" "$out/bridgevla"
+cp "$tests" "$out/cuda_parity"
+strip "$out/bridgevla" "$out/cuda_parity"
+ls -l "$out"
