@@ -66,7 +66,13 @@ fn run(device: &Device, dtype: DType) -> Outputs {
     let (pixels, prompt) = inputs(inference.config(), device);
     let prompts = std::slice::from_ref(&prompt);
     let hidden = to_cpu(&inference.backbone().forward(&pixels, prompts).unwrap());
-    let heatmaps = to_cpu(inference.pass(&pixels, prompts).unwrap().heatmaps().unwrap());
+    let heatmaps = to_cpu(
+        inference
+            .pass(&pixels, prompts)
+            .unwrap()
+            .heatmaps()
+            .unwrap(),
+    );
 
     // Training freezes the tower and the embeddings, as the paper does: in bf16 they
     // are bf16 and the rest f32 master weights.
@@ -106,7 +112,9 @@ fn run(device: &Device, dtype: DType) -> Outputs {
         .trainable
         .iter()
         .map(|(name, v)| {
-            let g = store.get(v).unwrap_or_else(|| panic!("{name} has no gradient"));
+            let g = store
+                .get(v)
+                .unwrap_or_else(|| panic!("{name} has no gradient"));
             to_cpu(&g.flatten_all().unwrap())
         })
         .collect();

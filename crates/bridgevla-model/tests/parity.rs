@@ -282,16 +282,30 @@ fn mixed_precision_trains_f32_master_weights_beside_a_frozen_bf16_tower() {
         };
         assert_eq!(t.dtype(), want, "{name}");
     }
-    let frozen = mixed_params.all.iter().filter(|(_, t)| t.dtype() == DType::BF16);
+    let frozen = mixed_params
+        .all
+        .iter()
+        .filter(|(_, t)| t.dtype() == DType::BF16);
     assert!(frozen.count() > 10, "the vision tower is frozen");
-    assert!(mixed_params.trainable.iter().all(|(_, v)| v.dtype() == DType::F32));
+    assert!(
+        mixed_params
+            .trainable
+            .iter()
+            .all(|(_, v)| v.dtype() == DType::F32)
+    );
     // f32 arithmetic on the frozen weights rounded as the mixed run holds them.
     let rounded: std::collections::HashMap<String, Tensor> =
         candle_core::safetensors::load(fixture().join("model.safetensors"), &device)
             .unwrap()
             .into_iter()
             .map(|(name, t)| match is_backbone(&name) && !trained(&name) {
-                true => (name, t.to_dtype(DType::BF16).unwrap().to_dtype(DType::F32).unwrap()),
+                true => (
+                    name,
+                    t.to_dtype(DType::BF16)
+                        .unwrap()
+                        .to_dtype(DType::F32)
+                        .unwrap(),
+                ),
                 false => (name, t),
             })
             .collect();
@@ -331,8 +345,10 @@ fn mixed_precision_trains_f32_master_weights_beside_a_frozen_bf16_tower() {
     assert_eq!(names, exact_names, "the same tensors get gradients");
     assert!(names.iter().any(|n| n.starts_with("language_model.")));
     let rel = bridgevla_model::relative_l2(&exact_grads, &mixed_grads).unwrap();
-    let to_f32 = bridgevla_model::relative_l2(&gradients(&full, &full_params).1, &mixed_grads)
-        .unwrap();
-    eprintln!("mixed precision gradients: {rel:.5} from f32 arithmetic, {to_f32:.5} from f32 weights");
+    let to_f32 =
+        bridgevla_model::relative_l2(&gradients(&full, &full_params).1, &mixed_grads).unwrap();
+    eprintln!(
+        "mixed precision gradients: {rel:.5} from f32 arithmetic, {to_f32:.5} from f32 weights"
+    );
     assert!(rel < 2e-2, "gradients: {rel}");
 }

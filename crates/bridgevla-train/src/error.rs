@@ -34,6 +34,13 @@ pub enum TrainError {
         #[source]
         source: Box<image::ImageError>,
     },
+    /// Drawing a picture failed (plotters).
+    #[error("{path}: drawing failed: {source}")]
+    Plot {
+        path: PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("{path}: {source}")]
     Tensors {
         path: PathBuf,
@@ -71,6 +78,16 @@ impl TrainError {
 
     pub(crate) fn image(path: &Path, source: image::ImageError) -> Self {
         Self::Image {
+            path: path.to_path_buf(),
+            source: Box::new(source),
+        }
+    }
+
+    pub(crate) fn plot(
+        path: &Path,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        Self::Plot {
             path: path.to_path_buf(),
             source: Box::new(source),
         }

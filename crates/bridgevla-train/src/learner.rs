@@ -94,8 +94,7 @@ fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
             tokenizer.get_vocab_size(true)
         )));
     }
-    let (model, params) =
-        BridgeVla::random_as(&config, cfg.seed, device, true, cfg.dtype.dtype())?;
+    let (model, params) = BridgeVla::random_as(&config, cfg.seed, device, true, cfg.dtype.dtype())?;
     let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
     Ok(Learner {
         tokenizer: PromptTokenizer::new(tokenizer, &config),

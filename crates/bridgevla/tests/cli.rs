@@ -804,7 +804,16 @@ fn a_random_checkpoint_benches_in_bf16() {
     // Mixed-precision training steps from the same checkpoint.
     let json = tmp.path().join("training.json");
     bridgevla()
-        .args(["bench", "--training", "--preset", "tiny", "--batch", "1", "--calls", "1"])
+        .args([
+            "bench",
+            "--training",
+            "--preset",
+            "tiny",
+            "--batch",
+            "1",
+            "--calls",
+            "1",
+        ])
         .args(["--dtype", "bf16", "--checkpoint"])
         .arg(&ckpt)
         .arg("--json")
@@ -812,7 +821,10 @@ fn a_random_checkpoint_benches_in_bf16() {
         .succeeds();
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(v["dtype"], "bf16", "{v}");
-    assert!(v["full_train_step_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
+    assert!(
+        v["full_train_step_ms"].as_f64().is_some_and(|t| t > 0.0),
+        "{v}"
+    );
 }
 
 #[test]
