@@ -1,7 +1,7 @@
 //! close_jar (RLBench, without the screwing turn): put the lid on the jar of the named
 //! colour; a second jar is a distractor.
 
-use super::{Task, TaskInstance, colours_with, phrasings, pick, place, rests_at, spread_positions};
+use super::{Task, TaskInfo, TaskInstance, colours_with, pick, place, rests_at, spread_positions};
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
@@ -15,24 +15,23 @@ const JAR_HALF: f32 = 0.05;
 const RADIUS: f32 = 0.03;
 const LID_HALF: f32 = 0.012;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "close_jar",
+    variations: JARS.len(),
+    phrasings: &[
+        "close the {colour} jar",
+        "put the lid on the {colour} jar",
+        "cover the {colour} jar with the lid",
+    ],
+};
+
 impl Task for CloseJar {
-    fn name(&self) -> &'static str {
-        "close_jar"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        JARS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "close the {} jar",
-                "put the lid on the {} jar",
-                "cover the {} jar with the lid",
-            ],
-            &[COLOURS[JARS[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[JARS[variation]].0)]
     }
 
     fn build(

@@ -2,7 +2,7 @@
 //! the named colour. The ring is four bars around an 4 cm hole; the pegs are 2.4 cm
 //! square, so the ring must be both placed and turned to within a few millimetres.
 
-use super::{Task, TaskInstance, colours_with, phrasings, pick, spread_positions, yaw};
+use super::{Task, TaskInfo, TaskInstance, colours_with, pick, spread_positions, yaw};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -19,24 +19,23 @@ const HOLE: f32 = 0.03;
 const BAR: f32 = 0.01;
 const RING_HALF_HEIGHT: f32 = 0.008;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "insert_onto_square_peg",
+    variations: PEGS.len(),
+    phrasings: &[
+        "put the ring on the {colour} spoke",
+        "slide the ring onto the {colour} colored spoke",
+        "place the ring onto the {colour} peg",
+    ],
+};
+
 impl Task for InsertOntoSquarePeg {
-    fn name(&self) -> &'static str {
-        "insert_onto_square_peg"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        PEGS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "put the ring on the {} spoke",
-                "slide the ring onto the {} colored spoke",
-                "place the ring onto the {} peg",
-            ],
-            &[COLOURS[PEGS[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[PEGS[variation]].0)]
     }
 
     fn build(

@@ -1,7 +1,7 @@
 //! meat_off_grill (RLBench): take the named piece of meat off the grill and put it on
 //! the plate beside it.
 
-use super::{Task, TaskInstance, phrasings, pick, place, rests_at};
+use super::{Task, TaskInfo, TaskInstance, pick, place, rests_at};
 use crate::Result;
 use crate::scene::{BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
@@ -16,24 +16,23 @@ const GRILL_HALF: Vec3 = Vec3::new(0.09, 0.14, 0.04);
 const MEAT_HALF: Vec3 = Vec3::new(0.035, 0.022, 0.012);
 const PLATE_RADIUS: f32 = 0.08;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "meat_off_grill",
+    variations: MEATS.len(),
+    phrasings: &[
+        "take the {meat} off the grill",
+        "pick the {meat} up from the grill and put it on the plate",
+        "remove the {meat} from the grill",
+    ],
+};
+
 impl Task for MeatOffGrill {
-    fn name(&self) -> &'static str {
-        "meat_off_grill"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        MEATS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "take the {} off the grill",
-                "pick the {} up from the grill and put it on the plate",
-                "remove the {} from the grill",
-            ],
-            &[MEATS[variation]],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("meat", MEATS[variation])]
     }
 
     fn build(

@@ -34,14 +34,22 @@ pub struct TaskInstance {
     pub success: SuccessCheck,
 }
 
+/// What a task is called and how it is asked for.
+pub struct TaskInfo {
+    /// The task's name (RLBench's where it mirrors one).
+    pub name: &'static str,
+    /// Number of language/goal variations.
+    pub variations: usize,
+    /// The instruction templates: each `{key}` takes the variation's word for `key`
+    /// ([`Task::words`]).
+    pub phrasings: &'static [&'static str],
+}
+
 /// A benchmark task.
 pub trait Task: Send + Sync {
-    /// The task's name (RLBench's where it mirrors one).
-    fn name(&self) -> &'static str;
-    /// Number of language/goal variations.
-    fn variations(&self) -> usize;
-    /// The instruction phrasings of `variation`.
-    fn instructions(&self, variation: usize) -> Vec<String>;
+    fn info(&self) -> &'static TaskInfo;
+    /// The words that fill the phrasings' `{key}`s for `variation`, as `(key, word)`.
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)>;
     /// Adds the task's objects to `scene` (which holds the floor and table; the gripper
     /// is added afterwards at [`crate::env::home_pose`]) and scripts the expert.
     fn build(
@@ -50,6 +58,25 @@ pub trait Task: Send + Sync {
         variation: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<TaskInstance>;
+
+    fn name(&self) -> &'static str {
+        self.info().name
+    }
+
+    fn variations(&self) -> usize {
+        self.info().variations
+    }
+
+    /// The instruction phrasings of `variation`.
+    fn instructions(&self, variation: usize) -> Vec<String> {
+        let words = self.words(variation);
+        let fill = |template: &str| {
+            words.iter().fold(template.to_string(), |s, (key, word)| {
+                s.replace(&format!("{{{key}}}"), word)
+            })
+        };
+        self.info().phrasings.iter().map(|t| fill(t)).collect()
+    }
 }
 
 /// Every task, in a fixed order.
@@ -181,20 +208,6 @@ pub(crate) fn rests_at(
         && (z[0]..=z[1]).contains(&p.z)
 }
 
-/// Every phrasing from `templates`, `{}` replaced by `what`.
-pub(crate) fn phrasings(templates: &[&str], what: &[&str]) -> Vec<String> {
-    templates
-        .iter()
-        .map(|t| {
-            let mut s = (*t).to_string();
-            for w in what {
-                s = s.replacen("{}", w, 1);
-            }
-            s
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -228,7 +241,7 @@ mod tests {
             for v in 0..task.variations() {
                 let ins = task.instructions(v);
                 assert!(ins.len() >= 2, "{} v{v}: {ins:?}", task.name());
-                assert!(ins.iter().all(|s| !s.contains("{}")), "{ins:?}");
+                assert!(ins.iter().all(|s| !s.contains(['{', '}'])), "{ins:?}");
             }
         }
     }

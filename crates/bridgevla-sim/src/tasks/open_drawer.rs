@@ -1,7 +1,7 @@
 //! open_drawer (RLBench): pull the named drawer of a chest at least 15 cm open.
 
 use super::cabinet::{Cabinet, DRAWER_NAMES, TRAVEL};
-use super::{Task, TaskInstance, phrasings};
+use super::{Task, TaskInfo, TaskInstance};
 use crate::Result;
 use crate::scene::Scene;
 use rand::Rng;
@@ -9,24 +9,23 @@ use rand_chacha::ChaCha8Rng;
 
 pub struct OpenDrawer;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "open_drawer",
+    variations: DRAWER_NAMES.len(),
+    phrasings: &[
+        "open the {drawer} drawer",
+        "grip the {drawer} handle and pull the {drawer} drawer open",
+        "slide the {drawer} drawer open",
+    ],
+};
+
 impl Task for OpenDrawer {
-    fn name(&self) -> &'static str {
-        "open_drawer"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        DRAWER_NAMES.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "open the {} drawer",
-                "grip the {} handle and pull the {} drawer open",
-                "slide the {} drawer open",
-            ],
-            &[DRAWER_NAMES[variation], DRAWER_NAMES[variation]],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("drawer", DRAWER_NAMES[variation])]
     }
 
     fn build(

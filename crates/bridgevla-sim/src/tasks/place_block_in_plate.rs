@@ -3,7 +3,7 @@
 //! named plate.
 
 use super::{
-    Task, TaskInstance, block_yaw, other_than, phrasings, pick, place, rests_at, spread_positions,
+    Task, TaskInfo, TaskInstance, block_yaw, other_than, pick, place, rests_at, spread_positions,
     yaw,
 };
 use crate::Result;
@@ -28,25 +28,25 @@ fn split(variation: usize) -> (usize, usize) {
     )
 }
 
+const INFO: TaskInfo = TaskInfo {
+    name: "place_block_in_plate",
+    variations: BLOCKS.len() * PLATES.len(),
+    phrasings: &[
+        "place the {block} block in the {plate} plate",
+        "put the {block} block on the {plate} plate",
+        "move the {block} cube onto the {plate} plate",
+    ],
+};
+
 impl Task for PlaceBlockInPlate {
-    fn name(&self) -> &'static str {
-        "place_block_in_plate"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        BLOCKS.len() * PLATES.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
         let (b, p) = split(variation);
-        phrasings(
-            &[
-                "place the {} block in the {} plate",
-                "put the {} block on the {} plate",
-                "move the {} cube onto the {} plate",
-            ],
-            &[COLOURS[b].0, COLOURS[p].0],
-        )
+
+        vec![("block", COLOURS[b].0), ("plate", COLOURS[p].0)]
     }
 
     fn build(

@@ -2,7 +2,7 @@
 //! are caps on sprung prismatic joints; success is a press deeper than 8 mm of the
 //! named button before any other.
 
-use super::{Task, TaskInstance, colours_with, phrasings, spread_positions};
+use super::{Task, TaskInfo, TaskInstance, colours_with, spread_positions};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -20,24 +20,23 @@ const CAP_HALF: f32 = 0.01;
 const CAP_RADIUS: f32 = 0.022;
 const PRESSED: f32 = 0.008;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "push_buttons",
+    variations: BUTTONS.len(),
+    phrasings: &[
+        "push the {colour} button",
+        "press the {colour} button",
+        "press down the {colour} button",
+    ],
+};
+
 impl Task for PushButtons {
-    fn name(&self) -> &'static str {
-        "push_buttons"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        BUTTONS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "push the {} button",
-                "press the {} button",
-                "press down the {} button",
-            ],
-            &[COLOURS[BUTTONS[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[BUTTONS[variation]].0)]
     }
 
     fn build(

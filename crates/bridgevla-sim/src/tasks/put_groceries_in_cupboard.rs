@@ -1,7 +1,7 @@
 //! put_groceries_in_cupboard (RLBench): grasp the named grocery item from the side,
 //! lift it and put it on the cupboard's shelf (open front facing the robot).
 
-use super::{Task, TaskInstance, held, phrasings};
+use super::{Task, TaskInfo, TaskInstance, held};
 use crate::Result;
 use crate::gripper::side_on;
 use crate::motion::Action;
@@ -26,24 +26,23 @@ const SHELF_HEIGHT: f32 = 0.22;
 const INNER: Vec3 = Vec3::new(0.1, 0.2, 0.1);
 const WALL: f32 = 0.01;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "put_groceries_in_cupboard",
+    variations: GROCERIES.len(),
+    phrasings: &[
+        "put the {item} in the cupboard",
+        "pick up the {item} and place it in the cupboard",
+        "move the {item} to the bottom shelf",
+    ],
+};
+
 impl Task for PutGroceriesInCupboard {
-    fn name(&self) -> &'static str {
-        "put_groceries_in_cupboard"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        GROCERIES.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "put the {} in the cupboard",
-                "pick up the {} and place it in the cupboard",
-                "move the {} to the bottom shelf",
-            ],
-            &[GROCERIES[variation].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("item", GROCERIES[variation].0)]
     }
 
     fn build(

@@ -3,7 +3,7 @@
 //! into it.
 
 use super::cabinet::{Cabinet, DRAWER_NAMES, TRAVEL, TRAY_HALF};
-use super::{Task, TaskInstance, block_yaw, held, pick, place};
+use super::{Task, TaskInfo, TaskInstance, block_yaw, held, pick, place};
 use crate::Result;
 use crate::gripper::side_on;
 use crate::motion::Action;
@@ -22,23 +22,27 @@ fn split(variation: usize) -> (usize, usize) {
     (variation % ITEMS.len(), variation / ITEMS.len())
 }
 
+const INFO: TaskInfo = TaskInfo {
+    name: "put_item_in_drawer",
+    variations: ITEMS.len() * DRAWER_NAMES.len(),
+    phrasings: &[
+        "put the {item} in the {drawer} drawer",
+        "open the {drawer} drawer and put the {item} inside",
+        "put the {item} in the {level} drawer",
+    ],
+};
+
 impl Task for PutItemInDrawer {
-    fn name(&self) -> &'static str {
-        "put_item_in_drawer"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        ITEMS.len() * DRAWER_NAMES.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
         let (item, drawer) = split(variation);
-        let level = ["lower", "middle", "upper"][drawer];
-        let (item, drawer) = (ITEMS[item].0, DRAWER_NAMES[drawer]);
         vec![
-            format!("put the {item} in the {drawer} drawer"),
-            format!("open the {drawer} drawer and put the {item} inside"),
-            format!("put the {item} in the {level} drawer"),
+            ("item", ITEMS[item].0),
+            ("drawer", DRAWER_NAMES[drawer]),
+            ("level", ["lower", "middle", "upper"][drawer]),
         ]
     }
 

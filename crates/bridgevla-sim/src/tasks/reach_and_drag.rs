@@ -1,7 +1,7 @@
 //! reach_and_drag (RLBench): pick up a stick and use it to drag a cube back onto the
 //! target of the named colour.
 
-use super::{Task, TaskInstance, phrasings, pick};
+use super::{Task, TaskInfo, TaskInstance, pick};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -19,24 +19,23 @@ const CUBE: f32 = 0.025;
 const STICK_HALF: Vec3 = Vec3::new(0.012, 0.15, 0.012);
 const TARGET: f32 = 0.05;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "reach_and_drag",
+    variations: TARGETS.len(),
+    phrasings: &[
+        "use the stick to drag the cube onto the {colour} target",
+        "pick up the stick and drag the cube to the {colour} square",
+        "drag the block towards the {colour} square on the table",
+    ],
+};
+
 impl Task for ReachAndDrag {
-    fn name(&self) -> &'static str {
-        "reach_and_drag"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        TARGETS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "use the stick to drag the cube onto the {} target",
-                "pick up the stick and drag the cube to the {} square",
-                "drag the block towards the {} square on the table",
-            ],
-            &[COLOURS[TARGETS[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[TARGETS[variation]].0)]
     }
 
     fn build(

@@ -2,7 +2,7 @@
 //! target of the named colour, with the fingers closed (a contact-rich, collision-
 //! ignoring motion).
 
-use super::{Task, TaskInstance, phrasings};
+use super::{Task, TaskInfo, TaskInstance};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -18,24 +18,23 @@ const BLOCK: f32 = 0.025;
 const TARGET: f32 = 0.05;
 const TARGETS: [usize; 4] = [1, 2, 5, 3];
 
+const INFO: TaskInfo = TaskInfo {
+    name: "slide_block_to_color_target",
+    variations: TARGETS.len(),
+    phrasings: &[
+        "slide the block to the {colour} target",
+        "push the block onto the {colour} square",
+        "slide the cube until it is on the {colour} target",
+    ],
+};
+
 impl Task for SlideBlockToColorTarget {
-    fn name(&self) -> &'static str {
-        "slide_block_to_color_target"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        TARGETS.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "slide the block to the {} target",
-                "push the block onto the {} square",
-                "slide the cube until it is on the {} target",
-            ],
-            &[COLOURS[TARGETS[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[TARGETS[variation]].0)]
     }
 
     fn build(

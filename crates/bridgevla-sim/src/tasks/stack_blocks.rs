@@ -2,8 +2,8 @@
 //! its pair; a third block is a distractor.
 
 use super::{
-    Task, TaskInstance, block_yaw, colours_with, phrasings, pick, place, rests_at,
-    spread_positions, yaw,
+    Task, TaskInfo, TaskInstance, block_yaw, colours_with, pick, place, rests_at, spread_positions,
+    yaw,
 };
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
@@ -18,24 +18,23 @@ const BLOCK: f32 = 0.025;
 const MOVED: [usize; 6] = [0, 2, 3, 4, 5, 6];
 const BASE: usize = 1;
 
+const INFO: TaskInfo = TaskInfo {
+    name: "stack_blocks",
+    variations: MOVED.len(),
+    phrasings: &[
+        "stack the {colour} block on the green block",
+        "put the {colour} block on top of the green block",
+        "place the {colour} cube onto the green cube",
+    ],
+};
+
 impl Task for StackBlocks {
-    fn name(&self) -> &'static str {
-        "stack_blocks"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        MOVED.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "stack the {} block on the green block",
-                "put the {} block on top of the green block",
-                "place the {} cube onto the green cube",
-            ],
-            &[COLOURS[MOVED[variation]].0],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("colour", COLOURS[MOVED[variation]].0)]
     }
 
     fn build(

@@ -2,7 +2,7 @@
 //! Each handle is a bar on a revolute joint about the vertical; success is an
 //! anticlockwise turn of 60 to 120 degrees.
 
-use super::{Task, TaskInstance, phrasings};
+use super::{Task, TaskInfo, TaskInstance};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -18,24 +18,23 @@ const SIDES: [&str; 2] = ["left", "right"];
 const POST_HALF: f32 = 0.05;
 const BAR_HALF: Vec3 = Vec3::new(0.045, 0.01, 0.012);
 
+const INFO: TaskInfo = TaskInfo {
+    name: "turn_tap",
+    variations: SIDES.len(),
+    phrasings: &[
+        "turn {side} tap",
+        "rotate the {side} tap",
+        "grasp the {side} tap and turn it",
+    ],
+};
+
 impl Task for TurnTap {
-    fn name(&self) -> &'static str {
-        "turn_tap"
+    fn info(&self) -> &'static TaskInfo {
+        &INFO
     }
 
-    fn variations(&self) -> usize {
-        SIDES.len()
-    }
-
-    fn instructions(&self, variation: usize) -> Vec<String> {
-        phrasings(
-            &[
-                "turn {} tap",
-                "rotate the {} tap",
-                "grasp the {} tap and turn it",
-            ],
-            &[SIDES[variation]],
-        )
+    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
+        vec![("side", SIDES[variation])]
     }
 
     fn build(
