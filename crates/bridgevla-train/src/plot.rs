@@ -6,6 +6,7 @@ use crate::{Result, TrainError};
 use bridgevla_geom::{Heatmap, PixelCoord, ViewImage};
 use image::{Rgb, RgbImage};
 use plotters::coord::Shift;
+use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -88,58 +89,107 @@ fn frame<'a, 'b>(
     Ok(builder)
 }
 
-/// The legend's line for a series drawn in `colour`.
-fn legend_line(colour: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
-    move |(x, y)| PathElement::new([(x, y), (x + 24, y)], colour.stroke_width(3))
+/// One line of a chart: its legend's name, its colour, its points.
+struct Curve<'a> {
+    name: &'a str,
+    colour: [u8; 3],
+    points: Vec<(f32, f32)>,
 }
 
-/// Curves of `series` (name, colour, values per step) on a log scale, steps on the x
-/// axis, and a legend naming each curve. Values that are not positive are left out.
-pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<()> {
-    let shown = |v: &f32| v.is_finite() && *v > 0.0;
-    let (lo, hi) = series
-        .iter()
-        .flat_map(|s| s.2.iter().copied())
-        .filter(shown)
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-    let (lo, hi) = match (lo.is_finite(), lo < hi) {
-        (true, true) => (lo, hi),
-        (true, false) => (lo / 2.0, lo * 2.0),
-        (false, _) => (0.1, 1.0),
-    };
-    let last = series.iter().map(|s| s.2.len()).max().unwrap_or(0).max(2) - 1;
+/// How a chart's y axis reads.
+struct YAxis<'a, R> {
+    range: R,
+    name: &'a str,
+    label: &'a dyn Fn(&f32) -> String,
+}
+
+/// `curves` against training steps `0..=last`: `title` above, `y` up the side, the
+/// legend at `legend`; points are marked with dots of `dots` px (0: none).
+fn chart<R>(
+    path: &Path,
+    title: &str,
+    last: f32,
+    y: YAxis<R>,
+    legend: SeriesLabelPosition,
+    curves: &[Curve],
+    dots: u32,
+) -> Result<()>
+where
+    R: AsRangedCoord<Value = f32>,
+    R::CoordDescType: ValueFormatter<f32>,
+{
     let mut img = RgbImage::new(WIDTH, HEIGHT);
     draw_on(&mut img, path, |root| {
-        let mut chart = frame(root, "training loss")?
-            .build_cartesian_2d(0f32..last as f32, (lo..hi).log_scale())?;
+        let mut chart = frame(root, title)?.build_cartesian_2d(0f32..last, y.range)?;
         chart
             .configure_mesh()
             .x_desc("steps")
-            .y_desc("loss (log)")
+            .y_desc(y.name)
             .x_label_formatter(&|v| compact(*v))
-            .y_label_formatter(&|v| compact(*v))
+            .y_label_formatter(y.label)
             .label_style(font(14, BLACK))
             .axis_desc_style(font(16, BLACK))
             .draw()?;
-        for (name, colour, values) in series {
-            let points = values.iter().enumerate().filter(|(_, v)| shown(v));
-            let line = points.map(|(i, &v)| (i as f32, v));
+        for curve in curves {
+            let colour = rgb(curve.colour);
+            let line = LineSeries::new(curve.points.iter().copied(), colour.stroke_width(2));
             chart
-                .draw_series(LineSeries::new(line, rgb(*colour).stroke_width(2)))?
-                .label(*name)
-                .legend(legend_line(rgb(*colour)));
+                .draw_series(line.point_size(dots))?
+                .label(curve.name)
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 24, y)], colour.stroke_width(3))
+                });
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
+            .position(legend)
             .label_font(font(14, BLACK))
             .background_style(WHITE.mix(0.9))
             .border_style(BLACK)
             .draw()
     })?;
     save(path, &img)
+}
+
+/// Curves of `series` (name, colour, values per step) on a log scale, steps on the x
+/// axis, and a legend naming each curve. Values that are not positive are left out.
+pub fn loss_curves(path: &Path, series: &[(&str, [u8; 3], Vec<f32>)]) -> Result<()> {
+    let shown = |v: &f32| v.is_finite() && *v > 0.0;
+    let curves: Vec<Curve> = series
+        .iter()
+        .map(|(name, colour, values)| Curve {
+            name,
+            colour: *colour,
+            points: (values.iter().enumerate())
+                .filter(|(_, v)| shown(v))
+                .map(|(i, &v)| (i as f32, v))
+                .collect(),
+        })
+        .collect();
+    let values = curves.iter().flat_map(|c| c.points.iter().map(|p| p.1));
+    let (lo, hi) = values.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let (lo, hi) = match (lo.is_finite(), lo < hi) {
+        (true, true) => (lo, hi),
+        (true, false) => (lo / 2.0, lo * 2.0),
+        (false, _) => (0.1, 1.0),
+    };
+    let last = series.iter().map(|s| s.2.len()).max().unwrap_or(0).max(2) - 1;
+    let y = YAxis {
+        range: (lo..hi).log_scale(),
+        name: "loss (log)",
+        label: &|v| compact(*v),
+    };
+    chart(
+        path,
+        "training loss",
+        last as f32,
+        y,
+        SeriesLabelPosition::UpperRight,
+        &curves,
+        0,
+    )
 }
 
 /// Success rates (0..1, drawn in %) against training steps, one line per series, under
@@ -151,36 +201,30 @@ pub fn success_curve(
     series: &[(String, [u8; 3], Vec<f32>)],
 ) -> Result<()> {
     let last = steps.iter().copied().fold(0f32, f32::max).max(1.0);
-    let mut img = RgbImage::new(WIDTH, HEIGHT);
-    draw_on(&mut img, path, |root| {
-        let mut chart = frame(root, title)?.build_cartesian_2d(0f32..last, 0f32..100f32)?;
-        chart
-            .configure_mesh()
-            .x_desc("steps")
-            .y_desc("success")
-            .x_label_formatter(&|v| compact(*v))
-            .y_label_formatter(&|v| format!("{v:.0}%"))
-            .label_style(font(14, BLACK))
-            .axis_desc_style(font(16, BLACK))
-            .draw()?;
-        for (name, colour, values) in series {
-            let points = steps.iter().zip(values);
-            let line = points.map(|(&s, &v)| (s, 100.0 * v.clamp(0.0, 1.0)));
-            let style = rgb(*colour).stroke_width(2);
-            chart
-                .draw_series(LineSeries::new(line, style).point_size(4))?
-                .label(name.as_str())
-                .legend(legend_line(rgb(*colour)));
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .label_font(font(14, BLACK))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .draw()
-    })?;
-    save(path, &img)
+    let curves: Vec<Curve> = series
+        .iter()
+        .map(|(name, colour, values)| Curve {
+            name,
+            colour: *colour,
+            points: (steps.iter().zip(values))
+                .map(|(&s, &v)| (s, 100.0 * v.clamp(0.0, 1.0)))
+                .collect(),
+        })
+        .collect();
+    let y = YAxis {
+        range: 0f32..100f32,
+        name: "success",
+        label: &|v| format!("{v:.0}%"),
+    };
+    chart(
+        path,
+        title,
+        last,
+        y,
+        SeriesLabelPosition::LowerRight,
+        &curves,
+        4,
+    )
 }
 
 /// One row of [`views_with_heatmaps`]: a pass's three views, its predicted maps, and
