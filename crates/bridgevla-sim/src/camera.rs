@@ -19,9 +19,30 @@ pub const CAMERA_NAMES: [&str; 4] = ["front", "left_shoulder", "right_shoulder",
 pub const NEAR: f32 = 0.01;
 pub const FAR: f32 = 4.5;
 
-const AMBIENT: f32 = 0.45;
-const DIFFUSE: f32 = 0.55;
-const SKY: [u8; 3] = [0, 0, 0];
+/// How the scene is lit: one directional light plus an ambient term, both of `colour`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lighting {
+    /// Unit direction towards the light.
+    pub direction: Vec3,
+    /// RGB gain of the light (1 = white).
+    pub colour: Vec3,
+    pub ambient: f32,
+    pub diffuse: f32,
+    /// What a ray that hits nothing sees.
+    pub sky: [u8; 3],
+}
+
+impl Default for Lighting {
+    fn default() -> Self {
+        Self {
+            direction: Vec3::new(0.4, 0.3, 1.0).normalize(),
+            colour: Vec3::ONE,
+            ambient: 0.45,
+            diffuse: 0.55,
+            sky: [0, 0, 0],
+        }
+    }
+}
 
 /// Where a camera is mounted.
 #[derive(Debug, Clone, Copy)]
@@ -37,7 +58,7 @@ enum Mount {
 pub struct CameraRig {
     pub size: usize,
     mounts: Vec<(&'static str, Mount, f32)>,
-    light: Vec3,
+    pub lighting: Lighting,
 }
 
 impl CameraRig {
@@ -77,8 +98,22 @@ impl CameraRig {
                 ),
                 ("wrist", Mount::Wrist(wrist), 70.0),
             ],
-            light: Vec3::new(0.4, 0.3, 1.0).normalize(),
+            lighting: Lighting::default(),
         })
+    }
+
+    /// Moves every fixed camera by `offset(name)`, a pose composed onto its own
+    /// (the wrist camera stays on the gripper).
+    pub fn move_fixed(&mut self, mut offset: impl FnMut(&str) -> Pose) {
+        for (name, mount, _) in &mut self.mounts {
+            if let Mount::World(pose) = mount {
+                let delta = offset(name);
+                *pose = Pose::new(
+                    delta.rotation * pose.rotation,
+                    pose.translation + delta.translation,
+                );
+            }
+        }
     }
 
     /// The calibrated cameras for the gripper at `gripper_pose`.
@@ -194,7 +229,8 @@ impl CameraRig {
         hits: &[Option<(ColliderHandle, Vec3)>],
     ) -> CameraFrame {
         let n = camera.width * camera.height;
-        let mut rgb = vec![SKY; n];
+        let light = &self.lighting;
+        let mut rgb = vec![light.sky; n];
         let mut depth = vec![FAR; n];
         let mut mask = vec![0u32; n];
         let axis = camera.extrinsics.transform_vector(Vec3::Z);
@@ -207,8 +243,17 @@ impl CameraRig {
                 continue;
             }
             let data = scene.world.colliders[handle].user_data;
-            let shade = AMBIENT + DIFFUSE * normal.dot(self.light).max(0.0);
-            rgb[i] = collider_colour(data).map(|c| (f32::from(c) * shade).round().min(255.0) as u8);
+            let lambert = light.ambient + light.diffuse * normal.dot(light.direction).max(0.0);
+            let object = &scene.objects[collider_object_id(data) as usize - 1];
+            let pattern = object.texture.map_or(1.0, |t| {
+                let hit = camera.extrinsics.translation + rays[i] * best[i];
+                let body = scene.world.bodies[object.body].position();
+                t.brightness(body.inverse_transform_point(hit))
+            });
+            let gain = light.colour * (lambert * pattern);
+            let colour = collider_colour(data);
+            rgb[i] =
+                std::array::from_fn(|k| (f32::from(colour[k]) * gain[k]).round().min(255.0) as u8);
             depth[i] = z;
             mask[i] = collider_object_id(data);
         }

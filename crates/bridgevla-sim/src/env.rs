@@ -4,6 +4,7 @@
 use crate::camera::{CAMERA_NAMES, CameraRig};
 use crate::gripper::{Gripper, top_down};
 use crate::motion::{Action, FrameInfo, execute};
+use crate::perturb::{self, Perturbation, Target};
 use crate::scene::Scene;
 use crate::tasks::{self, Task, TaskInstance};
 use crate::{Result, SimError};
@@ -20,6 +21,8 @@ pub fn home_pose() -> Pose {
 
 /// The reference's evaluation limit: at most 25 keyframe actions per episode.
 pub const MAX_ACTIONS: usize = 25;
+/// Mixed into an episode's seed for its perturbations' random stream.
+const PERTURBATION_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
 /// Physics steps to let the scene come to rest after a reset.
 const SETTLE_STEPS: usize = 200;
 
@@ -59,6 +62,18 @@ impl Env {
     /// Builds `task`'s `variation` with object placement drawn from `seed`, and lets the
     /// scene settle.
     pub fn new(task: &str, variation: usize, seed: u64, camera_size: usize) -> Result<Self> {
+        Self::perturbed(task, variation, seed, camera_size, &Perturbation::None)
+    }
+
+    /// [`Env::new`] under `perturbation`, drawn from its own stream of `seed` (the
+    /// placement is [`Env::new`]'s).
+    pub fn perturbed(
+        task: &str,
+        variation: usize,
+        seed: u64,
+        camera_size: usize,
+        perturbation: &Perturbation,
+    ) -> Result<Self> {
         let task = tasks::by_name(task)?;
         if variation >= task.variations() {
             return Err(SimError::Config(format!(
@@ -67,10 +82,23 @@ impl Env {
                 task.variations()
             )));
         }
-        let rig = CameraRig::rlbench(camera_size)?;
+        let mut rig = CameraRig::rlbench(camera_size)?;
         let mut scene = Scene::new();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let instance = task.build(&mut scene, variation, &mut rng)?;
+        if *perturbation != Perturbation::None {
+            let roles = task.roles(&scene, variation)?;
+            let instruction = task.instructions(variation).join(" ");
+            let mut target = Target {
+                scene: &mut scene,
+                rig: &mut rig,
+                roles: &roles,
+                expert: &instance.expert,
+                instruction: &instruction,
+            };
+            let mut stream = ChaCha8Rng::seed_from_u64(seed ^ PERTURBATION_STREAM);
+            perturb::apply(perturbation, &mut target, &mut stream)?;
+        }
         let gripper = Gripper::spawn(&mut scene, home_pose());
         scene.settle(SETTLE_STEPS);
         let mut env = Self {

@@ -14,8 +14,10 @@ mod error;
 pub mod gripper;
 pub mod grounding;
 pub mod motion;
+pub mod perturb;
 pub mod scene;
 pub mod tasks;
+pub mod texture;
 
 pub use camera::{CAMERA_NAMES, CameraRig};
 pub use env::{Demo, Env, Observation, StepOutcome, record_expert};

@@ -127,6 +127,8 @@ pub struct Object {
     pub colliders: Vec<ColliderHandle>,
     /// The mask value cameras write for this object (1-based).
     pub id: u32,
+    /// A pattern over its colour ([`crate::perturb`]'s texture factors).
+    pub texture: Option<crate::texture::Texture>,
 }
 
 /// The object id stored in a collider's `user_data`.
@@ -252,8 +254,103 @@ impl Scene {
             body,
             colliders,
             id,
+            texture: None,
         });
         self.objects.len() - 1
+    }
+
+    /// Gives every part of object `index` the colour `recolour` makes of its own.
+    pub fn recolour(&mut self, index: usize, recolour: impl Fn(Rgb) -> Rgb) {
+        let object = &self.objects[index];
+        for &c in &object.colliders {
+            let collider = &mut self.world.colliders[c];
+            let old = collider_colour(collider.user_data).map(|v| f32::from(v) / 255.0);
+            collider.user_data = pack_user_data(object.id, recolour(old));
+        }
+    }
+
+    /// A dynamic copy of object `source` (its shapes, at its pose) in one `colour`,
+    /// called `name`; returns its index.
+    pub fn add_copy(&mut self, source: usize, name: &str, colour: Rgb) -> usize {
+        let pose = self.pose(source);
+        let shapes: Vec<_> = self.objects[source]
+            .colliders
+            .iter()
+            .map(|&c| {
+                let collider = &self.world.colliders[c];
+                let local = collider.position_wrt_parent().copied();
+                (collider.shared_shape().clone(), local, collider.is_sensor())
+            })
+            .collect();
+        let body = self.world.insert_body(
+            RigidBodyBuilder::dynamic()
+                .can_sleep(false)
+                .linear_damping(0.5)
+                .angular_damping(1.0)
+                .pose(to_rapier(&pose)),
+        );
+        let id = self.objects.len() as u32 + 1;
+        let colliders = shapes
+            .into_iter()
+            .map(|(shape, local, sensor)| {
+                let collider = ColliderBuilder::new(shape)
+                    .position(local.unwrap_or(rapier3d::math::Pose::IDENTITY))
+                    .density(400.0)
+                    .friction(0.9)
+                    .user_data(pack_user_data(id, colour))
+                    .sensor(sensor)
+                    .build();
+                self.world.insert_collider(collider, Some(body))
+            })
+            .collect();
+        self.objects.push(Object {
+            name: name.to_string(),
+            body,
+            colliders,
+            id,
+            texture: None,
+        });
+        self.objects.len() - 1
+    }
+
+    /// A dynamic cube of half side `half` and `colour` called `name`, resting on the
+    /// table at its centre; returns its index.
+    pub fn add_block(&mut self, name: &str, half: f32, colour: Rgb) -> usize {
+        let at = Vec3::new(0.25, 0.0, TABLE_TOP + half);
+        let part = Part::cuboid(Vec3::splat(half), Vec3::ZERO, colour);
+        self.add_object(name, BodyKind::Dynamic, Pose::from_translation(at), &[part])
+    }
+
+    /// Removes the object added last (with its body and colliders).
+    pub fn remove_last(&mut self) {
+        if let Some(object) = self.objects.pop() {
+            self.world.remove_body(object.body);
+        }
+    }
+
+    /// The world-frame bounding box `(min, max)` of object `index`'s parts.
+    pub fn bounds(&self, index: usize) -> (Vec3, Vec3) {
+        let mut lo = Vec3::splat(f32::INFINITY);
+        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        for &c in &self.objects[index].colliders {
+            let aabb = self.world.colliders[c].compute_aabb();
+            lo = lo.min(aabb.mins);
+            hi = hi.max(aabb.maxs);
+        }
+        (lo, hi)
+    }
+
+    /// Moves object `index` to `pose` (at rest).
+    pub fn set_pose(&mut self, index: usize, pose: Pose) {
+        let body = &mut self.world.bodies[self.objects[index].body];
+        body.set_position(to_rapier(&pose), true);
+        body.set_linvel(Vec3::ZERO, true);
+        body.set_angvel(Vec3::ZERO, true);
+    }
+
+    /// The objects other than the floor and the table (what a task adds).
+    pub fn task_objects(&self) -> std::ops::Range<usize> {
+        2.min(self.objects.len())..self.objects.len()
     }
 
     /// The index of the object called `name`.

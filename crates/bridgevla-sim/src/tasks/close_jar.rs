@@ -23,6 +23,8 @@ const INFO: TaskInfo = TaskInfo {
         "put the lid on the {colour} jar",
         "cover the {colour} jar with the lid",
     ],
+    manipulated: &["lid"],
+    receiving: &["{colour}_jar"],
 };
 
 impl Task for CloseJar {

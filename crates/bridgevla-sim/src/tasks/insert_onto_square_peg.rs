@@ -27,6 +27,8 @@ const INFO: TaskInfo = TaskInfo {
         "slide the ring onto the {colour} colored spoke",
         "place the ring onto the {colour} peg",
     ],
+    manipulated: &["ring"],
+    receiving: &["pegs"],
 };
 
 impl Task for InsertOntoSquarePeg {

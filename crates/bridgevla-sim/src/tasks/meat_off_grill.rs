@@ -24,6 +24,8 @@ const INFO: TaskInfo = TaskInfo {
         "pick the {meat} up from the grill and put it on the plate",
         "remove the {meat} from the grill",
     ],
+    manipulated: &["{meat}"],
+    receiving: &["plate"],
 };
 
 impl Task for MeatOffGrill {

@@ -43,6 +43,19 @@ pub struct TaskInfo {
     /// The instruction templates: each `{key}` takes the variation's word for `key`
     /// ([`Task::words`]).
     pub phrasings: &'static [&'static str],
+    /// The objects the task moves, and those it moves them onto or into, by name
+    /// (templates with the phrasings' `{key}`s): what the perturbations of objects
+    /// apply to ([`Task::roles`]).
+    pub manipulated: &'static [&'static str],
+    pub receiving: &'static [&'static str],
+}
+
+/// A built episode's objects by role ([`TaskInfo::manipulated`], [`TaskInfo::receiving`]),
+/// as indices into [`Scene::objects`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Roles {
+    pub manipulated: Vec<usize>,
+    pub receiving: Vec<usize>,
 }
 
 /// A benchmark task.
@@ -67,15 +80,32 @@ pub trait Task: Send + Sync {
         self.info().variations
     }
 
+    /// `template` with `variation`'s words in its `{key}`s.
+    fn fill(&self, template: &str, variation: usize) -> String {
+        let words = self.words(variation);
+        words.iter().fold(template.to_string(), |s, (key, word)| {
+            s.replace(&format!("{{{key}}}"), word)
+        })
+    }
+
     /// The instruction phrasings of `variation`.
     fn instructions(&self, variation: usize) -> Vec<String> {
-        let words = self.words(variation);
-        let fill = |template: &str| {
-            words.iter().fold(template.to_string(), |s, (key, word)| {
-                s.replace(&format!("{{{key}}}"), word)
-            })
+        let phrasings = self.info().phrasings.iter();
+        phrasings.map(|t| self.fill(t, variation)).collect()
+    }
+
+    /// The objects of a scene built for `variation`, by role.
+    fn roles(&self, scene: &Scene, variation: usize) -> Result<Roles> {
+        let find = |names: &[&str]| -> Result<Vec<usize>> {
+            names
+                .iter()
+                .map(|n| scene.find(&self.fill(n, variation)))
+                .collect()
         };
-        self.info().phrasings.iter().map(|t| fill(t)).collect()
+        Ok(Roles {
+            manipulated: find(self.info().manipulated)?,
+            receiving: find(self.info().receiving)?,
+        })
     }
 }
 
@@ -232,6 +262,19 @@ mod tests {
             err.contains("fold_laundry") && err.contains("open_drawer"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn every_variation_names_the_objects_of_its_roles() {
+        for task in all() {
+            for v in 0..task.variations() {
+                let mut scene = Scene::new();
+                let mut rng = rand::SeedableRng::seed_from_u64(v as u64);
+                task.build(&mut scene, v, &mut rng).unwrap();
+                let roles = task.roles(&scene, v).unwrap();
+                assert!(!roles.manipulated.is_empty(), "{} v{v}", task.name());
+            }
+        }
     }
 
     #[test]

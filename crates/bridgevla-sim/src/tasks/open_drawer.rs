@@ -17,6 +17,8 @@ const INFO: TaskInfo = TaskInfo {
         "grip the {drawer} handle and pull the {drawer} drawer open",
         "slide the {drawer} drawer open",
     ],
+    manipulated: &["{drawer}_drawer"],
+    receiving: &[],
 };
 
 impl Task for OpenDrawer {

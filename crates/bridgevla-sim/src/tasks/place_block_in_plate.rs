@@ -36,6 +36,8 @@ const INFO: TaskInfo = TaskInfo {
         "put the {block} block on the {plate} plate",
         "move the {block} cube onto the {plate} plate",
     ],
+    manipulated: &["{block}_block"],
+    receiving: &["{plate}_plate"],
 };
 
 impl Task for PlaceBlockInPlate {

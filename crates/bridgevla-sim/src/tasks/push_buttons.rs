@@ -28,6 +28,8 @@ const INFO: TaskInfo = TaskInfo {
         "press the {colour} button",
         "press down the {colour} button",
     ],
+    manipulated: &["{colour}_button"],
+    receiving: &[],
 };
 
 impl Task for PushButtons {

@@ -34,6 +34,8 @@ const INFO: TaskInfo = TaskInfo {
         "pick up the {item} and place it in the cupboard",
         "move the {item} to the bottom shelf",
     ],
+    manipulated: &["{item}"],
+    receiving: &["cupboard"],
 };
 
 impl Task for PutGroceriesInCupboard {

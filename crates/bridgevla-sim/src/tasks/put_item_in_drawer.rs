@@ -30,6 +30,8 @@ const INFO: TaskInfo = TaskInfo {
         "open the {drawer} drawer and put the {item} inside",
         "put the {item} in the {level} drawer",
     ],
+    manipulated: &["{item}"],
+    receiving: &["{drawer}_drawer"],
 };
 
 impl Task for PutItemInDrawer {

@@ -27,6 +27,8 @@ const INFO: TaskInfo = TaskInfo {
         "pick up the stick and drag the cube to the {colour} square",
         "drag the block towards the {colour} square on the table",
     ],
+    manipulated: &["stick"],
+    receiving: &["{colour}_target"],
 };
 
 impl Task for ReachAndDrag {

@@ -26,6 +26,8 @@ const INFO: TaskInfo = TaskInfo {
         "push the block onto the {colour} square",
         "slide the cube until it is on the {colour} target",
     ],
+    manipulated: &["block"],
+    receiving: &["{colour}_target"],
 };
 
 impl Task for SlideBlockToColorTarget {

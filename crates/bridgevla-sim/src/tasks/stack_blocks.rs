@@ -26,6 +26,8 @@ const INFO: TaskInfo = TaskInfo {
         "put the {colour} block on top of the green block",
         "place the {colour} cube onto the green cube",
     ],
+    manipulated: &["{colour}_block"],
+    receiving: &["green_block"],
 };
 
 impl Task for StackBlocks {

@@ -26,6 +26,8 @@ const INFO: TaskInfo = TaskInfo {
         "rotate the {side} tap",
         "grasp the {side} tap and turn it",
     ],
+    manipulated: &["{side}_tap"],
+    receiving: &[],
 };
 
 impl Task for TurnTap {
