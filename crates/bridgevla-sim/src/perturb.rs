@@ -151,11 +151,16 @@ fn named_colours(instruction: &str) -> Vec<Rgb> {
         .collect()
 }
 
-/// Whether object `index` is named by its colour in the instruction (`red_button`).
+/// Whether a part of object `index` has a colour the instruction names (the red
+/// button, or the red spoke among the pegs): recolouring it would change the task.
 fn colour_named(scene: &Scene, index: usize, instruction: &str) -> bool {
-    let name = &scene.objects[index].name;
-    let first = name.split('_').next().unwrap_or_default();
-    COLOURS.iter().any(|(c, _)| *c == first) && instruction.split_whitespace().any(|w| w == first)
+    let named = named_colours(instruction);
+    scene.objects[index].colliders.iter().any(|&c| {
+        let colour = crate::scene::collider_colour(scene.world.colliders[c].user_data);
+        named
+            .iter()
+            .any(|n| (0..3).all(|k| (f32::from(colour[k]) / 255.0 - n[k]).abs() < 0.01))
+    })
 }
 
 /// The objects of a role that a colour factor may recolour.
@@ -362,12 +367,34 @@ fn extent(scene: &Scene, index: usize) -> Vec3 {
     hi - lo
 }
 
+/// The horizontal distance from `spot` to the expert's path: the segments between its
+/// keyframes (what the gripper, and a tool it holds, sweeps).
+fn path_distance(expert: &[Action], spot: Vec3) -> f32 {
+    let p = spot.truncate();
+    let points: Vec<glam::Vec2> = expert
+        .iter()
+        .map(|a| a.pose.translation.truncate())
+        .collect();
+    let segment = |a: glam::Vec2, b: glam::Vec2| {
+        let ab = b - a;
+        let t = ((p - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
+        (a + ab * t - p).length()
+    };
+    let single = points.iter().map(|&a| segment(a, a));
+    let pairs = points.windows(2).map(|w| segment(w[0], w[1]));
+    single.chain(pairs).fold(f32::INFINITY, f32::min)
+}
+
 /// Moves object `index` (just added) onto a table spot clear of every other task object
 /// and of the expert's keyframes; false when none is found.
 fn place_clear(t: &mut Target, index: usize, rng: &mut ChaCha8Rng) -> bool {
     let (lo, hi) = t.scene.bounds(index);
     let at = t.scene.pose(index).translation;
     let radius = ((hi - lo).truncate() / 2.0).length();
+    // What the gripper carries along its path sweeps that far beside it.
+    let held = (t.roles.manipulated.iter())
+        .map(|&i| extent(t.scene, i).truncate().length())
+        .fold(0f32, f32::max);
     let lift = at.z - lo.z;
     let others: Vec<(Vec3, Vec3)> = t
         .scene
@@ -388,10 +415,7 @@ fn place_clear(t: &mut Target, index: usize, rng: &mut ChaCha8Rng) -> bool {
                 || spot.y < a.y - margin
                 || spot.y > b.y + margin
         });
-        let clear_of_expert = t
-            .expert
-            .iter()
-            .all(|a| (a.pose.translation - spot).truncate().length() > radius + 0.12);
+        let clear_of_expert = path_distance(t.expert, spot) > radius + held + 0.12;
         if clear_of_objects && clear_of_expert {
             let rotation = t.scene.pose(index).rotation;
             t.scene.set_pose(index, Pose::new(rotation, spot));

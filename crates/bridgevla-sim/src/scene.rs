@@ -269,10 +269,11 @@ impl Scene {
         }
     }
 
-    /// A dynamic copy of object `source` (its shapes, at its pose) in one `colour`,
-    /// called `name`; returns its index.
+    /// A copy of object `source` (its shapes, at its pose; fixed if it is, else
+    /// dynamic) in one `colour`, called `name`; returns its index.
     pub fn add_copy(&mut self, source: usize, name: &str, colour: Rgb) -> usize {
         let pose = self.pose(source);
+        let fixed = self.world.bodies[self.objects[source].body].is_fixed();
         let shapes: Vec<_> = self.objects[source]
             .colliders
             .iter()
@@ -282,13 +283,14 @@ impl Scene {
                 (collider.shared_shape().clone(), local, collider.is_sensor())
             })
             .collect();
-        let body = self.world.insert_body(
-            RigidBodyBuilder::dynamic()
+        let builder = match fixed {
+            true => RigidBodyBuilder::fixed(),
+            false => RigidBodyBuilder::dynamic()
                 .can_sleep(false)
                 .linear_damping(0.5)
-                .angular_damping(1.0)
-                .pose(to_rapier(&pose)),
-        );
+                .angular_damping(1.0),
+        };
+        let body = self.world.insert_body(builder.pose(to_rapier(&pose)));
         let id = self.objects.len() as u32 + 1;
         let colliders = shapes
             .into_iter()
@@ -328,12 +330,20 @@ impl Scene {
         }
     }
 
-    /// The world-frame bounding box `(min, max)` of object `index`'s parts.
+    /// The world-frame bounding box `(min, max)` of object `index`'s parts, where its
+    /// body is now (also before the next step moves the colliders along).
     pub fn bounds(&self, index: usize) -> (Vec3, Vec3) {
         let mut lo = Vec3::splat(f32::INFINITY);
         let mut hi = Vec3::splat(f32::NEG_INFINITY);
-        for &c in &self.objects[index].colliders {
-            let aabb = self.world.colliders[c].compute_aabb();
+        let object = &self.objects[index];
+        let body = *self.world.bodies[object.body].position();
+        for &c in &object.colliders {
+            let collider = &self.world.colliders[c];
+            let local = collider
+                .position_wrt_parent()
+                .copied()
+                .unwrap_or(rapier3d::math::Pose::IDENTITY);
+            let aabb = collider.shape().compute_aabb(&(body * local));
             lo = lo.min(aabb.mins);
             hi = hi.max(aabb.maxs);
         }

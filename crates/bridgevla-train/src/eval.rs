@@ -7,6 +7,7 @@ use crate::{Result, TrainError};
 use bridgevla_geom::{PointCloud, World, WorldPoint, Zoom, limits};
 use bridgevla_policy::{Policy, Prediction};
 use bridgevla_sim::env::MAX_ACTIONS;
+use bridgevla_sim::perturb::Perturbation;
 use bridgevla_sim::{Action, Env, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -77,16 +78,39 @@ pub struct FirstPrediction {
     pub target: Option<WorldPoint>,
 }
 
+/// Which episodes an evaluation runs: per task, `episodes` for each of `seeds` seeds,
+/// with cameras of `camera_size` px, under `perturbation`.
+#[derive(Debug, Clone)]
+pub struct Protocol {
+    pub episodes: usize,
+    pub seeds: usize,
+    pub camera_size: usize,
+    pub perturbation: Perturbation,
+}
+
+impl Protocol {
+    /// Unperturbed episodes.
+    pub fn new(episodes: usize, seeds: usize, camera_size: usize) -> Self {
+        Self {
+            episodes,
+            seeds,
+            camera_size,
+            perturbation: Perturbation::None,
+        }
+    }
+}
+
 /// One episode; `first_prediction` receives the model's first prediction (for pictures).
 pub fn run_episode(
     agent: &Agent,
     task: &dyn Task,
     variation: usize,
     sim_seed: u64,
-    camera_size: usize,
+    protocol: &Protocol,
     first_prediction: Option<&mut Option<FirstPrediction>>,
 ) -> Result<bool> {
-    let mut env = Env::new(task.name(), variation, sim_seed, camera_size)?;
+    let (size, perturbation) = (protocol.camera_size, &protocol.perturbation);
+    let mut env = Env::perturbed(task.name(), variation, sim_seed, size, perturbation)?;
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
     let expert = env.expert_actions().to_vec();
     let mut rng = ChaCha8Rng::seed_from_u64(sim_seed ^ 0x5eed);
@@ -169,13 +193,12 @@ fn check_counts(episodes: usize, seeds: usize, camera_size: usize) -> Result<()>
 pub fn evaluate(
     agent: &Agent,
     tasks: &[&'static dyn Task],
-    episodes: usize,
-    seeds: usize,
-    camera_size: usize,
+    protocol: &Protocol,
     pictures: Option<&Path>,
     progress: &(dyn Fn() + Sync),
 ) -> Result<EvalReport> {
-    check_counts(episodes, seeds, camera_size)?;
+    let (episodes, seeds) = (protocol.episodes, protocol.seeds);
+    check_counts(episodes, seeds, protocol.camera_size)?;
     // Episodes are numbered, not listed: nothing is built per episode before it runs.
     let total = tasks.len() * seeds * episodes;
     let wins = (0..total)
@@ -187,7 +210,7 @@ pub fn evaluate(
             let mut first = None;
             let want_picture = pictures.is_some() && s == 0 && e == 0;
             let slot = if want_picture { Some(&mut first) } else { None };
-            let ok = run_episode(agent, task, variation, eval_seed(s, e), camera_size, slot)?;
+            let ok = run_episode(agent, task, variation, eval_seed(s, e), protocol, slot)?;
             if let (Some(dir), Some(first), Agent::Model(policy)) = (pictures, first, agent) {
                 let path = dir.join(format!("{}.png", task.name()));
                 picture(&path, task.name(), policy, &first)?;

@@ -23,6 +23,7 @@ pub mod optim;
 pub mod plot;
 pub mod run;
 pub mod samples;
+pub mod suite;
 pub mod train;
 pub mod validate;
 

@@ -227,6 +227,58 @@ pub fn success_curve(
     )
 }
 
+/// Success as a colour: red at 0, yellow at 0.5, green at 1.
+fn success_colour(v: f64) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let (r, g) = match v < 0.5 {
+        true => (1.0, 2.0 * v),
+        false => (2.0 - 2.0 * v, 1.0),
+    };
+    RGBColor((60.0 + 180.0 * r) as u8, (60.0 + 160.0 * g) as u8, 70)
+}
+
+/// A table of success rates: one row per `rows` entry (its name and one cell per
+/// column, `None` where the column does not apply), the `columns` named above it, each
+/// cell coloured by its value and labelled in %.
+pub fn heat_table(
+    path: &Path,
+    title: &str,
+    columns: &[String],
+    rows: &[(String, Vec<Option<f64>>)],
+) -> Result<()> {
+    const CELL: (u32, u32) = (64, 26);
+    const NAMES: u32 = 240;
+    const HEADER: u32 = 170;
+    let width = NAMES + CELL.0 * columns.len() as u32 + 10;
+    let height = 40 + HEADER + CELL.1 * rows.len() as u32 + 10;
+    let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
+    draw_on(&mut img, path, |root| {
+        root.draw_text(title, &font(20, BLACK), (10, 8))?;
+        let top = 40 + HEADER as i32;
+        for (c, name) in columns.iter().enumerate() {
+            let x = (NAMES + CELL.0 * c as u32 + CELL.0 / 2 - 7) as i32;
+            let style = font(14, BLACK).transform(FontTransform::Rotate270);
+            root.draw_text(name, &style, (x, top - 6))?;
+        }
+        for (r, (name, cells)) in rows.iter().enumerate() {
+            let y = top + (CELL.1 * r as u32) as i32;
+            root.draw_text(name, &font(14, BLACK), (10, y + 6))?;
+            for (c, cell) in cells.iter().enumerate() {
+                let x = (NAMES + CELL.0 * c as u32) as i32;
+                let corners = [(x, y), (x + CELL.0 as i32 - 2, y + CELL.1 as i32 - 2)];
+                let (fill, label) = match cell {
+                    Some(v) => (success_colour(*v), format!("{:.0}%", 100.0 * v)),
+                    None => (RGBColor(225, 225, 225), "n/a".to_string()),
+                };
+                root.draw(&Rectangle::new(corners, fill.filled()))?;
+                root.draw_text(&label, &font(14, BLACK), (x + 14, y + 5))?;
+            }
+        }
+        Ok(())
+    })?;
+    save(path, &img)
+}
+
 /// One row of [`views_with_heatmaps`]: a pass's three views, its predicted maps, and
 /// in each view the predicted point and (where known) the target.
 pub struct PassPanels<'a> {

@@ -304,8 +304,13 @@ fn evaluate_now(
     let point = match cfg.stage {
         Stage::Actions => {
             let agent = crate::eval::Agent::Model(&policy);
-            let report =
-                crate::eval::evaluate(&agent, tasks, cfg.eval_episodes, 1, 128, None, &|| {})?;
+            let report = crate::eval::evaluate(
+                &agent,
+                tasks,
+                &crate::eval::Protocol::new(cfg.eval_episodes, 1, 128),
+                None,
+                &|| {},
+            )?;
             SuccessPoint {
                 step: state.step,
                 tasks: report

@@ -5,7 +5,7 @@ use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::{GenSettings, generate};
 use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
-use bridgevla_train::eval::{Agent, evaluate};
+use bridgevla_train::eval::{Agent, Protocol, evaluate};
 use bridgevla_train::optim::learning_rate;
 use bridgevla_train::train::{
     Learner, Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes,
@@ -140,9 +140,7 @@ fn train_checkpoint_resume_evaluate() {
     let report = evaluate(
         &Agent::Model(&policy),
         &list[..1],
-        1,
-        1,
-        32,
+        &Protocol::new(1, 1, 32),
         Some(&pictures),
         &|| {},
     )
@@ -152,9 +150,16 @@ fn train_checkpoint_resume_evaluate() {
     assert!((0.0..=1.0).contains(&r.success_mean));
     assert!(pictures.join("push_buttons.png").is_file());
     // Reference points: the expert succeeds, doing nothing does not.
-    let expert = evaluate(&Agent::Expert, &list, 2, 1, 16, None, &|| {}).unwrap();
+    let expert = evaluate(
+        &Agent::Expert,
+        &list,
+        &Protocol::new(2, 1, 16),
+        None,
+        &|| {},
+    )
+    .unwrap();
     assert_eq!(expert.mean, 1.0);
-    let noop = evaluate(&Agent::Noop, &list, 2, 1, 16, None, &|| {}).unwrap();
+    let noop = evaluate(&Agent::Noop, &list, &Protocol::new(2, 1, 16), None, &|| {}).unwrap();
     assert_eq!(noop.mean, 0.0);
     for dir in [data, whole, part, pictures] {
         std::fs::remove_dir_all(dir).ok();
@@ -207,7 +212,14 @@ fn regression_ablation_trains_and_acts() {
         policy.model.config().bridgevla.translation,
         TranslationHead::Regression
     );
-    let report = evaluate(&Agent::Model(&policy), &list, 1, 1, 32, None, &|| {}).unwrap();
+    let report = evaluate(
+        &Agent::Model(&policy),
+        &list,
+        &Protocol::new(1, 1, 32),
+        None,
+        &|| {},
+    )
+    .unwrap();
     assert_eq!(report.tasks["push_buttons"].episodes, 1);
     for dir in [pre, data, run] {
         std::fs::remove_dir_all(dir).ok();

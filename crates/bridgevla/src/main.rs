@@ -8,6 +8,7 @@ mod model_cmds;
 mod render;
 mod serve_cmd;
 mod sim_cmds;
+mod suite_cmd;
 mod train_cmds;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};

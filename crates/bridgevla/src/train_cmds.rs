@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos;
 use bridgevla_train::Policy;
-use bridgevla_train::eval::{Agent, EvalReport, evaluate};
+use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
 use bridgevla_train::train::{
@@ -173,7 +173,7 @@ impl Progress for Bar {
     }
 }
 
-fn bar(template: &str) -> Result<ProgressBar> {
+pub(crate) fn bar(template: &str) -> Result<ProgressBar> {
     Ok(ProgressBar::new(0)
         .with_style(ProgressStyle::with_template(template)?.progress_chars("=> ")))
 }
@@ -360,9 +360,19 @@ pub struct EvalArgs {
     /// refuses another).
     #[arg(long)]
     image_size: Option<usize>,
-    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean"}`.
+    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean"}`
+    /// (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
+    /// and a heat-table PNG beside it).
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
+    /// Run a generalisation suite: `colosseum`, every task unperturbed, under each
+    /// perturbation factor and under all of them at once.
+    #[arg(long, value_parser = ["colosseum"])]
+    suite: Option<String>,
+    /// The suite's factors, comma-separated (default: every one; `bridgevla tasks
+    /// --factors` lists them).
+    #[arg(long, requires = "suite", value_name = "F,F,...")]
+    factors: Option<String>,
 }
 
 fn print_report(report: &EvalReport) {
@@ -396,15 +406,8 @@ fn run_evaluation(
     let total = (tasks.len() * episodes * seeds) as u64;
     let pb = bar("{spinner} evaluating [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
     pb.set_length(total);
-    let report = evaluate(
-        agent,
-        tasks,
-        episodes,
-        seeds,
-        image_size,
-        pictures.as_deref(),
-        &|| pb.inc(1),
-    )?;
+    let protocol = Protocol::new(episodes, seeds, image_size);
+    let report = evaluate(agent, tasks, &protocol, pictures.as_deref(), &|| pb.inc(1))?;
     pb.finish_and_clear();
     print_report(&report);
     if let Some(path) = json {
@@ -462,6 +465,17 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         (Some(size), _) | (None, Some(size)) => size,
         (None, None) => 128,
     };
+    if args.suite.is_some() {
+        let protocol = Protocol::new(args.episodes, args.seeds, image_size);
+        let factors = crate::suite_cmd::parse_factors(args.factors.as_deref())?;
+        return crate::suite_cmd::run_colosseum(
+            &agent,
+            &tasks,
+            &factors,
+            &protocol,
+            args.json.as_deref(),
+        );
+    }
     run_evaluation(
         &agent,
         &tasks,
