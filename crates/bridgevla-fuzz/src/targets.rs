@@ -106,7 +106,7 @@ pub struct EpisodeFiles {
 
 impl EpisodeFiles {
     fn new(dir: PathBuf) -> anyhow::Result<Self> {
-        let demo = bridgevla_sim::record_expert("push_buttons", 0, 0, 16)?;
+        let demo = bridgevla_sim::record_expert("push_buttons", 0, 0, 16, &Default::default())?;
         write_episode(&dir, &demo.episode)?;
         let json = std::fs::read(dir.join("episode.json"))?;
         Ok(Self { dir, json })

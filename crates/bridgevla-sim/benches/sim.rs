@@ -23,10 +23,18 @@ fn sim(c: &mut Criterion) {
     let mut group = c.benchmark_group("demo");
     group.sample_size(10);
     group.bench_function("record expert demo, stack_blocks, 128^2 cameras", |b| {
-        b.iter(|| black_box(record_expert("stack_blocks", 0, 3, 128).map(|d| d.success)))
+        b.iter(|| {
+            black_box(
+                record_expert("stack_blocks", 0, 3, 128, &Default::default()).map(|d| d.success),
+            )
+        })
     });
     group.bench_function("record expert demo, stack_blocks, no cameras (16^2)", |b| {
-        b.iter(|| black_box(record_expert("stack_blocks", 0, 3, 16).map(|d| d.success)))
+        b.iter(|| {
+            black_box(
+                record_expert("stack_blocks", 0, 3, 16, &Default::default()).map(|d| d.success),
+            )
+        })
     });
     group.finish();
 }

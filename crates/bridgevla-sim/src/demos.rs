@@ -71,20 +71,20 @@ fn check_sizes(episodes: usize, image_size: usize) -> Result<()> {
 pub fn generate_episode(
     task: &dyn Task,
     index: usize,
-    seed: u64,
-    camera_size: usize,
+    settings: &GenSettings,
     out: &Path,
 ) -> Result<EpisodeOutcome> {
     let dir = Episode::dir(out, task.name(), index);
     if dir.join("episode.json").is_file() {
         return Ok(EpisodeOutcome::Kept);
     }
-    let episode_seed = episode_seed(seed, task.name(), index);
+    let episode_seed = episode_seed(settings.seed, task.name(), index);
     let demo = record_expert(
         task.name(),
         index % task.variations(),
         episode_seed,
-        camera_size,
+        settings.image_size,
+        &settings.perturbation,
     )?;
     if demo.success {
         write_episode(&dir, &demo.episode)?;
@@ -107,6 +107,9 @@ pub fn generate_episode(
 pub struct GenSettings {
     pub seed: u64,
     pub image_size: usize,
+    /// Perturbations every demo is recorded under (`none` by default).
+    #[serde(default)]
+    pub perturbation: crate::perturb::Perturbation,
 }
 
 impl GenSettings {
@@ -125,11 +128,16 @@ impl GenSettings {
         let stored: GenSettings = serde_json::from_str(&text)
             .map_err(|e| SimError::Config(format!("{} is not a gen.json: {e}", path.display())))?;
         for (flag, was, now) in [
-            ("--seed", stored.seed, self.seed),
+            ("--seed", stored.seed.to_string(), self.seed.to_string()),
             (
                 "--image-size",
-                stored.image_size as u64,
-                self.image_size as u64,
+                stored.image_size.to_string(),
+                self.image_size.to_string(),
+            ),
+            (
+                "--factors",
+                stored.perturbation.name(),
+                self.perturbation.name(),
             ),
         ] {
             if was != now {
@@ -159,14 +167,13 @@ pub fn generate(
         source,
     })?;
     settings.claim(out)?;
-    let (seed, camera_size) = (settings.seed, settings.image_size);
     // Episodes are numbered, not listed: nothing is built per episode before it runs.
     let outcomes: Vec<(usize, EpisodeOutcome, f64)> = (0..tasks.len() * episodes)
         .into_par_iter()
         .map(|i| {
             let (t, e) = (i / episodes, i % episodes);
             let started = std::time::Instant::now();
-            let outcome = generate_episode(tasks[t], e, seed, camera_size, out)?;
+            let outcome = generate_episode(tasks[t], e, settings, out)?;
             progress(tasks[t].name(), &outcome);
             Ok((t, outcome, started.elapsed().as_secs_f64()))
         })

@@ -221,9 +221,16 @@ pub struct Demo {
     pub failure: Option<String>,
 }
 
-/// Runs the scripted expert on `task`/`variation`/`seed` and records every frame.
-pub fn record_expert(task: &str, variation: usize, seed: u64, camera_size: usize) -> Result<Demo> {
-    let mut env = Env::new(task, variation, seed, camera_size)?;
+/// Runs the scripted expert on `task`/`variation`/`seed` under `perturbation` and
+/// records every frame.
+pub fn record_expert(
+    task: &str,
+    variation: usize,
+    seed: u64,
+    camera_size: usize,
+    perturbation: &Perturbation,
+) -> Result<Demo> {
+    let mut env = Env::perturbed(task, variation, seed, camera_size, perturbation)?;
     let actions = env.expert_actions().to_vec();
     let rig = env.rig.clone();
     let at_rest = FrameInfo {
@@ -300,8 +307,10 @@ mod tests {
 
     #[test]
     fn recording_is_deterministic() {
-        let a = record_expert("slide_block_to_color_target", 1, 5, 16).unwrap();
-        let b = record_expert("slide_block_to_color_target", 1, 5, 16).unwrap();
+        let a =
+            record_expert("slide_block_to_color_target", 1, 5, 16, &Perturbation::None).unwrap();
+        let b =
+            record_expert("slide_block_to_color_target", 1, 5, 16, &Perturbation::None).unwrap();
         assert_eq!(a.episode, b.episode);
     }
 

@@ -3,17 +3,8 @@
 //! same with and without it) and applied at reset, after the task is built and before
 //! the gripper is placed. Demos recorded without a factor never contain it.
 //!
-//! | factor | what changes | range |
-//! | --- | --- | --- |
-//! | `manip_obj_color`, `recv_obj_color` | the colour of the task's manipulated / receiving objects | a named colour the instruction does not use |
-//! | `manip_obj_texture`, `recv_obj_texture` | a procedural pattern on them ([`crate::texture`]) | checker, stripes, noise or wood grain; 1-4 cm; contrast 0.3-0.6 |
-//! | `light_color` | the light's colour, or a dark scene | RGB 0-0.5 added to the light; dark (a quarter of episodes): ambient 0.2, diffuse 0.3 |
-//! | `table_color`, `table_texture` | the table top | any colour unlike the instruction's |
-//! | `background_texture` | the floor and the sky the cameras see | colour and pattern |
-//! | `distractor_object` | 1-4 extra objects: copies of a task object in another colour, or blocks in the manipulated object's colour | placed clear of the task's objects and the expert's path |
-//! | `camera_pose` | the three fixed cameras | +-0.1 m and +-0.05 rad on each axis |
-//! | `object_friction` | the friction of every movable object | x0.75-1.0 |
-//! | `object_mass` | the density (so the mass) of every movable object | x0.75-1.25 |
+//! [`Factor::describe`] says what each one changes and within which range
+//! (`bridgevla tasks --factors` prints it).
 //!
 //! A factor that cannot apply to a task (no receiving object, or one whose colour the
 //! instruction names) says why ([`not_applicable`]) instead of silently passing.
@@ -82,6 +73,34 @@ impl Factor {
         }
     }
 
+    /// What the factor changes, and within which range.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::ManipObjColor => {
+                "the manipulated objects' colour: a named colour the instruction does not use"
+            }
+            Self::ManipObjTexture => {
+                "a pattern on the manipulated objects: checker, stripes, noise or wood grain, 1-4 cm, contrast 0.3-0.6"
+            }
+            Self::RecvObjColor => "the receiving objects' colour, as manip_obj_color",
+            Self::RecvObjTexture => "a pattern on the receiving objects, as manip_obj_texture",
+            Self::LightColor => {
+                "RGB 0-0.5 added to the light, or (a quarter of episodes) a dark scene: ambient 0.2, diffuse 0.3"
+            }
+            Self::TableColor => "the table's colour: a named colour unlike the instruction's",
+            Self::TableTexture => "a pattern on the table, as manip_obj_texture",
+            Self::BackgroundTexture => "the floor's colour and pattern, and the sky's colour",
+            Self::DistractorObject => {
+                "1-4 extra objects (copies of a task object in another colour, or blocks of the manipulated object's colour), clear of the task's objects and the expert's path"
+            }
+            Self::CameraPose => {
+                "the three fixed cameras moved by up to 0.1 m and turned by up to 0.05 rad on each axis"
+            }
+            Self::ObjectFriction => "the friction of every movable object, x0.75-1.0",
+            Self::ObjectMass => "the density (so the mass) of every movable object, x0.75-1.25",
+        }
+    }
+
     /// Whether the factor changes how things move rather than how they look.
     pub fn is_dynamics(self) -> bool {
         matches!(self, Self::ObjectFriction | Self::ObjectMass)
@@ -111,8 +130,9 @@ impl std::str::FromStr for Factor {
 }
 
 /// What an episode is perturbed by: some factors, or every factor that applies to its
-/// task (COLOSSEUM's `all`).
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// task (COLOSSEUM's `all`). Written as its [`Perturbation::name`].
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(into = "String", try_from = "String")]
 pub enum Perturbation {
     #[default]
     None,
@@ -127,6 +147,35 @@ impl Perturbation {
             Self::None => "none".into(),
             Self::Factors(f) => f.iter().map(|f| f.name()).collect::<Vec<_>>().join("+"),
             Self::All => "all".into(),
+        }
+    }
+}
+
+impl From<Perturbation> for String {
+    fn from(p: Perturbation) -> Self {
+        p.name()
+    }
+}
+
+impl TryFrom<String> for Perturbation {
+    type Error = SimError;
+    fn try_from(name: String) -> Result<Self> {
+        name.parse()
+    }
+}
+
+impl std::str::FromStr for Perturbation {
+    type Err = SimError;
+    /// `none`, `all`, or factors joined by `+` or `,`.
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" | "" => Ok(Self::None),
+            "all" => Ok(Self::All),
+            list => Ok(Self::Factors(
+                list.split(['+', ','])
+                    .map(|f| f.trim().parse())
+                    .collect::<Result<_>>()?,
+            )),
         }
     }
 }
@@ -539,6 +588,20 @@ mod tests {
             err.contains("\"colour\"") && err.contains("light_color"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn settings_read_back_from_their_names() {
+        for p in [
+            Perturbation::None,
+            Perturbation::All,
+            Perturbation::Factors(vec![Factor::LightColor, Factor::CameraPose]),
+        ] {
+            assert_eq!(p.name().parse::<Perturbation>().unwrap(), p);
+            let json = serde_json::to_string(&p).unwrap();
+            assert_eq!(serde_json::from_str::<Perturbation>(&json).unwrap(), p);
+        }
+        assert!("light_color,bogus".parse::<Perturbation>().is_err());
     }
 
     #[test]

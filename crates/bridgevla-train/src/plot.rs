@@ -279,6 +279,35 @@ pub fn heat_table(
     save(path, &img)
 }
 
+/// A contact sheet: rows of equally sized pictures under `title`, each row named on
+/// its left.
+pub fn labelled_rows(path: &Path, title: &str, rows: &[(String, Vec<RgbImage>)]) -> Result<()> {
+    const NAMES: u32 = 170;
+    let (w, h) = rows
+        .first()
+        .and_then(|r| r.1.first())
+        .map_or((1, 1), |p| p.dimensions());
+    let columns = rows.iter().map(|r| r.1.len()).max().unwrap_or(0) as u32;
+    let width = NAMES + columns * (w + GAP);
+    let height = 34 + rows.len() as u32 * (h + GAP);
+    let mut img = RgbImage::from_pixel(width, height, Rgb([30, 30, 30]));
+    for (r, (_, pictures)) in rows.iter().enumerate() {
+        for (c, picture) in pictures.iter().enumerate() {
+            let (x, y) = (NAMES + c as u32 * (w + GAP), 34 + r as u32 * (h + GAP));
+            image::imageops::replace(&mut img, picture, x.into(), y.into());
+        }
+    }
+    draw_on(&mut img, path, |root| {
+        root.draw_text(title, &font(18, LIGHT), (8, 8))?;
+        for (r, (name, _)) in rows.iter().enumerate() {
+            let y = 34 + (r as u32 * (h + GAP) + h / 2) as i32 - 8;
+            root.draw_text(name, &font(15, LIGHT), (8, y))?;
+        }
+        Ok(())
+    })?;
+    save(path, &img)
+}
+
 /// One row of [`views_with_heatmaps`]: a pass's three views, its predicted maps, and
 /// in each view the predicted point and (where known) the target.
 pub struct PassPanels<'a> {

@@ -36,6 +36,7 @@ fn small_cameras() -> GenSettings {
     GenSettings {
         seed: 0,
         image_size: 32,
+        perturbation: Default::default(),
     }
 }
 

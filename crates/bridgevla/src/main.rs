@@ -7,6 +7,7 @@ mod device;
 mod model_cmds;
 mod render;
 mod serve_cmd;
+mod show_cmd;
 mod sim_cmds;
 mod suite_cmd;
 mod train_cmds;

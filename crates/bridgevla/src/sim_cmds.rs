@@ -1,11 +1,12 @@
 //! The benchmark's commands: `tasks` (list), `gen` (expert demos to disk), `show`
-//! (a contact sheet of an episode's cameras at its keyframes).
+//! (a contact sheet of an episode's cameras at its keyframes, or of a task's reset
+//! under perturbations).
 
 use anyhow::{Context, Result, bail};
 use bridgevla_sim::demos::{self, EpisodeOutcome};
 use bridgevla_sim::{Task, all_tasks, task_by_name};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Debug, clap::Args)]
@@ -13,9 +14,20 @@ pub struct TasksArgs {
     /// Print JSON (`[{"name", "variations": [[instructions...], ...]}]`) instead of a table.
     #[arg(long)]
     json: bool,
+    /// List the perturbation factors (`eval --suite colosseum`, `gen --factors`,
+    /// `show --factors`) and what each changes, instead of the tasks.
+    #[arg(long, conflicts_with = "json")]
+    factors: bool,
 }
 
 pub fn run_tasks(args: &TasksArgs) -> Result<()> {
+    if args.factors {
+        for f in bridgevla_sim::perturb::Factor::ALL {
+            println!("{:<20} {}", f.name(), f.describe());
+        }
+        println!("all                  every factor that applies to the task, at once");
+        return Ok(());
+    }
     let tasks = all_tasks();
     if args.json {
         let list: Vec<_> = tasks
@@ -71,6 +83,10 @@ pub struct GenArgs {
     /// Camera image size in pixels (RLBench: 128).
     #[arg(long, default_value_t = 128)]
     image_size: usize,
+    /// Record every demo under these perturbation factors (`light_color,camera_pose`,
+    /// or `all`: each that applies to the task; `bridgevla tasks --factors` lists them).
+    #[arg(long, default_value = "none", value_name = "F,F,...|all")]
+    factors: bridgevla_sim::perturb::Perturbation,
     /// Output root (`<out>/<task>/all_variations/episodes/episode<N>/`). Episodes already there are kept.
     #[arg(long)]
     out: PathBuf,
@@ -95,6 +111,7 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
         &demos::GenSettings {
             seed: args.seed,
             image_size: args.image_size,
+            perturbation: args.factors.clone(),
         },
         &args.out,
         &|task, outcome| {
@@ -142,19 +159,35 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
 }
 
 #[derive(Debug, clap::Args)]
+#[group(id = "source", required = true, args = ["episode", "task"])]
 pub struct ShowArgs {
-    /// An episode folder (`.../episodes/episode<N>`).
+    /// An episode folder (`.../episodes/episode<N>`): one row per keyframe (the first
+    /// frame on top), one column per camera.
+    #[arg(long, conflicts_with = "task")]
+    episode: Option<PathBuf>,
+    /// A benchmark task instead: the cameras at reset, unperturbed and under each of
+    /// `--factors`, a row each.
     #[arg(long)]
-    episode: PathBuf,
-    /// Output PNG: one row per keyframe (the first frame on top), one column per camera.
+    task: Option<String>,
+    #[command(flatten)]
+    reset: crate::show_cmd::ResetArgs,
+    /// Output PNG.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run_show(args: &ShowArgs) -> Result<()> {
-    bridgevla_data::picture::format_of(&args.out)
-        .with_context(|| format!("cannot write a picture to {}", args.out.display()))?;
-    let episode = bridgevla_data::read_episode(&args.episode)?;
+    match (&args.episode, &args.task) {
+        (Some(episode), _) => show_episode(episode, &args.out),
+        (None, Some(task)) => crate::show_cmd::show_reset(task, &args.reset, &args.out),
+        (None, None) => bail!("pass --episode DIR or --task NAME"),
+    }
+}
+
+fn show_episode(episode_dir: &Path, out: &Path) -> Result<()> {
+    bridgevla_data::picture::format_of(out)
+        .with_context(|| format!("cannot write a picture to {}", out.display()))?;
+    let episode = bridgevla_data::read_episode(episode_dir)?;
     let keys = bridgevla_data::keyframes(&episode.motion());
     let rows: Vec<usize> = std::iter::once(0).chain(keys.iter().copied()).collect();
     let first = &episode.frames[0];
@@ -180,15 +213,15 @@ pub fn run_show(args: &ShowArgs) -> Result<()> {
             image::imageops::replace(&mut sheet, &tile, x.into(), y.into());
         }
     }
-    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    bridgevla_data::picture::save_rgb(&args.out, &sheet)
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    bridgevla_data::picture::save_rgb(out, &sheet)
+        .with_context(|| format!("cannot write {}", out.display()))?;
     println!(
         "{} ({}, variation {}: {:?}): {} frames, keyframes {keys:?}",
-        args.episode.display(),
+        episode_dir.display(),
         episode.task,
         episode.variation,
         episode.instructions.first().map_or("", String::as_str),
@@ -197,7 +230,7 @@ pub fn run_show(args: &ShowArgs) -> Result<()> {
     println!(
         "rows: frame 0 and each keyframe; columns: {} -> {}",
         episode.camera_names.join(", "),
-        args.out.display()
+        out.display()
     );
     Ok(())
 }

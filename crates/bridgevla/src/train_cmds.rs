@@ -703,6 +703,7 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
         &demos::GenSettings {
             seed: 0,
             image_size: 128,
+            perturbation: Default::default(),
         },
         &cfg.data,
         &|_, _| pb.inc(1),

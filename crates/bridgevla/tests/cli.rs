@@ -847,3 +847,83 @@ fn a_device_this_build_cannot_use_is_named() {
         }
     }
 }
+
+#[test]
+fn perturbations_are_listed_shown_recorded_and_evaluated() {
+    let tmp = temp_dir("perturb");
+    let dir = tmp.path();
+    let out = bridgevla().args(["tasks", "--factors"]).succeeds();
+    let listing = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        listing.contains("light_color") && listing.contains("object_mass"),
+        "{listing}"
+    );
+
+    let sheet = dir.join("factors.png");
+    bridgevla()
+        .args(["show", "--task", "push_buttons", "--image-size", "32"])
+        .args(["--factors", "manip_obj_color,light_color", "--out"])
+        .arg(&sheet)
+        .succeeds();
+    let rows = image::open(&sheet).unwrap().to_rgb8().height();
+    assert!(
+        rows > 2 * 32,
+        "none and light_color (manip_obj_color cannot apply)"
+    );
+    let err = bridgevla()
+        .args([
+            "show",
+            "--task",
+            "push_buttons",
+            "--factors",
+            "colour",
+            "--out",
+        ])
+        .arg(&sheet)
+        .fails();
+    assert!(
+        err.contains("\"colour\"") && err.contains("camera_pose"),
+        "{err}"
+    );
+
+    let data = dir.join("data");
+    let record = |factors: &str| {
+        let mut cmd = bridgevla();
+        cmd.args(["gen", "--tasks", "push_buttons", "--episodes", "1"])
+            .args(["--image-size", "16", "--factors", factors, "--out"])
+            .arg(&data);
+        cmd
+    };
+    record("light_color").succeeds();
+    let err = record("none").fails();
+    assert!(err.contains("--factors light_color, not none"), "{err}");
+
+    let json = dir.join("suite/colosseum.json");
+    bridgevla()
+        .args(["eval", "--policy", "expert", "--suite", "colosseum"])
+        .args([
+            "--factors",
+            "light_color,distractor_object",
+            "--tasks",
+            "push_buttons",
+        ])
+        .args([
+            "--episodes",
+            "1",
+            "--seeds",
+            "1",
+            "--image-size",
+            "16",
+            "--json",
+        ])
+        .arg(&json)
+        .succeeds();
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["suite"], "colosseum");
+    assert_eq!(
+        v["rows"]["push_buttons"]["light_color"]["success_mean"], 1.0,
+        "{v}"
+    );
+    assert_eq!(v["mean"]["light_color+distractor_object"], 1.0, "{v}");
+    assert!(json.with_extension("png").is_file());
+}

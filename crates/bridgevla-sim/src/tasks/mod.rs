@@ -295,7 +295,7 @@ mod tests {
         let task = by_name(name).unwrap();
         for seed in 0..3u64 {
             let variation = (seed as usize * 7) % task.variations();
-            let demo = record_expert(name, variation, seed, CAMERA).unwrap();
+            let demo = record_expert(name, variation, seed, CAMERA, &Default::default()).unwrap();
             assert!(
                 demo.success,
                 "{name} v{variation} seed {seed}: expert failed ({:?})",

@@ -1,0 +1,80 @@
+//! `bridgevla show --task T [--factors F,...]`: a task's cameras at reset, unperturbed
+//! and under each perturbation factor, so that a person sees what each one does.
+
+use anyhow::{Context, Result};
+use bridgevla_sim::Env;
+use bridgevla_sim::perturb::Perturbation;
+use std::path::Path;
+
+#[derive(Debug, clap::Args)]
+pub struct ResetArgs {
+    /// With --task: perturbation factors, comma-separated, or `all` (each factor a row,
+    /// and a last row with every factor at once).
+    #[arg(long, requires = "task", value_name = "F,F,...|all")]
+    factors: Option<String>,
+    /// With --task: the episode's seed (placement and perturbations).
+    #[arg(long, default_value_t = 0, requires = "task")]
+    seed: u64,
+    #[arg(long, default_value_t = 0, requires = "task")]
+    variation: usize,
+    /// With --task: camera size in pixels.
+    #[arg(long, default_value_t = 128, requires = "task")]
+    image_size: usize,
+}
+
+/// The four cameras of `env` at reset, as pictures.
+fn cameras(env: &Env) -> Result<Vec<image::RgbImage>> {
+    env.observe()
+        .cameras
+        .iter()
+        .map(|c| {
+            let bytes: Vec<u8> = c.rgb.data.iter().flatten().copied().collect();
+            image::RgbImage::from_raw(c.rgb.width as u32, c.rgb.height as u32, bytes)
+                .context("internal error: image buffer size mismatch")
+        })
+        .collect()
+}
+
+pub fn show_reset(task: &str, args: &ResetArgs, out: &Path) -> Result<()> {
+    bridgevla_data::picture::format_of(out)
+        .with_context(|| format!("cannot write a picture to {}", out.display()))?;
+    let factors = match &args.factors {
+        Some(list) => crate::suite_cmd::parse_factors(Some(list))?,
+        None => Vec::new(),
+    };
+    let mut rows = Vec::new();
+    let settings = match factors.is_empty() {
+        true => vec![Perturbation::None],
+        false => bridgevla_train::suite::colosseum_settings(&factors),
+    };
+    for setting in &settings {
+        let make =
+            |p: &Perturbation| Env::perturbed(task, args.variation, args.seed, args.image_size, p);
+        let env = match make(setting) {
+            Ok(env) => env,
+            Err(e) if e.to_string().contains("cannot apply") => {
+                println!("  {}: {e}", setting.name());
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        rows.push((setting.name(), cameras(&env)?));
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    let instruction = bridgevla_sim::task_by_name(task)?
+        .instructions(args.variation)
+        .into_iter()
+        .next()
+        .unwrap_or_default();
+    let title = format!(
+        "{task} (seed {}): \"{instruction}\"; cameras {}",
+        args.seed,
+        bridgevla_sim::CAMERA_NAMES.join(", ")
+    );
+    bridgevla_train::plot::labelled_rows(out, &title, &rows)?;
+    println!("{} rows -> {}", rows.len(), out.display());
+    Ok(())
+}
