@@ -200,21 +200,9 @@ fn named_colours(instruction: &str) -> Vec<Rgb> {
         .collect()
 }
 
-/// Whether a part of object `index` has a colour the instruction names (the red
-/// button, or the red spoke among the pegs): recolouring it would change the task.
-fn colour_named(scene: &Scene, index: usize, instruction: &str) -> bool {
-    let named = named_colours(instruction);
-    scene.objects[index].colliders.iter().any(|&c| {
-        let colour = crate::scene::collider_colour(scene.world.colliders[c].user_data);
-        named
-            .iter()
-            .any(|n| (0..3).all(|k| (f32::from(colour[k]) / 255.0 - n[k]).abs() < 0.01))
-    })
-}
-
 /// The objects of a role that a colour factor may recolour.
 fn recolourable(t: &Target, role: &[usize]) -> Vec<usize> {
-    let keep = |&&i: &&usize| !colour_named(t.scene, i, t.instruction);
+    let keep = |i: &&usize| !t.roles.named_by_colour.contains(i);
     role.iter().filter(keep).copied().collect()
 }
 

@@ -25,6 +25,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["lid"],
     receiving: &["{colour}_jar"],
+    named_by_colour: &["{colour}_jar"],
 };
 
 impl Task for CloseJar {

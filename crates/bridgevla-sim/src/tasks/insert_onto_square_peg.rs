@@ -29,6 +29,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["ring"],
     receiving: &["pegs"],
+    named_by_colour: &["pegs"],
 };
 
 impl Task for InsertOntoSquarePeg {

@@ -26,6 +26,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{meat}"],
     receiving: &["plate"],
+    named_by_colour: &[],
 };
 
 impl Task for MeatOffGrill {

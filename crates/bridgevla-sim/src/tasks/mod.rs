@@ -48,6 +48,9 @@ pub struct TaskInfo {
     /// apply to ([`Task::roles`]).
     pub manipulated: &'static [&'static str],
     pub receiving: &'static [&'static str],
+    /// Those of them that the instruction names by colour ("the red button", the pegs
+    /// of "the red spoke"): recolouring them would change the task.
+    pub named_by_colour: &'static [&'static str],
 }
 
 /// A built episode's objects by role ([`TaskInfo::manipulated`], [`TaskInfo::receiving`]),
@@ -56,6 +59,7 @@ pub struct TaskInfo {
 pub struct Roles {
     pub manipulated: Vec<usize>,
     pub receiving: Vec<usize>,
+    pub named_by_colour: Vec<usize>,
 }
 
 /// A benchmark task.
@@ -105,6 +109,7 @@ pub trait Task: Send + Sync {
         Ok(Roles {
             manipulated: find(self.info().manipulated)?,
             receiving: find(self.info().receiving)?,
+            named_by_colour: find(self.info().named_by_colour)?,
         })
     }
 }

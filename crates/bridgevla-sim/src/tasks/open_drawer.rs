@@ -19,6 +19,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{drawer}_drawer"],
     receiving: &[],
+    named_by_colour: &[],
 };
 
 impl Task for OpenDrawer {

@@ -38,6 +38,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{block}_block"],
     receiving: &["{plate}_plate"],
+    named_by_colour: &["{block}_block", "{plate}_plate"],
 };
 
 impl Task for PlaceBlockInPlate {

@@ -30,6 +30,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{colour}_button"],
     receiving: &[],
+    named_by_colour: &["{colour}_button"],
 };
 
 impl Task for PushButtons {

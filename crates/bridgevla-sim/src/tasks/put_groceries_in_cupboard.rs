@@ -36,6 +36,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{item}"],
     receiving: &["cupboard"],
+    named_by_colour: &[],
 };
 
 impl Task for PutGroceriesInCupboard {

@@ -32,6 +32,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{item}"],
     receiving: &["{drawer}_drawer"],
+    named_by_colour: &[],
 };
 
 impl Task for PutItemInDrawer {

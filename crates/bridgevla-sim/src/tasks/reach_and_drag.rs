@@ -29,6 +29,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["stick"],
     receiving: &["{colour}_target"],
+    named_by_colour: &["{colour}_target"],
 };
 
 impl Task for ReachAndDrag {

@@ -28,6 +28,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["block"],
     receiving: &["{colour}_target"],
+    named_by_colour: &["{colour}_target"],
 };
 
 impl Task for SlideBlockToColorTarget {

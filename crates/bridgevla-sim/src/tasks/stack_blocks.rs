@@ -28,6 +28,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{colour}_block"],
     receiving: &["green_block"],
+    named_by_colour: &["{colour}_block", "green_block"],
 };
 
 impl Task for StackBlocks {

@@ -28,6 +28,7 @@ const INFO: TaskInfo = TaskInfo {
     ],
     manipulated: &["{side}_tap"],
     receiving: &[],
+    named_by_colour: &[],
 };
 
 impl Task for TurnTap {
