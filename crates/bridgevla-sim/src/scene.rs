@@ -208,6 +208,43 @@ impl Scene {
 
     /// Adds an object of convex `parts` at `pose` and returns its index in [`Scene::objects`].
     pub fn add_object(&mut self, name: &str, kind: BodyKind, pose: Pose, parts: &[Part]) -> usize {
+        let colliders = parts
+            .iter()
+            .map(|part| {
+                let shape = match &part.shape {
+                    Shape::Cuboid { half } => SharedShape::cuboid(half.x, half.y, half.z),
+                    Shape::Cylinder {
+                        half_height,
+                        radius,
+                    } => SharedShape::cylinder(*half_height, *radius),
+                    Shape::Ball { radius } => SharedShape::ball(*radius),
+                    Shape::ConvexHull { points } => {
+                        SharedShape::convex_hull(points).unwrap_or_else(|| SharedShape::ball(0.01))
+                    }
+                };
+                // parry's cylinders stand along y; ours along z.
+                let local = match part.shape {
+                    Shape::Cylinder { .. } => Pose::new(
+                        part.pose.rotation * Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+                        part.pose.translation,
+                    ),
+                    _ => part.pose,
+                };
+                (shape, to_rapier(&local), part.colour, part.marker)
+            })
+            .collect();
+        self.insert(name, kind, pose, colliders)
+    }
+
+    /// Adds a body of `kind` at `pose` with colliders `(shape, pose in the body, colour,
+    /// sensor)`, all of one material; returns the object's index.
+    fn insert(
+        &mut self,
+        name: &str,
+        kind: BodyKind,
+        pose: Pose,
+        parts: Vec<(SharedShape, rapier3d::math::Pose, Rgb, bool)>,
+    ) -> usize {
         let builder = match kind {
             BodyKind::Fixed => RigidBodyBuilder::fixed(),
             BodyKind::Dynamic => RigidBodyBuilder::dynamic()
@@ -218,37 +255,20 @@ impl Scene {
         };
         let body = self.world.insert_body(builder.pose(to_rapier(&pose)));
         let id = self.objects.len() as u32 + 1;
-        let mut colliders = Vec::with_capacity(parts.len());
-        for part in parts {
-            let shape = match &part.shape {
-                Shape::Cuboid { half } => SharedShape::cuboid(half.x, half.y, half.z),
-                Shape::Cylinder {
-                    half_height,
-                    radius,
-                } => SharedShape::cylinder(*half_height, *radius),
-                Shape::Ball { radius } => SharedShape::ball(*radius),
-                Shape::ConvexHull { points } => {
-                    SharedShape::convex_hull(points).unwrap_or_else(|| SharedShape::ball(0.01))
-                }
-            };
-            // parry's cylinders stand along y; ours along z.
-            let local = match part.shape {
-                Shape::Cylinder { .. } => Pose::new(
-                    part.pose.rotation * Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
-                    part.pose.translation,
-                ),
-                _ => part.pose,
-            };
-            let collider = ColliderBuilder::new(shape)
-                .position(to_rapier(&local))
-                .density(400.0)
-                .friction(0.9)
-                .restitution(0.0)
-                .user_data(pack_user_data(id, part.colour))
-                .sensor(part.marker)
-                .build();
-            colliders.push(self.world.insert_collider(collider, Some(body)));
-        }
+        let colliders = parts
+            .into_iter()
+            .map(|(shape, local, colour, sensor)| {
+                let collider = ColliderBuilder::new(shape)
+                    .position(local)
+                    .density(400.0)
+                    .friction(0.9)
+                    .restitution(0.0)
+                    .user_data(pack_user_data(id, colour))
+                    .sensor(sensor)
+                    .build();
+                self.world.insert_collider(collider, Some(body))
+            })
+            .collect();
         self.objects.push(Object {
             name: name.to_string(),
             body,
@@ -273,46 +293,26 @@ impl Scene {
     /// dynamic) in one `colour`, called `name`; returns its index.
     pub fn add_copy(&mut self, source: usize, name: &str, colour: Rgb) -> usize {
         let pose = self.pose(source);
-        let fixed = self.world.bodies[self.objects[source].body].is_fixed();
-        let shapes: Vec<_> = self.objects[source]
+        let kind = match self.world.bodies[self.objects[source].body].is_fixed() {
+            true => BodyKind::Fixed,
+            false => BodyKind::Dynamic,
+        };
+        let parts = self.objects[source]
             .colliders
             .iter()
             .map(|&c| {
                 let collider = &self.world.colliders[c];
                 let local = collider.position_wrt_parent().copied();
-                (collider.shared_shape().clone(), local, collider.is_sensor())
+                let local = local.unwrap_or(rapier3d::math::Pose::IDENTITY);
+                (
+                    collider.shared_shape().clone(),
+                    local,
+                    colour,
+                    collider.is_sensor(),
+                )
             })
             .collect();
-        let builder = match fixed {
-            true => RigidBodyBuilder::fixed(),
-            false => RigidBodyBuilder::dynamic()
-                .can_sleep(false)
-                .linear_damping(0.5)
-                .angular_damping(1.0),
-        };
-        let body = self.world.insert_body(builder.pose(to_rapier(&pose)));
-        let id = self.objects.len() as u32 + 1;
-        let colliders = shapes
-            .into_iter()
-            .map(|(shape, local, sensor)| {
-                let collider = ColliderBuilder::new(shape)
-                    .position(local.unwrap_or(rapier3d::math::Pose::IDENTITY))
-                    .density(400.0)
-                    .friction(0.9)
-                    .user_data(pack_user_data(id, colour))
-                    .sensor(sensor)
-                    .build();
-                self.world.insert_collider(collider, Some(body))
-            })
-            .collect();
-        self.objects.push(Object {
-            name: name.to_string(),
-            body,
-            colliders,
-            id,
-            texture: None,
-        });
-        self.objects.len() - 1
+        self.insert(name, kind, pose, parts)
     }
 
     /// A dynamic cube of half side `half` and `colour` called `name`, resting on the
