@@ -25,6 +25,9 @@ fi
 CUDA_HOME=$("$tools/bin/python" -c 'import nvidia, os; print(os.path.join(nvidia.__path__[0], "cu13"))')
 export CUDA_HOME PATH="$CUDA_HOME/bin:$PATH"
 nvcc --version | tail -1
+# cudarc opens the CUDA libraries at run time (vendor patch 0005); only candle's MoE
+# kernels link the runtime, which the wheel ships under its versioned name.
+ln -sf libcudart.so.13 "$CUDA_HOME/lib/libcudart.so"
 
 # Its own target folder: the CPU build's artefacts stay as they are.
 export CARGO_TARGET_DIR=${CUDA_TARGET_DIR:-target/cuda}
