@@ -28,6 +28,7 @@ nvcc --version | tail -1
 # cudarc opens the CUDA libraries at run time (vendor patch 0005); only candle's MoE
 # kernels link the runtime, which the wheel ships under its versioned name.
 ln -sf libcudart.so.13 "$CUDA_HOME/lib/libcudart.so"
+export LIBRARY_PATH="$CUDA_HOME/lib${LIBRARY_PATH:+:$LIBRARY_PATH}"
 
 # Its own target folder: the CPU build's artefacts stay as they are.
 export CARGO_TARGET_DIR=${CUDA_TARGET_DIR:-target/cuda}
