@@ -70,10 +70,28 @@ impl DeviceArgs {
                 "--device cuda:{n}: this bridgevla was built without CUDA; build it with \
                  `cargo build --release --features cuda` (README, GPUs)"
             ),
-            DeviceSpec::Cuda(n) => Device::new_cuda(n)
-                .with_context(|| format!("--device cuda:{n}: the GPU cannot be opened")),
+            DeviceSpec::Cuda(n) => match quietly(|| Device::new_cuda(n)) {
+                Ok(device) => {
+                    device.with_context(|| format!("--device cuda:{n}: the GPU cannot be opened"))
+                }
+                // cudarc opens the CUDA libraries on first use and panics without them.
+                Err(why) => bail!("--device cuda:{n}: the CUDA libraries cannot be loaded: {why}"),
+            },
         }
     }
+}
+
+/// Runs `f`, turning a panic into its message (without printing it).
+fn quietly<T>(f: impl FnOnce() -> T + std::panic::UnwindSafe) -> std::result::Result<T, String> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let outcome = std::panic::catch_unwind(f);
+    std::panic::set_hook(hook);
+    outcome.map_err(|payload| {
+        let text = payload.downcast_ref::<String>().cloned();
+        text.or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "a panic without a message".into())
+    })
 }
 
 #[cfg(test)]
@@ -89,6 +107,15 @@ mod tests {
             let err = bad.parse::<DeviceSpec>().unwrap_err();
             assert!(err.contains("cpu, cuda or cuda:N"), "{bad}: {err}");
         }
+    }
+
+    #[test]
+    fn a_panic_becomes_its_message() {
+        assert_eq!(quietly(|| 3), Ok(3));
+        assert_eq!(
+            quietly(|| -> u8 { panic!("no libcuda") }),
+            Err("no libcuda".into())
+        );
     }
 
     #[test]
