@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Builds the CUDA binaries on a machine without a GPU or a CUDA install: nvcc comes from
-# PyPI into a virtual environment, and everything lands in one folder to copy to the
-# GPU machine (`scripts/gpu_checks.sh` runs them there).
+# Builds the CUDA binary on a machine without a GPU or a CUDA install: nvcc comes from
+# PyPI into a virtual environment, and the stripped binary lands in one folder to copy to
+# the GPU machine (`scripts/gpu_checks.sh` runs every check from it there).
 #
 #   scripts/build_cuda.sh [OUT]        (default OUT: target/cuda-bundle)
 #
@@ -33,17 +33,8 @@ export LIBRARY_PATH="$CUDA_HOME/lib${LIBRARY_PATH:+:$LIBRARY_PATH}"
 # Its own target folder: the CPU build's artefacts stay as they are.
 export CARGO_TARGET_DIR=${CUDA_TARGET_DIR:-target/cuda}
 cargo build --release --locked -p bridgevla --features cuda
-# The GPU-against-CPU parity test, as a binary of its own.
-tests=$(cargo test --release --locked -p bridgevla-model --features cuda --test cuda_parity \
-    --no-run --message-format=json |
-    "$tools/bin/python" -c 'import json, sys
-for line in sys.stdin:
-    m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "cuda_parity":
-        print(m["executable"])')
 
 mkdir -p "$out"
 cp "$CARGO_TARGET_DIR/release/bridgevla" "$out/bridgevla"
-cp "$tests" "$out/cuda_parity"
-strip "$out/bridgevla" "$out/cuda_parity"
+strip "$out/bridgevla"
 ls -l "$out"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU figure of docs/results.md ("The GPU path"), in one run on a CUDA machine, from
-# the binaries `scripts/build_cuda.sh` bundles (nothing is compiled here):
+# the binary `scripts/build_cuda.sh` bundles (nothing is compiled here):
 #
 #   scripts/gpu_checks.sh [BUNDLE] [OUT]   (defaults: target/cuda-bundle, $OUT or gpu-out)
 #
@@ -47,8 +47,12 @@ with_peak_memory() {
 step() { echo; echo "== $* ($(date -u +%T))"; }
 failures=0
 
-step "1. GPU fallbacks against the CPU kernels"
-"$bundle/cuda_parity" --nocapture --test-threads 1 || failures=$((failures + 1))
+step "1. GPU fallbacks against the CPU kernels (the transformers fixture)"
+fixture=crates/bridgevla-model/tests/fixtures/tiny-paligemma
+for dtype in f32 bf16; do
+    "$bin" bench --parity --checkpoint "$fixture" --device cuda --dtype "$dtype" \
+        --json "$out/parity_$dtype.json" || failures=$((failures + 1))
+done
 
 step "2. the 3B preset, bf16, both passes"
 ckpt="$scratch/paligemma-3b-random"

@@ -17,6 +17,7 @@ pub mod loss;
 pub mod nn;
 pub mod paligemma;
 mod parallel;
+pub mod parity;
 pub mod preset;
 pub mod siglip;
 mod simd;

@@ -43,6 +43,11 @@ pub struct BenchArgs {
     /// Samples per training batch (`--training`).
     #[arg(long, default_value_t = 8, value_parser = crate::positive)]
     batch: usize,
+    /// Compare `--device` with the CPU on `--checkpoint` instead: the last hidden state,
+    /// the heatmap logits and one training step's gradients, all in `--dtype`; fails
+    /// beyond 1e-4 relative in f32, 1e-2 in bf16.
+    #[arg(long, requires = "checkpoint", conflicts_with_all = ["training", "serve"])]
+    parity: bool,
     /// Load the robot server instead: one client, then `--clients` connections on
     /// loopback, without and with batching (`--max-batch`), `--seconds` each.
     #[arg(long, conflicts_with = "training")]
@@ -230,6 +235,41 @@ fn report_training(args: &BenchArgs, t: &TrainingTimes) -> Result<()> {
     Ok(())
 }
 
+/// `--device` against the CPU on `--checkpoint` ([`bridgevla_model::parity`]).
+fn run_parity(args: &BenchArgs) -> Result<()> {
+    use bridgevla_model::parity::{differences, outputs, tolerance};
+    let dir = args
+        .checkpoint
+        .as_deref()
+        .context("--parity needs --checkpoint")?;
+    let dir = bridgevla_train::run::resolve_checkpoint(dir);
+    let (device, dtype) = (args.device.open()?, args.precision.dtype());
+    let cpu = outputs(&dir, &Device::Cpu, dtype)?;
+    let other = outputs(&dir, &device, dtype)?;
+    let d = differences(&cpu, &other)?;
+    let limit = tolerance(dtype);
+    println!(
+        "parity {} {} against the CPU (relative L2, limit {limit:e}): last hidden state \
+         {:.3e}, heatmap logits {:.3e}, gradients {:.3e}",
+        args.device.device, args.precision.dtype, d[0], d[1], d[2]
+    );
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "device": args.device.device.to_string(),
+            "dtype": args.precision.dtype,
+            "hidden": d[0], "heatmaps": d[1], "gradients": d[2], "limit": limit,
+        });
+        crate::write_json(path, &json)?;
+    }
+    if d.iter().any(|&x| x.is_nan() || x > limit) {
+        anyhow::bail!(
+            "{} differs from the CPU beyond {limit:e}",
+            args.device.device
+        );
+    }
+    Ok(())
+}
+
 /// The checkpoint's policy, or the preset's with random weights (the same cost).
 fn bench_policy(args: &BenchArgs) -> Result<Policy> {
     let device = args.device.open()?;
@@ -298,6 +338,9 @@ fn run_serve_bench(args: &BenchArgs) -> Result<()> {
 /// End-to-end inference latency: observation (4 RGB-D cameras) -> fused cloud ->
 /// views -> pass 1 -> zoom -> pass 2 -> action.
 pub fn run_bench(args: &BenchArgs) -> Result<()> {
+    if args.parity {
+        return run_parity(args);
+    }
     if args.training {
         return run_training_bench(args);
     }
