@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the CUDA binary on a machine without a GPU or a CUDA install: nvcc comes from
-# PyPI into a virtual environment, and the stripped binary lands in one folder to copy to
-# the GPU machine (`scripts/gpu_checks.sh` runs every check from it there).
+# PyPI into a virtual environment, and the stripped, gzipped binary lands in one folder
+# to copy to the GPU machine (`scripts/gpu_checks.sh` runs every check from it there).
 #
 #   scripts/build_cuda.sh [OUT]        (default OUT: target/cuda-bundle)
 #
@@ -34,7 +34,9 @@ export LIBRARY_PATH="$CUDA_HOME/lib${LIBRARY_PATH:+:$LIBRARY_PATH}"
 export CARGO_TARGET_DIR=${CUDA_TARGET_DIR:-target/cuda}
 cargo build --release --locked -p bridgevla --features cuda
 
+# Compressed, so that it travels with the repository to the GPU machine (the device
+# tool carries at most 64 MiB; the stripped binary alone is about 63 MB).
 mkdir -p "$out"
-cp "$CARGO_TARGET_DIR/release/bridgevla" "$out/bridgevla"
-strip "$out/bridgevla"
+strip -o "$out/bridgevla" "$CARGO_TARGET_DIR/release/bridgevla"
+gzip -9 -f "$out/bridgevla"
 ls -l "$out"

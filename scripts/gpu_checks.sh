@@ -16,12 +16,16 @@ out=${2:-${OUT:-gpu-out}}
 mkdir -p "$out"
 log="$out/gpu_checks.log"
 exec > >(tee "$log") 2>&1
-bin="$bundle/bridgevla"
 scratch=${SCRATCH:-/tmp/bridgevla-gpu}
 mkdir -p "$scratch"
+bin="$bundle/bridgevla"
+if [ ! -x "$bin" ] && [ -f "$bin.gz" ]; then
+    gunzip -c "$bin.gz" >"$scratch/bridgevla" && chmod +x "$scratch/bridgevla"
+    bin="$scratch/bridgevla"
+fi
 
 # candle loads cuBLAS, cuRAND and NVRTC at run time: wherever this image keeps them.
-for lib in libcublas.so libcurand.so libnvrtc.so; do
+for lib in libcudart.so.13 libcublas.so libcurand.so libnvrtc.so; do
     found=$(find /usr/local/cuda*/ /usr/lib/x86_64-linux-gnu /opt /usr/local/lib \
         -name "$lib*" 2>/dev/null | head -1)
     [ -n "$found" ] && export LD_LIBRARY_PATH="$(dirname "$found")${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
