@@ -22,16 +22,19 @@ pub struct ResetArgs {
     image_size: usize,
 }
 
+/// A camera's colour image as a picture.
+pub fn picture(rgb: &bridgevla_geom::RgbImage) -> Result<image::RgbImage> {
+    let bytes: Vec<u8> = rgb.data.iter().flatten().copied().collect();
+    image::RgbImage::from_raw(rgb.width as u32, rgb.height as u32, bytes)
+        .context("internal error: image buffer size mismatch")
+}
+
 /// The four cameras of `env` at reset, as pictures.
 fn cameras(env: &Env) -> Result<Vec<image::RgbImage>> {
     env.observe()
         .cameras
         .iter()
-        .map(|c| {
-            let bytes: Vec<u8> = c.rgb.data.iter().flatten().copied().collect();
-            image::RgbImage::from_raw(c.rgb.width as u32, c.rgb.height as u32, bytes)
-                .context("internal error: image buffer size mismatch")
-        })
+        .map(|c| picture(&c.rgb))
         .collect()
 }
 

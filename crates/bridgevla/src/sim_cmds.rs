@@ -205,10 +205,7 @@ fn show_episode(episode_dir: &Path, out: &Path) -> Result<()> {
     );
     for (r, &frame) in rows.iter().enumerate() {
         for (c, cam) in episode.frames[frame].cameras.iter().enumerate() {
-            let bytes: Vec<u8> = cam.rgb.data.iter().flatten().copied().collect();
-            let tile =
-                image::RgbImage::from_raw(cam.rgb.width as u32, cam.rgb.height as u32, bytes)
-                    .context("internal error: image buffer size mismatch")?;
+            let tile = crate::show_cmd::picture(&cam.rgb)?;
             let (x, y) = (c as u32 * (w + gap), r as u32 * (h + gap));
             image::imageops::replace(&mut sheet, &tile, x.into(), y.into());
         }
