@@ -69,7 +69,7 @@ fn check_sizes(episodes: usize, image_size: usize) -> Result<()> {
 /// `index % variations`, seed [`episode_seed`]. An episode already on disk (its
 /// `episode.json` is written last, atomically) is kept, so an interrupted run resumes.
 pub fn generate_episode(
-    task: &dyn Task,
+    task: &Task,
     index: usize,
     settings: &GenSettings,
     out: &Path,
@@ -155,7 +155,7 @@ impl GenSettings {
 /// Records `episodes` demos of every task in `tasks`, episodes in parallel on the
 /// rayon pool. `progress` is called once per finished episode.
 pub fn generate(
-    tasks: &[&'static dyn Task],
+    tasks: &[&'static Task],
     episodes: usize,
     settings: &GenSettings,
     out: &Path,

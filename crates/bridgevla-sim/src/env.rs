@@ -1,13 +1,13 @@
 //! The RLBench-like environment: reset a task variation from a seed, observe, step with
 //! keyframe actions, and record episodes in the on-disk format the trainer reads.
 
+use crate::Result;
 use crate::camera::{CAMERA_NAMES, CameraRig};
 use crate::gripper::{Gripper, top_down};
 use crate::motion::{Action, FrameInfo, execute};
 use crate::perturb::{self, Perturbation, Target};
 use crate::scene::Scene;
 use crate::tasks::{self, Task, TaskInstance};
-use crate::{Result, SimError};
 use bridgevla_data::{CameraFrame, Episode, Frame};
 use bridgevla_geom::Pose;
 use glam::Vec3;
@@ -48,7 +48,7 @@ pub struct StepOutcome {
 pub struct Env {
     pub scene: Scene,
     pub gripper: Gripper,
-    pub task: &'static dyn Task,
+    pub task: &'static Task,
     pub variation: usize,
     pub seed: u64,
     instance: TaskInstance,
@@ -75,13 +75,6 @@ impl Env {
         perturbation: &Perturbation,
     ) -> Result<Self> {
         let task = tasks::by_name(task)?;
-        if variation >= task.variations() {
-            return Err(SimError::Config(format!(
-                "task {} has variations 0..{}, not {variation}",
-                task.name(),
-                task.variations()
-            )));
-        }
         let mut rig = CameraRig::rlbench(camera_size)?;
         let mut scene = Scene::new();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

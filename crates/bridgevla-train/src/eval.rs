@@ -103,7 +103,7 @@ impl Protocol {
 /// One episode; `first_prediction` receives the model's first prediction (for pictures).
 pub fn run_episode(
     agent: &Agent,
-    task: &dyn Task,
+    task: &Task,
     variation: usize,
     sim_seed: u64,
     protocol: &Protocol,
@@ -192,7 +192,7 @@ fn check_counts(episodes: usize, seeds: usize, camera_size: usize) -> Result<()>
 /// prediction of the first episode) into `pictures` for a model agent.
 pub fn evaluate(
     agent: &Agent,
-    tasks: &[&'static dyn Task],
+    tasks: &[&'static Task],
     protocol: &Protocol,
     pictures: Option<&Path>,
     progress: &(dyn Fn() + Sync),

@@ -52,7 +52,7 @@ pub fn colosseum_settings(factors: &[Factor]) -> Vec<Perturbation> {
 }
 
 /// Why `setting` cannot apply to `task` (tried on its first variation), if it cannot.
-fn not_applicable(task: &dyn Task, setting: &Perturbation) -> Result<Option<String>> {
+fn not_applicable(task: &Task, setting: &Perturbation) -> Result<Option<String>> {
     match Env::perturbed(task.name(), 0, 0, 16, setting) {
         Ok(_) => Ok(None),
         Err(SimError::Config(why)) if why.contains("cannot apply") => Ok(Some(why)),
@@ -65,7 +65,7 @@ fn not_applicable(task: &dyn Task, setting: &Perturbation) -> Result<Option<Stri
 /// episode.
 pub fn colosseum(
     agent: &Agent,
-    tasks: &[&'static dyn Task],
+    tasks: &[&'static Task],
     factors: &[Factor],
     protocol: &Protocol,
     progress: &(dyn Fn() + Sync),

@@ -233,7 +233,7 @@ struct RunLog<'a> {
     run: &'a Path,
     metrics: Vec<StepMetrics>,
     successes: Vec<SuccessPoint>,
-    eval_tasks: Vec<&'static dyn bridgevla_sim::Task>,
+    eval_tasks: Vec<&'static bridgevla_sim::Task>,
 }
 
 impl<'a> RunLog<'a> {
@@ -296,7 +296,7 @@ fn evaluate_now(
     run: &Path,
     state: &Learner,
     cfg: &TrainConfig,
-    tasks: &[&'static dyn bridgevla_sim::Task],
+    tasks: &[&'static bridgevla_sim::Task],
     device: &Device,
     successes: &mut Vec<SuccessPoint>,
 ) -> Result<SuccessPoint> {

@@ -53,7 +53,7 @@ pub fn run_tasks(args: &TasksArgs) -> Result<()> {
 }
 
 /// Task names from `--tasks`: a comma-separated list, or `all`.
-pub fn parse_tasks(spec: &str) -> Result<Vec<&'static dyn Task>> {
+pub fn parse_tasks(spec: &str) -> Result<Vec<&'static Task>> {
     if spec.trim() == "all" {
         return Ok(all_tasks());
     }

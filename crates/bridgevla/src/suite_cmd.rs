@@ -20,7 +20,7 @@ pub fn parse_factors(list: Option<&str>) -> Result<Vec<Factor>> {
 
 pub fn run_colosseum(
     agent: &Agent,
-    tasks: &[&'static dyn bridgevla_sim::Task],
+    tasks: &[&'static bridgevla_sim::Task],
     factors: &[Factor],
     protocol: &Protocol,
     json: Option<&Path>,

@@ -393,7 +393,7 @@ fn print_report(report: &EvalReport) {
 
 fn run_evaluation(
     agent: &Agent,
-    tasks: &[&'static dyn bridgevla_sim::Task],
+    tasks: &[&'static bridgevla_sim::Task],
     episodes: usize,
     seeds: usize,
     image_size: usize,

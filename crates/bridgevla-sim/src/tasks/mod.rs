@@ -24,6 +24,9 @@ use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand::seq::{IndexedRandom, SliceRandom};
 use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::sync::OnceLock;
 
 /// Success on the physical state (scene and gripper).
 pub type SuccessCheck = Box<dyn Fn(&Scene, &Gripper) -> bool + Send + Sync>;
@@ -34,23 +37,40 @@ pub struct TaskInstance {
     pub success: SuccessCheck,
 }
 
-/// What a task is called and how it is asked for.
+/// What a task is called and how it is asked for: its entry in `tasks/catalog.toml`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TaskInfo {
     /// The task's name (RLBench's where it mirrors one).
-    pub name: &'static str,
-    /// Number of language/goal variations.
-    pub variations: usize,
-    /// The instruction templates: each `{key}` takes the variation's word for `key`
-    /// ([`Task::words`]).
-    pub phrasings: &'static [&'static str],
+    pub name: String,
+    /// The instruction templates: each `{key}` takes the variation's word for `key`.
+    pub phrasings: Vec<String>,
+    /// Each language/goal variation's words, by key.
+    pub variations: Vec<BTreeMap<String, String>>,
     /// The objects the task moves, and those it moves them onto or into, by name
     /// (templates with the phrasings' `{key}`s): what the perturbations of objects
     /// apply to ([`Task::roles`]).
-    pub manipulated: &'static [&'static str],
-    pub receiving: &'static [&'static str],
+    pub manipulated: Vec<String>,
+    pub receiving: Vec<String>,
     /// Those of them that the instruction names by colour ("the red button", the pegs
     /// of "the red spoke"): recolouring them would change the task.
-    pub named_by_colour: &'static [&'static str],
+    pub named_by_colour: Vec<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Catalog {
+    task: Vec<TaskInfo>,
+}
+
+/// Every task's [`TaskInfo`], read once from the catalog compiled into the crate.
+pub fn catalog() -> &'static [TaskInfo] {
+    static CATALOG: OnceLock<Vec<TaskInfo>> = OnceLock::new();
+    CATALOG.get_or_init(|| {
+        let catalog: Catalog = toml::from_str(include_str!("catalog.toml"))
+            .expect("tasks/catalog.toml parses (tested by catalog_describes_every_task)");
+        catalog.task
+    })
 }
 
 /// A built episode's objects by role ([`TaskInfo::manipulated`], [`TaskInfo::receiving`]),
@@ -62,78 +82,180 @@ pub struct Roles {
     pub named_by_colour: Vec<usize>,
 }
 
-/// A benchmark task.
-pub trait Task: Send + Sync {
-    fn info(&self) -> &'static TaskInfo;
-    /// The words that fill the phrasings' `{key}`s for `variation`, as `(key, word)`.
-    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)>;
-    /// Adds the task's objects to `scene` (which holds the floor and table; the gripper
-    /// is added afterwards at [`crate::env::home_pose`]) and scripts the expert.
-    fn build(
+/// Builds one episode of a variation: adds the task's objects to the scene (which holds
+/// the floor and table; the gripper is added afterwards at [`crate::env::home_pose`]) and
+/// scripts the expert.
+type Build = fn(&mut Scene, &Variation, &mut ChaCha8Rng) -> Result<TaskInstance>;
+
+/// A benchmark task: how it is asked for, in its [`TaskInfo`]; the scene, the expert and
+/// the success check, in its `build` function.
+pub struct Task {
+    name: &'static str,
+    build: Build,
+}
+
+/// One variation of a task, as its build function sees it.
+pub struct Variation {
+    pub index: usize,
+    info: &'static TaskInfo,
+}
+
+impl Variation {
+    /// The variation's word for `{key}`.
+    pub fn word(&self, key: &str) -> Result<&'static str> {
+        let words = self.info.variations.get(self.index);
+        words
+            .and_then(|w| w.get(key))
+            .map(String::as_str)
+            .ok_or_else(|| {
+                SimError::Task(format!(
+                    "{}: variation {} has no word for {{{key}}}",
+                    self.info.name, self.index
+                ))
+            })
+    }
+
+    /// The index into [`COLOURS`] of the variation's colour word for `{key}`.
+    pub fn colour(&self, key: &str) -> Result<usize> {
+        let word = self.word(key)?;
+        COLOURS
+            .iter()
+            .position(|(name, _)| *name == word)
+            .ok_or_else(|| SimError::Task(format!("{}: {word:?} is not a colour", self.info.name)))
+    }
+}
+
+impl Task {
+    /// The task's name, its key in the catalog.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
+    pub fn info(&self) -> &'static TaskInfo {
+        catalog()
+            .iter()
+            .find(|info| info.name == self.name)
+            .expect("every task has a catalog entry (tested by catalog_describes_every_task)")
+    }
+
+    pub fn variations(&self) -> usize {
+        self.info().variations.len()
+    }
+
+    /// Variation `index`, an error naming the task if there is none.
+    pub fn variation(&self, index: usize) -> Result<Variation> {
+        if index >= self.variations() {
+            return Err(SimError::Config(format!(
+                "task {} has variations 0..{}, not {index}",
+                self.name,
+                self.variations()
+            )));
+        }
+        Ok(Variation {
+            index,
+            info: self.info(),
+        })
+    }
+
+    /// Adds the objects of `variation` to `scene` and scripts the expert.
+    pub fn build(
         &self,
         scene: &mut Scene,
         variation: usize,
         rng: &mut ChaCha8Rng,
-    ) -> Result<TaskInstance>;
-
-    fn name(&self) -> &'static str {
-        self.info().name
-    }
-
-    fn variations(&self) -> usize {
-        self.info().variations
+    ) -> Result<TaskInstance> {
+        (self.build)(scene, &self.variation(variation)?, rng)
     }
 
     /// `template` with `variation`'s words in its `{key}`s.
-    fn fill(&self, template: &str, variation: usize) -> String {
-        let words = self.words(variation);
-        words.iter().fold(template.to_string(), |s, (key, word)| {
+    pub fn fill(&self, template: &str, variation: usize) -> String {
+        let words = self.info().variations.get(variation).into_iter().flatten();
+        words.fold(template.to_string(), |s, (key, word)| {
             s.replace(&format!("{{{key}}}"), word)
         })
     }
 
     /// The instruction phrasings of `variation`.
-    fn instructions(&self, variation: usize) -> Vec<String> {
+    pub fn instructions(&self, variation: usize) -> Vec<String> {
         let phrasings = self.info().phrasings.iter();
         phrasings.map(|t| self.fill(t, variation)).collect()
     }
 
     /// The objects of a scene built for `variation`, by role.
-    fn roles(&self, scene: &Scene, variation: usize) -> Result<Roles> {
-        let find = |names: &[&str]| -> Result<Vec<usize>> {
+    pub fn roles(&self, scene: &Scene, variation: usize) -> Result<Roles> {
+        let find = |names: &[String]| -> Result<Vec<usize>> {
             names
                 .iter()
                 .map(|n| scene.find(&self.fill(n, variation)))
                 .collect()
         };
         Ok(Roles {
-            manipulated: find(self.info().manipulated)?,
-            receiving: find(self.info().receiving)?,
-            named_by_colour: find(self.info().named_by_colour)?,
+            manipulated: find(&self.info().manipulated)?,
+            receiving: find(&self.info().receiving)?,
+            named_by_colour: find(&self.info().named_by_colour)?,
         })
     }
 }
 
+/// Every task, in the catalog's order.
+static TASKS: [Task; 12] = [
+    Task {
+        name: "open_drawer",
+        build: open_drawer::build,
+    },
+    Task {
+        name: "put_item_in_drawer",
+        build: put_item_in_drawer::build,
+    },
+    Task {
+        name: "push_buttons",
+        build: push_buttons::build,
+    },
+    Task {
+        name: "stack_blocks",
+        build: stack_blocks::build,
+    },
+    Task {
+        name: "slide_block_to_color_target",
+        build: slide_block_to_color_target::build,
+    },
+    Task {
+        name: "close_jar",
+        build: close_jar::build,
+    },
+    Task {
+        name: "meat_off_grill",
+        build: meat_off_grill::build,
+    },
+    Task {
+        name: "turn_tap",
+        build: turn_tap::build,
+    },
+    Task {
+        name: "insert_onto_square_peg",
+        build: insert_onto_square_peg::build,
+    },
+    Task {
+        name: "put_groceries_in_cupboard",
+        build: put_groceries_in_cupboard::build,
+    },
+    Task {
+        name: "reach_and_drag",
+        build: reach_and_drag::build,
+    },
+    Task {
+        name: "place_block_in_plate",
+        build: place_block_in_plate::build,
+    },
+];
+
 /// Every task, in a fixed order.
-pub fn all() -> Vec<&'static dyn Task> {
-    vec![
-        &open_drawer::OpenDrawer,
-        &put_item_in_drawer::PutItemInDrawer,
-        &push_buttons::PushButtons,
-        &stack_blocks::StackBlocks,
-        &slide_block_to_color_target::SlideBlockToColorTarget,
-        &close_jar::CloseJar,
-        &meat_off_grill::MeatOffGrill,
-        &turn_tap::TurnTap,
-        &insert_onto_square_peg::InsertOntoSquarePeg,
-        &put_groceries_in_cupboard::PutGroceriesInCupboard,
-        &reach_and_drag::ReachAndDrag,
-        &place_block_in_plate::PlaceBlockInPlate,
-    ]
+pub fn all() -> Vec<&'static Task> {
+    TASKS.iter().collect()
 }
 
 /// The task called `name`.
-pub fn by_name(name: &str) -> Result<&'static dyn Task> {
+pub fn by_name(name: &str) -> Result<&'static Task> {
     all().into_iter().find(|t| t.name() == name).ok_or_else(|| {
         let names: Vec<_> = all().iter().map(|t| t.name()).collect();
         SimError::UnknownTask {
@@ -267,6 +389,49 @@ mod tests {
             err.contains("fold_laundry") && err.contains("open_drawer"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn catalog_describes_every_task() {
+        let names: Vec<_> = all().iter().map(|t| t.name()).collect();
+        let listed: Vec<_> = catalog().iter().map(|i| i.name.as_str()).collect();
+        assert_eq!(
+            listed, names,
+            "catalog.toml lists the tasks of all(), in order"
+        );
+        for task in all() {
+            let info = task.info();
+            assert!(
+                !info.phrasings.is_empty() && task.variations() > 0,
+                "{}",
+                info.name
+            );
+            let templates = info.phrasings.iter().chain(&info.manipulated);
+            let templates = templates
+                .chain(&info.receiving)
+                .chain(&info.named_by_colour);
+            for template in templates {
+                for v in 0..task.variations() {
+                    let filled = task.fill(template, v);
+                    assert!(!filled.contains('{'), "{}: {template} at {v}", info.name);
+                }
+            }
+        }
+        let open_drawer = all()[0];
+        let err = open_drawer.variation(3).err().unwrap().to_string();
+        assert!(
+            err.contains("task open_drawer has variations 0..3, not 3"),
+            "{err}"
+        );
+        let err = open_drawer.variation(0).unwrap().word("colour");
+        let err = err.unwrap_err().to_string();
+        assert!(
+            err.contains("variation 0 has no word for {colour}"),
+            "{err}"
+        );
+        let err = open_drawer.variation(0).unwrap().colour("drawer");
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("\"bottom\" is not a colour"), "{err}");
     }
 
     #[test]

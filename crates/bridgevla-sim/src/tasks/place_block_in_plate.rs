@@ -3,8 +3,7 @@
 //! named plate.
 
 use super::{
-    Task, TaskInfo, TaskInstance, block_yaw, other_than, pick, place, rests_at, spread_positions,
-    yaw,
+    TaskInstance, Variation, block_yaw, other_than, pick, place, rests_at, spread_positions, yaw,
 };
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
@@ -12,119 +11,82 @@ use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand_chacha::ChaCha8Rng;
 
-pub struct PlaceBlockInPlate;
-
 const BLOCK: f32 = 0.025;
 const PLATE_RADIUS: f32 = 0.08;
 const PLATE_HALF: f32 = 0.006;
-/// Block colours x plate colours used as variations.
+/// The block and plate colours of the variations (the catalog pairs each block colour
+/// with each plate colour); the distractor block and plate take another of them.
 const BLOCKS: [usize; 4] = [0, 1, 2, 3];
 const PLATES: [usize; 4] = [4, 5, 8, 6];
 
-fn split(variation: usize) -> (usize, usize) {
-    (
-        BLOCKS[variation / PLATES.len()],
-        PLATES[variation % PLATES.len()],
-    )
-}
-
-const INFO: TaskInfo = TaskInfo {
-    name: "place_block_in_plate",
-    variations: BLOCKS.len() * PLATES.len(),
-    phrasings: &[
-        "place the {block} block in the {plate} plate",
-        "put the {block} block on the {plate} plate",
-        "move the {block} cube onto the {plate} plate",
-    ],
-    manipulated: &["{block}_block"],
-    receiving: &["{plate}_plate"],
-    named_by_colour: &["{block}_block", "{plate}_plate"],
-};
-
-impl Task for PlaceBlockInPlate {
-    fn info(&self) -> &'static TaskInfo {
-        &INFO
-    }
-
-    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
-        let (b, p) = split(variation);
-
-        vec![("block", COLOURS[b].0), ("plate", COLOURS[p].0)]
-    }
-
-    fn build(
-        &self,
-        scene: &mut Scene,
-        variation: usize,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<TaskInstance> {
-        let (b, p) = split(variation);
-        let other_block = other_than(rng, &BLOCKS, b);
-        let other_plate = other_than(rng, &PLATES, p);
-        let spots = spread_positions(rng, 4, [0.0, 0.5], [-0.35, 0.35], 0.2)?;
-        let mut block = 0;
-        let mut plate_at = Vec3::ZERO;
-        for (i, (colour, is_plate)) in [
-            (b, false),
-            (other_block, false),
-            (p, true),
-            (other_plate, true),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let at = spots[i];
-            if is_plate {
-                let pose = Pose::from_translation(at.with_z(TABLE_TOP + PLATE_HALF));
-                scene.add_object(
-                    &format!("{}_plate", COLOURS[colour].0),
-                    BodyKind::Fixed,
-                    pose,
-                    &[Part::cylinder(
-                        PLATE_HALF,
-                        PLATE_RADIUS,
-                        Vec3::ZERO,
-                        COLOURS[colour].1,
-                    )],
-                );
-                if i == 2 {
-                    plate_at = pose.translation;
-                }
-            } else {
-                let a = yaw(rng, std::f32::consts::FRAC_PI_4);
-                let pose = Pose::new(Quat::from_rotation_z(a), at.with_z(TABLE_TOP + BLOCK));
-                let index = scene.add_object(
-                    &format!("{}_block", COLOURS[colour].0),
-                    BodyKind::Dynamic,
-                    pose,
-                    &[Part::cuboid(
-                        Vec3::splat(BLOCK),
-                        Vec3::ZERO,
-                        COLOURS[colour].1,
-                    )],
-                );
-                if i == 0 {
-                    block = index;
-                }
+/// Builds one episode of the task's variation `v`.
+pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    let (b, p) = (v.colour("block")?, v.colour("plate")?);
+    let other_block = other_than(rng, &BLOCKS, b);
+    let other_plate = other_than(rng, &PLATES, p);
+    let spots = spread_positions(rng, 4, [0.0, 0.5], [-0.35, 0.35], 0.2)?;
+    let mut block = 0;
+    let mut plate_at = Vec3::ZERO;
+    for (i, (colour, is_plate)) in [
+        (b, false),
+        (other_block, false),
+        (p, true),
+        (other_plate, true),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let at = spots[i];
+        if is_plate {
+            let pose = Pose::from_translation(at.with_z(TABLE_TOP + PLATE_HALF));
+            scene.add_object(
+                &format!("{}_plate", COLOURS[colour].0),
+                BodyKind::Fixed,
+                pose,
+                &[Part::cylinder(
+                    PLATE_HALF,
+                    PLATE_RADIUS,
+                    Vec3::ZERO,
+                    COLOURS[colour].1,
+                )],
+            );
+            if i == 2 {
+                plate_at = pose.translation;
+            }
+        } else {
+            let a = yaw(rng, std::f32::consts::FRAC_PI_4);
+            let pose = Pose::new(Quat::from_rotation_z(a), at.with_z(TABLE_TOP + BLOCK));
+            let index = scene.add_object(
+                &format!("{}_block", COLOURS[colour].0),
+                BodyKind::Dynamic,
+                pose,
+                &[Part::cuboid(
+                    Vec3::splat(BLOCK),
+                    Vec3::ZERO,
+                    COLOURS[colour].1,
+                )],
+            );
+            if i == 0 {
+                block = index;
             }
         }
-        let block_pose = scene.pose(block);
-        let a = block_yaw(&block_pose);
-        let mut expert = pick(block_pose.translation, a, 0.15);
-        let top = plate_at.z + PLATE_HALF;
-        expert.extend(place(plate_at.with_z(top + BLOCK + 0.01), a));
-        Ok(TaskInstance {
-            expert,
-            success: Box::new(move |scene, gripper| {
-                rests_at(
-                    scene,
-                    gripper,
-                    block,
-                    plate_at,
-                    PLATE_RADIUS - 0.01,
-                    [top, top + BLOCK + 0.01],
-                )
-            }),
-        })
     }
+    let block_pose = scene.pose(block);
+    let a = block_yaw(&block_pose);
+    let mut expert = pick(block_pose.translation, a, 0.15);
+    let top = plate_at.z + PLATE_HALF;
+    expert.extend(place(plate_at.with_z(top + BLOCK + 0.01), a));
+    Ok(TaskInstance {
+        expert,
+        success: Box::new(move |scene, gripper| {
+            rests_at(
+                scene,
+                gripper,
+                block,
+                plate_at,
+                PLATE_RADIUS - 0.01,
+                [top, top + BLOCK + 0.01],
+            )
+        }),
+    })
 }

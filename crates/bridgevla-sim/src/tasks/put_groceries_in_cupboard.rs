@@ -1,7 +1,7 @@
 //! put_groceries_in_cupboard (RLBench): grasp the named grocery item from the side,
 //! lift it and put it on the cupboard's shelf (open front facing the robot).
 
-use super::{Task, TaskInfo, TaskInstance, held};
+use super::{TaskInstance, Variation, held};
 use crate::Result;
 use crate::gripper::side_on;
 use crate::motion::Action;
@@ -11,8 +11,6 @@ use glam::Vec3;
 use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-
-pub struct PutGroceriesInCupboard;
 
 /// Name, colour, half extents (the fingers close across y, which is at most 3.2 cm).
 const GROCERIES: [(&str, [f32; 3], Vec3); 5] = [
@@ -26,58 +24,31 @@ const SHELF_HEIGHT: f32 = 0.22;
 const INNER: Vec3 = Vec3::new(0.1, 0.2, 0.1);
 const WALL: f32 = 0.01;
 
-const INFO: TaskInfo = TaskInfo {
-    name: "put_groceries_in_cupboard",
-    variations: GROCERIES.len(),
-    phrasings: &[
-        "put the {item} in the cupboard",
-        "pick up the {item} and place it in the cupboard",
-        "move the {item} to the bottom shelf",
-    ],
-    manipulated: &["{item}"],
-    receiving: &["cupboard"],
-    named_by_colour: &[],
-};
-
-impl Task for PutGroceriesInCupboard {
-    fn info(&self) -> &'static TaskInfo {
-        &INFO
-    }
-
-    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
-        vec![("item", GROCERIES[variation].0)]
-    }
-
-    fn build(
-        &self,
-        scene: &mut Scene,
-        variation: usize,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<TaskInstance> {
-        let front_x = rng.random_range(0.4..0.48);
-        let y = rng.random_range(-0.15..0.15);
-        let shelf = Vec3::new(front_x + INNER.x, y, TABLE_TOP + SHELF_HEIGHT);
-        scene.add_object(
-            "cupboard",
-            BodyKind::Fixed,
-            Pose::from_translation(shelf),
-            &cupboard_parts(),
-        );
-        let item = add_groceries(scene, variation, rng);
-        let at = scene.pose(item).translation;
-        let expert = expert_actions(at, GROCERIES[variation].2, shelf, front_x);
-        Ok(TaskInstance {
-            expert,
-            success: Box::new(move |scene, gripper| {
-                let p = scene.pose(item).translation - shelf;
-                !held(gripper, item)
-                    && p.x.abs() < INNER.x
-                    && p.y.abs() < INNER.y
-                    && (0.0..2.0 * INNER.z).contains(&p.z)
-                    && scene.speed(item) < 0.05
-            }),
-        })
-    }
+/// Builds one episode of the task's variation `v`.
+pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    let front_x = rng.random_range(0.4..0.48);
+    let y = rng.random_range(-0.15..0.15);
+    let shelf = Vec3::new(front_x + INNER.x, y, TABLE_TOP + SHELF_HEIGHT);
+    scene.add_object(
+        "cupboard",
+        BodyKind::Fixed,
+        Pose::from_translation(shelf),
+        &cupboard_parts(),
+    );
+    let item = add_groceries(scene, v.index, rng);
+    let at = scene.pose(item).translation;
+    let expert = expert_actions(at, GROCERIES[v.index].2, shelf, front_x);
+    Ok(TaskInstance {
+        expert,
+        success: Box::new(move |scene, gripper| {
+            let p = scene.pose(item).translation - shelf;
+            !held(gripper, item)
+                && p.x.abs() < INNER.x
+                && p.y.abs() < INNER.y
+                && (0.0..2.0 * INNER.z).contains(&p.z)
+                && scene.speed(item) < 0.05
+        }),
+    })
 }
 
 /// The cupboard, relative to the centre of its shelf: floor (the shelf), roof, back and

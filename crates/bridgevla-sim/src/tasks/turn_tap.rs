@@ -2,7 +2,7 @@
 //! Each handle is a bar on a revolute joint about the vertical; success is an
 //! anticlockwise turn of 60 to 120 degrees.
 
-use super::{Task, TaskInfo, TaskInstance};
+use super::{TaskInstance, Variation};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -12,106 +12,77 @@ use glam::{Quat, Vec3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-pub struct TurnTap;
-
 const SIDES: [&str; 2] = ["left", "right"];
 const POST_HALF: f32 = 0.05;
 const BAR_HALF: Vec3 = Vec3::new(0.045, 0.01, 0.012);
 
-const INFO: TaskInfo = TaskInfo {
-    name: "turn_tap",
-    variations: SIDES.len(),
-    phrasings: &[
-        "turn {side} tap",
-        "rotate the {side} tap",
-        "grasp the {side} tap and turn it",
-    ],
-    manipulated: &["{side}_tap"],
-    receiving: &[],
-    named_by_colour: &[],
-};
-
-impl Task for TurnTap {
-    fn info(&self) -> &'static TaskInfo {
-        &INFO
-    }
-
-    fn words(&self, variation: usize) -> Vec<(&'static str, &'static str)> {
-        vec![("side", SIDES[variation])]
-    }
-
-    fn build(
-        &self,
-        scene: &mut Scene,
-        variation: usize,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<TaskInstance> {
-        let centre = Vec3::new(rng.random_range(0.2..0.4), rng.random_range(-0.2..0.2), 0.0);
-        let base_yaw = rng.random_range(-0.5..0.5f32);
-        let metal = [0.7, 0.72, 0.75];
-        let spread = 0.12;
-        let base_pose = Pose::new(
-            Quat::from_rotation_z(base_yaw),
-            centre.with_z(TABLE_TOP + 0.015),
-        );
-        let mut parts = vec![Part::cuboid(
-            Vec3::new(0.05, spread + 0.04, 0.015),
-            Vec3::ZERO,
-            [0.3, 0.3, 0.35],
-        )];
-        for side in [-1.0f32, 1.0] {
-            parts.push(Part::cylinder(
-                POST_HALF,
-                0.012,
-                Vec3::new(0.0, side * spread, 0.015 + POST_HALF),
-                metal,
-            ));
-        }
-        // The spout.
-        parts.push(Part::cuboid(
-            Vec3::new(0.06, 0.015, 0.015),
-            Vec3::new(-0.04, 0.0, 0.09),
+/// Builds one episode of the task's variation `v`.
+pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    let centre = Vec3::new(rng.random_range(0.2..0.4), rng.random_range(-0.2..0.2), 0.0);
+    let base_yaw = rng.random_range(-0.5..0.5f32);
+    let metal = [0.7, 0.72, 0.75];
+    let spread = 0.12;
+    let base_pose = Pose::new(
+        Quat::from_rotation_z(base_yaw),
+        centre.with_z(TABLE_TOP + 0.015),
+    );
+    let mut parts = vec![Part::cuboid(
+        Vec3::new(0.05, spread + 0.04, 0.015),
+        Vec3::ZERO,
+        [0.3, 0.3, 0.35],
+    )];
+    for side in [-1.0f32, 1.0] {
+        parts.push(Part::cylinder(
+            POST_HALF,
+            0.012,
+            Vec3::new(0.0, side * spread, 0.015 + POST_HALF),
             metal,
         ));
-        let base = scene.add_object("tap", BodyKind::Fixed, base_pose, &parts);
-        let colours = [[0.85, 0.1, 0.1], [0.1, 0.25, 0.9]];
-        let mut handles = Vec::new();
-        // Left is +y as seen from the robot, which looks along +x.
-        for (k, side) in [1.0f32, -1.0].into_iter().enumerate() {
-            let local = Vec3::new(
-                0.0,
-                side * spread,
-                0.015 + 2.0 * POST_HALF + BAR_HALF.z + 0.002,
-            );
-            let pose = base_pose.compose(&Pose::from_translation(local));
-            let handle = scene.add_object(
-                &format!("{}_tap", SIDES[k]),
-                BodyKind::Dynamic,
-                pose,
-                &[Part::cuboid(BAR_HALF, Vec3::ZERO, colours[k])],
-            );
-            scene.hinge(base, handle, Vec3::Z, local, [-2.5, 2.5]);
-            handles.push(handle);
-        }
-        let handle = handles[variation];
-        let at = scene.pose(handle).translation;
-        // Fingers close across the bar's width (its local y).
-        let grip_yaw = base_yaw;
-        let turn = std::f32::consts::FRAC_PI_2;
-        let expert = vec![
-            Action::new(top_down(at + Vec3::Z * 0.1, grip_yaw), true, false),
-            Action::new(top_down(at, grip_yaw), false, false),
-            Action::new(top_down(at, grip_yaw + turn), false, true),
-        ];
-        let rest = scene.pose(handle).rotation;
-        Ok(TaskInstance {
-            expert,
-            // Turned anticlockwise (seen from above) by 60 to 120 degrees.
-            success: Box::new(move |scene, _| {
-                let (axis, angle) = (rest.inverse() * scene.pose(handle).rotation).to_axis_angle();
-                let signed = if axis.z < 0.0 { -angle } else { angle };
-                (60f32.to_radians()..120f32.to_radians()).contains(&signed)
-            }),
-        })
     }
+    // The spout.
+    parts.push(Part::cuboid(
+        Vec3::new(0.06, 0.015, 0.015),
+        Vec3::new(-0.04, 0.0, 0.09),
+        metal,
+    ));
+    let base = scene.add_object("tap", BodyKind::Fixed, base_pose, &parts);
+    let colours = [[0.85, 0.1, 0.1], [0.1, 0.25, 0.9]];
+    let mut handles = Vec::new();
+    // Left is +y as seen from the robot, which looks along +x.
+    for (k, side) in [1.0f32, -1.0].into_iter().enumerate() {
+        let local = Vec3::new(
+            0.0,
+            side * spread,
+            0.015 + 2.0 * POST_HALF + BAR_HALF.z + 0.002,
+        );
+        let pose = base_pose.compose(&Pose::from_translation(local));
+        let handle = scene.add_object(
+            &format!("{}_tap", SIDES[k]),
+            BodyKind::Dynamic,
+            pose,
+            &[Part::cuboid(BAR_HALF, Vec3::ZERO, colours[k])],
+        );
+        scene.hinge(base, handle, Vec3::Z, local, [-2.5, 2.5]);
+        handles.push(handle);
+    }
+    let handle = handles[v.index];
+    let at = scene.pose(handle).translation;
+    // Fingers close across the bar's width (its local y).
+    let grip_yaw = base_yaw;
+    let turn = std::f32::consts::FRAC_PI_2;
+    let expert = vec![
+        Action::new(top_down(at + Vec3::Z * 0.1, grip_yaw), true, false),
+        Action::new(top_down(at, grip_yaw), false, false),
+        Action::new(top_down(at, grip_yaw + turn), false, true),
+    ];
+    let rest = scene.pose(handle).rotation;
+    Ok(TaskInstance {
+        expert,
+        // Turned anticlockwise (seen from above) by 60 to 120 degrees.
+        success: Box::new(move |scene, _| {
+            let (axis, angle) = (rest.inverse() * scene.pose(handle).rotation).to_axis_angle();
+            let signed = if axis.z < 0.0 { -angle } else { angle };
+            (60f32.to_radians()..120f32.to_radians()).contains(&signed)
+        }),
+    })
 }
