@@ -102,14 +102,22 @@ impl BridgeVla {
                 TranslationHead::Regression => TranslationModule::Regression(Mlp::load(
                     w,
                     "bridgevla.position",
-                    Self::VIEWS * d,
-                    hidden,
-                    3,
+                    [Self::VIEWS * d, hidden[0], hidden[1], 3],
                     seed,
                 )?),
             },
-            gripper: Mlp::load(w, "bridgevla.gripper", features, hidden, 2, seed)?,
-            collision: Mlp::load(w, "bridgevla.collision", features, hidden, 2, seed)?,
+            gripper: Mlp::load(
+                w,
+                "bridgevla.gripper",
+                [features, hidden[0], hidden[1], 2],
+                seed,
+            )?,
+            collision: Mlp::load(
+                w,
+                "bridgevla.collision",
+                [features, hidden[0], hidden[1], 2],
+                seed,
+            )?,
             rotation: RotationHead::load(
                 w,
                 features,

@@ -152,20 +152,13 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn load(
-        w: &mut Weights,
-        name: &str,
-        inp: usize,
-        hidden: [usize; 2],
-        out: usize,
-        seed: u64,
-    ) -> Result<Self> {
+    /// The MLP `name` of `widths`: input, the two hidden layers, output.
+    pub fn load(w: &mut Weights, name: &str, widths: [usize; 4], seed: u64) -> Result<Self> {
+        let layer = |w: &mut Weights, k: usize| {
+            new_linear(w, &format!("{name}.{k}"), widths[k + 1], widths[k], seed)
+        };
         Ok(Self {
-            layers: [
-                new_linear(w, &format!("{name}.0"), hidden[0], inp, seed)?,
-                new_linear(w, &format!("{name}.1"), hidden[1], hidden[0], seed)?,
-                new_linear(w, &format!("{name}.2"), out, hidden[1], seed)?,
-            ],
+            layers: [layer(w, 0)?, layer(w, 1)?, layer(w, 2)?],
         })
     }
 
@@ -266,9 +259,24 @@ impl RotationHead {
         Ok(Self {
             norm: BatchNorm::load(w, Self::NORM, dim, seed)?,
             axes: [
-                Mlp::load(w, "bridgevla.rotation.x", dim, hidden, bins, seed)?,
-                Mlp::load(w, "bridgevla.rotation.y", dim, hidden, bins, seed)?,
-                Mlp::load(w, "bridgevla.rotation.z", dim, hidden, bins, seed)?,
+                Mlp::load(
+                    w,
+                    "bridgevla.rotation.x",
+                    [dim, hidden[0], hidden[1], bins],
+                    seed,
+                )?,
+                Mlp::load(
+                    w,
+                    "bridgevla.rotation.y",
+                    [dim, hidden[0], hidden[1], bins],
+                    seed,
+                )?,
+                Mlp::load(
+                    w,
+                    "bridgevla.rotation.z",
+                    [dim, hidden[0], hidden[1], bins],
+                    seed,
+                )?,
             ],
             dim,
         })

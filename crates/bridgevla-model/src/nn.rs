@@ -91,13 +91,8 @@ mod tests {
             bias: Tensor::zeros(4, DType::F32, &dev).unwrap(),
             eps: 0.0,
         };
-        let y: Vec<f32> = ln
-            .forward(&x)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let values = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
+        let y = values(ln.forward(&x).unwrap());
         let s = 1.25f32.sqrt();
         for (a, b) in y.iter().zip([-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s]) {
             assert!((a - b).abs() < 1e-6);
@@ -106,13 +101,7 @@ mod tests {
             weight: Tensor::zeros(4, DType::F32, &dev).unwrap(),
             eps: 0.0,
         };
-        let y: Vec<f32> = rms
-            .forward(&x)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let y = values(rms.forward(&x).unwrap());
         let r = 7.5f32.sqrt();
         assert!((y[3] - 4.0 / r).abs() < 1e-6);
     }

@@ -144,52 +144,43 @@ impl CameraRig {
     /// than the box: the same nearest hit as casting every pixel's ray through the
     /// scene's BVH ([`CameraRig::render_reference`]), several times faster.
     pub fn render(&self, scene: &Scene, gripper_pose: &Pose) -> Vec<CameraFrame> {
-        self.cameras(gripper_pose)
-            .into_iter()
-            .map(|camera| {
-                let (w, h) = (camera.width, camera.height);
-                let rays = pixel_rays(&camera);
-                let origin = camera.extrinsics.translation;
-                let mut best = vec![f32::INFINITY; w * h];
-                let mut hits: Vec<Option<(ColliderHandle, Vec3)>> = vec![None; w * h];
-                let mut order: Vec<(f32, ColliderHandle)> = scene
-                    .world
-                    .colliders
-                    .iter()
-                    .map(|(handle, c)| (aabb_distance(origin, &c.compute_aabb()), handle))
-                    .collect();
-                order.sort_by(|a, b| a.0.total_cmp(&b.0));
-                for (near, handle) in order {
-                    let collider = &scene.world.colliders[handle];
-                    let aabb = collider.compute_aabb();
-                    let [u0, u1, v0, v1] = screen_rect(&camera, &aabb);
-                    // Cast in the shape's frame: one transform per collider, not per ray.
-                    let pose = collider.position();
-                    let inverse = pose.rotation.inverse();
-                    let local_origin = inverse * (origin - pose.translation);
-                    let shape = collider.shape();
-                    for v in v0..v1 {
-                        for u in u0..u1 {
-                            let i = v * w + u;
-                            if near >= best[i] {
-                                continue;
-                            }
-                            let ray = Ray::new(local_origin, inverse * rays[i]);
-                            if let Some(hit) = shape.cast_local_ray_and_get_normal(
-                                &ray,
-                                best[i].min(FAR * 4.0),
-                                true,
-                            ) && hit.time_of_impact < best[i]
-                            {
-                                best[i] = hit.time_of_impact;
-                                hits[i] = Some((handle, pose.rotation * hit.normal));
-                            }
+        self.render_with(scene, gripper_pose, |camera, rays, hits| {
+            let origin = camera.extrinsics.translation;
+            let mut order: Vec<(f32, ColliderHandle)> = scene
+                .world
+                .colliders
+                .iter()
+                .map(|(handle, c)| (aabb_distance(origin, &c.compute_aabb()), handle))
+                .collect();
+            order.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for (near, handle) in order {
+                let collider = &scene.world.colliders[handle];
+                let [u0, u1, v0, v1] = screen_rect(camera, &collider.compute_aabb());
+                // Cast in the shape's frame: one transform per collider, not per ray.
+                let pose = collider.position();
+                let inverse = pose.rotation.inverse();
+                let local_origin = inverse * (origin - pose.translation);
+                let shape = collider.shape();
+                for v in v0..v1 {
+                    for u in u0..u1 {
+                        let i = v * camera.width + u;
+                        if near >= hits.best[i] {
+                            continue;
+                        }
+                        let ray = Ray::new(local_origin, inverse * rays[i]);
+                        if let Some(hit) = shape.cast_local_ray_and_get_normal(
+                            &ray,
+                            hits.best[i].min(FAR * 4.0),
+                            true,
+                        ) && hit.time_of_impact < hits.best[i]
+                        {
+                            hits.best[i] = hit.time_of_impact;
+                            hits.nearest[i] = Some((handle, pose.rotation * hit.normal));
                         }
                     }
                 }
-                self.shade(scene, camera, &rays, &best, &hits)
-            })
-            .collect()
+            }
+        })
     }
 
     /// The straightforward renderer: one BVH ray cast per pixel (the check for [`CameraRig::render`]).
@@ -197,37 +188,39 @@ impl CameraRig {
         let query = scene
             .world
             .query_pipeline_with_filter(QueryFilter::default());
+        self.render_with(scene, gripper_pose, |camera, rays, hits| {
+            let origin = camera.extrinsics.translation;
+            for (i, dir) in rays.iter().enumerate() {
+                let ray = Ray::new(origin, *dir);
+                if let Some((handle, hit)) = query.cast_ray_and_get_normal(&ray, FAR * 4.0, true) {
+                    hits.best[i] = hit.time_of_impact;
+                    hits.nearest[i] = Some((handle, hit.normal));
+                }
+            }
+        })
+    }
+
+    /// Every camera's frame, its nearest hits found by `cast` (from the camera, its
+    /// pixels' ray directions and empty hits).
+    fn render_with(
+        &self,
+        scene: &Scene,
+        gripper_pose: &Pose,
+        cast: impl Fn(&Camera, &[Vec3], &mut Hits),
+    ) -> Vec<CameraFrame> {
         self.cameras(gripper_pose)
             .into_iter()
             .map(|camera| {
-                let (w, h) = (camera.width, camera.height);
                 let rays = pixel_rays(&camera);
-                let origin = camera.extrinsics.translation;
-                let mut best = vec![f32::INFINITY; w * h];
-                let mut hits = vec![None; w * h];
-                for (i, dir) in rays.iter().enumerate() {
-                    let ray = Ray::new(origin, *dir);
-                    if let Some((handle, hit)) =
-                        query.cast_ray_and_get_normal(&ray, FAR * 4.0, true)
-                    {
-                        best[i] = hit.time_of_impact;
-                        hits[i] = Some((handle, hit.normal));
-                    }
-                }
-                self.shade(scene, camera, &rays, &best, &hits)
+                let mut hits = Hits::none(camera.width * camera.height);
+                cast(&camera, &rays, &mut hits);
+                self.shade(scene, camera, &rays, &hits)
             })
             .collect()
     }
 
     /// Colour, depth and mask images from the nearest hit per pixel.
-    fn shade(
-        &self,
-        scene: &Scene,
-        camera: Camera,
-        rays: &[Vec3],
-        best: &[f32],
-        hits: &[Option<(ColliderHandle, Vec3)>],
-    ) -> CameraFrame {
+    fn shade(&self, scene: &Scene, camera: Camera, rays: &[Vec3], hits: &Hits) -> CameraFrame {
         let n = camera.width * camera.height;
         let light = &self.lighting;
         let mut rgb = vec![light.sky; n];
@@ -235,10 +228,10 @@ impl CameraRig {
         let mut mask = vec![0u32; n];
         let axis = camera.extrinsics.transform_vector(Vec3::Z);
         for i in 0..n {
-            let Some((handle, normal)) = hits[i] else {
+            let Some((handle, normal)) = hits.nearest[i] else {
                 continue;
             };
-            let z = best[i] * rays[i].dot(axis);
+            let z = hits.best[i] * rays[i].dot(axis);
             if !(NEAR..FAR).contains(&z) {
                 continue;
             }
@@ -246,7 +239,7 @@ impl CameraRig {
             let lambert = light.ambient + light.diffuse * normal.dot(light.direction).max(0.0);
             let object = &scene.objects[collider_object_id(data) as usize - 1];
             let pattern = object.texture.map_or(1.0, |t| {
-                let hit = camera.extrinsics.translation + rays[i] * best[i];
+                let hit = camera.extrinsics.translation + rays[i] * hits.best[i];
                 let body = scene.world.bodies[object.body].position();
                 t.brightness(body.inverse_transform_point(hit))
             });
@@ -271,6 +264,22 @@ impl CameraRig {
             },
             mask,
             camera,
+        }
+    }
+}
+
+/// The nearest hit per pixel: its distance along the ray, and the collider with the
+/// surface normal in the world frame.
+struct Hits {
+    best: Vec<f32>,
+    nearest: Vec<Option<(ColliderHandle, Vec3)>>,
+}
+
+impl Hits {
+    fn none(pixels: usize) -> Self {
+        Self {
+            best: vec![f32::INFINITY; pixels],
+            nearest: vec![None; pixels],
         }
     }
 }

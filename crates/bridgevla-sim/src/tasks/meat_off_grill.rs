@@ -1,7 +1,7 @@
 //! meat_off_grill (RLBench): take the named piece of meat off the grill and put it on
 //! the plate beside it.
 
-use super::{TaskInstance, Variation, pick, place, rests_at};
+use super::{TaskInstance, Variation, pick, place, rests_on_spot};
 use crate::Result;
 use crate::scene::{BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
@@ -77,15 +77,11 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     expert.extend(place(plate_at.with_z(plate_top + MEAT_HALF.z + 0.01), 0.0));
     Ok(TaskInstance {
         expert,
-        success: Box::new(move |scene, gripper| {
-            rests_at(
-                scene,
-                gripper,
-                meat,
-                plate_at,
-                PLATE_RADIUS - 0.02,
-                [plate_top, plate_top + 0.03],
-            )
-        }),
+        success: rests_on_spot(
+            meat,
+            plate_at,
+            PLATE_RADIUS - 0.02,
+            [plate_top, plate_top + 0.03],
+        ),
     })
 }

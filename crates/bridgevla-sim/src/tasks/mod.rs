@@ -348,6 +348,11 @@ pub(crate) fn held(gripper: &Gripper, index: usize) -> bool {
     gripper.grasp.is_some_and(|g| g.object == index)
 }
 
+/// Success when object `index` rests on the fixed spot `centre` ([`rests_at`]).
+pub(crate) fn rests_on_spot(index: usize, centre: Vec3, radius: f32, z: [f32; 2]) -> SuccessCheck {
+    Box::new(move |scene, gripper| rests_at(scene, gripper, index, centre, radius, z))
+}
+
 /// Object `index` rests (not held, nearly still) with its origin within `radius` of
 /// `centre` in the plane and its height in `z`.
 pub(crate) fn rests_at(

@@ -3,7 +3,8 @@
 //! named plate.
 
 use super::{
-    TaskInstance, Variation, block_yaw, other_than, pick, place, rests_at, spread_positions, yaw,
+    TaskInstance, Variation, block_yaw, other_than, pick, place, rests_on_spot, spread_positions,
+    yaw,
 };
 use crate::Result;
 use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
@@ -78,15 +79,11 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     expert.extend(place(plate_at.with_z(top + BLOCK + 0.01), a));
     Ok(TaskInstance {
         expert,
-        success: Box::new(move |scene, gripper| {
-            rests_at(
-                scene,
-                gripper,
-                block,
-                plate_at,
-                PLATE_RADIUS - 0.01,
-                [top, top + BLOCK + 0.01],
-            )
-        }),
+        success: rests_on_spot(
+            block,
+            plate_at,
+            PLATE_RADIUS - 0.01,
+            [top, top + BLOCK + 0.01],
+        ),
     })
 }
