@@ -1,5 +1,5 @@
 //! A chest of three drawers facing the robot (-x), each drawer a hollow tray on a
-//! prismatic joint with a vertical bar handle. Shared by open_drawer and
+//! prismatic joint with a vertical bar handle. Shared by open_drawer, close_drawer and
 //! put_item_in_drawer.
 
 use crate::gripper::side_on;
@@ -79,6 +79,17 @@ impl Cabinet {
             Action::new(side_on(handle - Vec3::X * 0.1, 0.0, false), true, false),
             Action::new(side_on(handle, 0.0, false), false, false),
             Action::new(side_on(handle - Vec3::X * by, 0.0, false), release, true),
+        ]
+    }
+
+    /// The expert's keyframes to shut drawer `k`, now `out` metres open: in front of the
+    /// handle, grasp, push home.
+    pub fn close_actions(&self, k: usize, out: f32) -> Vec<Action> {
+        let handle = self.handle(k) - Vec3::X * out;
+        vec![
+            Action::new(side_on(handle - Vec3::X * 0.1, 0.0, false), true, false),
+            Action::new(side_on(handle, 0.0, false), false, false),
+            Action::new(side_on(self.handle(k), 0.0, false), false, true),
         ]
     }
 }

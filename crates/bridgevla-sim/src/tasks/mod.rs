@@ -3,6 +3,7 @@
 //! success on the physical state.
 
 mod cabinet;
+mod close_drawer;
 mod close_jar;
 mod insert_onto_square_peg;
 mod meat_off_grill;
@@ -43,6 +44,13 @@ pub struct TaskInstance {
 pub struct TaskInfo {
     /// The task's name (RLBench's where it mirrors one).
     pub name: String,
+    /// The GemBench level (2-4) of a held-out task; none for the benchmark's own tasks
+    /// (level 1 at placements never used for demos).
+    #[serde(default)]
+    pub level: Option<u8>,
+    /// The benchmark task a held-out task generalises from.
+    #[serde(default)]
+    pub base: Option<String>,
     /// The instruction templates: each `{key}` takes the variation's word for `key`.
     pub phrasings: Vec<String>,
     /// Each language/goal variation's words, by key.
@@ -197,8 +205,8 @@ impl Task {
     }
 }
 
-/// Every task, in the catalog's order.
-static TASKS: [Task; 12] = [
+/// Every task, in the catalog's order: the benchmark's, then the held-out ones.
+static TASKS: [Task; 19] = [
     Task {
         name: "open_drawer",
         build: open_drawer::build,
@@ -247,17 +255,61 @@ static TASKS: [Task; 12] = [
         name: "place_block_in_plate",
         build: place_block_in_plate::build,
     },
+    Task {
+        name: "push_buttons_new_colour",
+        build: push_buttons::build,
+    },
+    Task {
+        name: "stack_blocks_new_colour",
+        build: stack_blocks::build,
+    },
+    Task {
+        name: "close_jar_new_colour",
+        build: close_jar::build,
+    },
+    Task {
+        name: "insert_onto_square_peg_new_colour",
+        build: insert_onto_square_peg::build,
+    },
+    Task {
+        name: "place_block_in_plate_new_pair",
+        build: place_block_in_plate::build,
+    },
+    Task {
+        name: "close_drawer",
+        build: close_drawer::build,
+    },
+    Task {
+        name: "push_buttons_in_order",
+        build: push_buttons::build_in_order,
+    },
 ];
 
-/// Every task, in a fixed order.
+/// The benchmark's tasks, in a fixed order (what `all` means to `gen`, `train` and `eval`).
 pub fn all() -> Vec<&'static Task> {
-    TASKS.iter().collect()
+    TASKS.iter().filter(|t| t.info().level.is_none()).collect()
 }
 
-/// The task called `name`.
+/// GemBench's levels 1 to 4 for a policy trained on `trained`: level 1 is those tasks
+/// (at new placements); levels 2-4 the held-out tasks whose base is one of them.
+pub fn gembench(trained: &[&'static Task]) -> [Vec<&'static Task>; 4] {
+    let mut levels: [Vec<&'static Task>; 4] = [trained.to_vec(), vec![], vec![], vec![]];
+    for task in &TASKS {
+        let info = task.info();
+        let base = info.base.as_deref();
+        if let Some(level @ 2..=4) = info.level
+            && trained.iter().any(|t| Some(t.name()) == base)
+        {
+            levels[usize::from(level) - 1].push(task);
+        }
+    }
+    levels
+}
+
+/// The task called `name`: a benchmark task or a held-out one.
 pub fn by_name(name: &str) -> Result<&'static Task> {
-    all().into_iter().find(|t| t.name() == name).ok_or_else(|| {
-        let names: Vec<_> = all().iter().map(|t| t.name()).collect();
+    TASKS.iter().find(|t| t.name() == name).ok_or_else(|| {
+        let names: Vec<_> = TASKS.iter().map(|t| t.name()).collect();
         SimError::UnknownTask {
             name: name.to_string(),
             known: names.join(", "),
@@ -398,13 +450,10 @@ mod tests {
 
     #[test]
     fn catalog_describes_every_task() {
-        let names: Vec<_> = all().iter().map(|t| t.name()).collect();
+        let names: Vec<_> = TASKS.iter().map(|t| t.name()).collect();
         let listed: Vec<_> = catalog().iter().map(|i| i.name.as_str()).collect();
-        assert_eq!(
-            listed, names,
-            "catalog.toml lists the tasks of all(), in order"
-        );
-        for task in all() {
+        assert_eq!(listed, names, "catalog.toml lists the tasks of TASKS, in order");
+        for task in &TASKS {
             let info = task.info();
             assert!(
                 !info.phrasings.is_empty() && task.variations() > 0,
@@ -441,7 +490,7 @@ mod tests {
 
     #[test]
     fn every_variation_names_the_objects_of_its_roles() {
-        for task in all() {
+        for task in &TASKS {
             for v in 0..task.variations() {
                 let mut scene = Scene::new();
                 let mut rng = rand::SeedableRng::seed_from_u64(v as u64);
@@ -454,7 +503,7 @@ mod tests {
 
     #[test]
     fn every_variation_has_instructions() {
-        for task in all() {
+        for task in &TASKS {
             assert!(task.variations() > 0, "{}", task.name());
             for v in 0..task.variations() {
                 let ins = task.instructions(v);
@@ -508,5 +557,43 @@ mod tests {
         put_groceries_in_cupboard,
         reach_and_drag,
         place_block_in_plate,
+        push_buttons_new_colour,
+        stack_blocks_new_colour,
+        close_jar_new_colour,
+        insert_onto_square_peg_new_colour,
+        place_block_in_plate_new_pair,
+        close_drawer,
+        push_buttons_in_order,
     );
+
+    #[test]
+    fn gembench_levels_hold_the_held_out_tasks_of_the_trained_ones() {
+        assert_eq!(all().len(), 12, "held-out tasks stay out of `all`");
+        let trained = [
+            by_name("push_buttons").unwrap(),
+            by_name("open_drawer").unwrap(),
+        ];
+        let names = |level: &[&Task]| level.iter().map(|t| t.name()).collect::<Vec<_>>();
+        let levels = gembench(&trained);
+        assert_eq!(names(&levels[0]), ["push_buttons", "open_drawer"]);
+        assert_eq!(names(&levels[1]), ["push_buttons_new_colour"]);
+        assert_eq!(names(&levels[2]), ["close_drawer"]);
+        assert_eq!(names(&levels[3]), ["push_buttons_in_order"]);
+        let every = gembench(&all());
+        assert_eq!(every.iter().map(Vec::len).sum::<usize>(), TASKS.len());
+        // A held-out colour is one no variation of its base task names.
+        for task in every[1].iter() {
+            let base = by_name(task.info().base.as_deref().unwrap()).unwrap();
+            let seen: Vec<_> = (0..base.variations())
+                .map(|v| base.info().variations[v].clone())
+                .collect();
+            for words in &task.info().variations {
+                assert!(
+                    !seen.contains(words),
+                    "{}: {words:?} is a trained variation",
+                    task.name()
+                );
+            }
+        }
+    }
 }

@@ -2,7 +2,7 @@
 //! are caps on sprung prismatic joints; success is a press deeper than 8 mm of the
 //! named button before any other.
 
-use super::{TaskInstance, Variation, colours_with, spread_positions};
+use super::{SuccessCheck, TaskInstance, Variation, colours_with, spread_positions};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
@@ -10,20 +10,88 @@ use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 const HOUSING_HALF: f32 = 0.02;
 const CAP_HALF: f32 = 0.01;
 const CAP_RADIUS: f32 = 0.022;
 const PRESSED: f32 = 0.008;
 
-/// Builds one episode of the task's variation `v`.
+/// Builds one episode of the task's variation `v`: the named button and two others.
 pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
     let colours = colours_with(v.colour("colour")?, 3, rng);
-    let spots = spread_positions(rng, 3, [0.05, 0.45], [-0.3, 0.3], 0.15)?;
-    let mut target = (0, 0.0, Vec3::ZERO);
-    let mut others = Vec::new();
-    for (k, (&colour, at)) in colours.iter().zip(&spots).enumerate() {
+    press_in_order(scene, &colours, 1, rng)
+}
+
+/// push_buttons_in_order (GemBench level 4): the three named buttons, in their order.
+pub fn build_in_order(
+    scene: &mut Scene,
+    v: &Variation,
+    rng: &mut ChaCha8Rng,
+) -> Result<TaskInstance> {
+    let order = ["first", "second", "third"].map(|key| v.colour(key));
+    let colours = order.into_iter().collect::<Result<Vec<_>>>()?;
+    press_in_order(scene, &colours, 3, rng)
+}
+
+/// Buttons of `colours` at random spots; the expert presses the first `targets` in
+/// order, and success is that order with no other button pressed in between.
+fn press_in_order(
+    scene: &mut Scene,
+    colours: &[usize],
+    targets: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<TaskInstance> {
+    let spots = spread_positions(rng, colours.len(), [0.05, 0.45], [-0.3, 0.3], 0.15)?;
+    let buttons: Vec<Button> = colours
+        .iter()
+        .zip(&spots)
+        .map(|(&colour, &at)| Button::add(scene, colour, at))
+        .collect();
+    let (targets, others) = buttons.split_at(targets);
+    let mut expert = Vec::new();
+    for (k, button) in targets.iter().enumerate() {
+        // Fingertips reach 5 mm below the tool centre point.
+        let top = button.rest + CAP_HALF;
+        let press = top - 0.012 + 0.005;
+        let above = top_down(button.at.with_z(top + 0.1), 0.0);
+        if k > 0 {
+            expert.push(Action::new(
+                top_down(expert_last(&expert), 0.0),
+                false,
+                true,
+            ));
+        }
+        expert.push(Action::new(above, false, false));
+        expert.push(Action::new(
+            top_down(button.at.with_z(press), 0.0),
+            false,
+            true,
+        ));
+    }
+    Ok(TaskInstance {
+        expert,
+        success: pressed_in_order(targets.to_vec(), others.to_vec()),
+    })
+}
+
+/// Where the last keyframe lifts to: 10 cm above the button it pressed.
+fn expert_last(expert: &[Action]) -> Vec3 {
+    let at = expert.last().map_or(Vec3::ZERO, |a| a.pose.translation);
+    at + Vec3::Z * 0.1
+}
+
+/// A button: its cap's object, the cap's resting height and its place on the table.
+#[derive(Clone, Copy)]
+struct Button {
+    cap: usize,
+    rest: f32,
+    at: Vec3,
+}
+
+impl Button {
+    /// A cap on a sprung prismatic joint in a fixed housing, at `at` on the table.
+    fn add(scene: &mut Scene, colour: usize, at: Vec3) -> Self {
         let housing = scene.add_object(
             &format!("{}_button_housing", COLOURS[colour].0),
             BodyKind::Fixed,
@@ -54,31 +122,32 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
             [-0.015, 0.0],
             Some(60.0),
         );
-        if k == 0 {
-            target = (cap, rest, *at);
-        } else {
-            others.push((cap, rest));
-        }
+        Self { cap, rest, at }
     }
-    let (cap, rest, at) = target;
-    // Fingertips reach 5 mm below the tool centre point.
-    let top = rest + CAP_HALF;
-    let press = top - 0.012 + 0.005;
-    let expert = vec![
-        Action::new(top_down(at.with_z(top + 0.1), 0.0), false, false),
-        Action::new(top_down(at.with_z(press), 0.0), false, true),
-    ];
-    // Pressing another button first fails the episode (checked at every frame).
+
+    fn pressed(&self, scene: &Scene) -> bool {
+        self.rest - scene.pose(self.cap).translation.z > PRESSED
+    }
+}
+
+/// Success once every target has been pressed in order and the last is held down;
+/// pressing another button, or a target out of turn, fails the episode (checked at every
+/// frame).
+fn pressed_in_order(targets: Vec<Button>, others: Vec<Button>) -> SuccessCheck {
     let wrong = AtomicBool::new(false);
-    Ok(TaskInstance {
-        expert,
-        success: Box::new(move |scene, _| {
-            let pressed =
-                |(cap, rest): (usize, f32)| rest - scene.pose(cap).translation.z > PRESSED;
-            if others.iter().any(|&o| pressed(o)) {
-                wrong.store(true, Ordering::Relaxed);
-            }
-            !wrong.load(Ordering::Relaxed) && pressed((cap, rest))
-        }),
+    let reached = AtomicUsize::new(0);
+    Box::new(move |scene, _| {
+        let next = reached.load(Ordering::Relaxed);
+        let early = targets.iter().skip(next + 1).any(|b| b.pressed(scene));
+        if early || others.iter().any(|b| b.pressed(scene)) {
+            wrong.store(true, Ordering::Relaxed);
+        }
+        if next + 1 < targets.len() && targets[next].pressed(scene) {
+            reached.store(next + 1, Ordering::Relaxed);
+        }
+        let last = targets.last().is_some_and(|b| b.pressed(scene));
+        !wrong.load(Ordering::Relaxed)
+            && reached.load(Ordering::Relaxed) + 1 == targets.len()
+            && last
     })
 }
