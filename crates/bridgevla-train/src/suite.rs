@@ -1,5 +1,6 @@
-//! Generalisation suites: the COLOSSEUM grid, every task under each perturbation factor
-//! (and none, and all at once), each cell the evaluation protocol of [`crate::eval`].
+//! Generalisation suites, each cell the evaluation protocol of [`crate::eval`]: the
+//! COLOSSEUM grid, every task under each perturbation factor (and none, and all at
+//! once), and GemBench's four levels of held-out tasks.
 
 use crate::Result;
 use crate::eval::{Agent, Protocol, TaskResult, evaluate};
@@ -109,6 +110,43 @@ pub fn colosseum(
     })
 }
 
+/// Runs `agent` on GemBench's levels for a policy trained on `trained`
+/// ([`bridgevla_sim::gembench_levels`]): each task of each level under `protocol`. The
+/// settings are the levels that hold a task (`L1` ... `L4`); `ratio` is each level's
+/// mean over level 1's.
+pub fn gembench(
+    agent: &Agent,
+    trained: &[&'static Task],
+    protocol: &Protocol,
+    progress: &(dyn Fn() + Sync),
+) -> Result<SuiteReport> {
+    let mut rows: BTreeMap<String, BTreeMap<String, Cell>> = BTreeMap::new();
+    let (mut settings, mut mean, mut ratio) = (Vec::new(), BTreeMap::new(), BTreeMap::new());
+    for (k, level) in bridgevla_sim::gembench_levels(trained).iter().enumerate() {
+        if level.is_empty() {
+            continue;
+        }
+        let name = format!("L{}", k + 1);
+        let report = evaluate(agent, level, protocol, None, progress)?;
+        for (task, result) in report.tasks {
+            let row = rows.entry(task).or_default();
+            row.insert(name.clone(), Cell::Measured(result));
+        }
+        mean.insert(name.clone(), report.mean);
+        if let Some(&first) = mean.get("L1").filter(|&&m| m > 0.0) {
+            ratio.insert(name.clone(), report.mean / first);
+        }
+        settings.push(name);
+    }
+    Ok(SuiteReport {
+        suite: "gembench".into(),
+        settings,
+        rows,
+        mean,
+        ratio,
+    })
+}
+
 /// Each setting's mean success over the tasks it applies to, and that mean over the
 /// same tasks' unperturbed one.
 fn summarise(
@@ -167,5 +205,26 @@ mod tests {
         let json = serde_json::to_value(&expert).unwrap();
         assert_eq!(json["rows"]["stack_blocks"]["light_color"]["episodes"], 1);
         assert_eq!(json["ratio"]["light_color"], 1.0);
+    }
+
+    #[test]
+    fn the_expert_passes_every_gembench_level_and_doing_nothing_fails_them() {
+        let trained = [
+            bridgevla_sim::task_by_name("push_buttons").unwrap(),
+            bridgevla_sim::task_by_name("open_drawer").unwrap(),
+        ];
+        let protocol = Protocol::new(2, 1, 16);
+        let expert = gembench(&Agent::Expert, &trained, &protocol, &|| {}).unwrap();
+        assert_eq!(expert.settings, ["L1", "L2", "L3", "L4"]);
+        assert_eq!(
+            expert.rows["close_drawer"].keys().collect::<Vec<_>>(),
+            ["L3"]
+        );
+        for (level, mean) in &expert.mean {
+            assert_eq!(*mean, 1.0, "{level}");
+        }
+        let noop = gembench(&Agent::Noop, &trained, &protocol, &|| {}).unwrap();
+        assert!(noop.mean.values().all(|&m| m == 0.0), "{:?}", noop.mean);
+        assert!(noop.ratio.is_empty(), "no ratio over a level 1 of 0 %");
     }
 }

@@ -18,6 +18,13 @@ pub struct TasksArgs {
     /// `show --factors`) and what each changes, instead of the tasks.
     #[arg(long, conflicts_with = "json")]
     factors: bool,
+    /// List a suite's tasks instead: `gembench`, its four levels for a policy trained on
+    /// `--tasks` (what `eval --suite gembench --tasks` runs).
+    #[arg(long, value_parser = ["gembench"], conflicts_with_all = ["json", "factors"])]
+    suite: Option<String>,
+    /// With --suite: the trained tasks, comma-separated, or `all`.
+    #[arg(long, default_value = "all", requires = "suite")]
+    tasks: String,
 }
 
 pub fn run_tasks(args: &TasksArgs) -> Result<()> {
@@ -27,6 +34,9 @@ pub fn run_tasks(args: &TasksArgs) -> Result<()> {
         }
         println!("all                  every factor that applies to the task, at once");
         return Ok(());
+    }
+    if args.suite.is_some() {
+        return list_gembench(&parse_tasks(&args.tasks)?);
     }
     let tasks = all_tasks();
     if args.json {
@@ -49,6 +59,31 @@ pub fn run_tasks(args: &TasksArgs) -> Result<()> {
         "{} tasks; `bridgevla tasks --json` lists every phrasing",
         tasks.len()
     );
+    Ok(())
+}
+
+/// GemBench's levels for a policy trained on `trained`: each task with its base task,
+/// variations and first instruction.
+fn list_gembench(trained: &[&'static Task]) -> Result<()> {
+    const LEVELS: [&str; 4] = [
+        "new placements of the trained tasks",
+        "new rigid objects: held-out colours and colour-object pairs",
+        "new articulated objects and motions",
+        "long-horizon chains of trained skills",
+    ];
+    let levels = bridgevla_sim::gembench_levels(trained);
+    for (k, (level, what)) in levels.iter().zip(LEVELS).enumerate() {
+        println!("L{}: {what}", k + 1);
+        for t in level {
+            let base = t.info().base.as_deref().unwrap_or("-");
+            let example = t.instructions(0).into_iter().next().unwrap_or_default();
+            let v = t.variations();
+            println!("  {:<34} {base:<24} {v:>3}  {example}", t.name());
+        }
+        if level.is_empty() {
+            println!("  (none for these trained tasks)");
+        }
+    }
     Ok(())
 }
 

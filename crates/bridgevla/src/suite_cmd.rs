@@ -1,10 +1,10 @@
-//! `bridgevla eval --suite colosseum`: the perturbation grid, as a table on the terminal,
-//! a JSON and a heat-table picture.
+//! `bridgevla eval --suite colosseum|gembench`: the perturbation grid or GemBench's
+//! levels, as a table on the terminal, a JSON and a heat-table picture.
 
 use anyhow::{Context, Result};
 use bridgevla_sim::perturb::Factor;
 use bridgevla_train::eval::{Agent, Protocol};
-use bridgevla_train::suite::{SuiteReport, colosseum, colosseum_settings};
+use bridgevla_train::suite::{SuiteReport, colosseum, colosseum_settings, gembench};
 use std::path::Path;
 
 /// `--factors a,b` (every factor when absent).
@@ -32,15 +32,37 @@ pub fn run_colosseum(
     pb.set_length(total);
     let report = colosseum(agent, tasks, factors, protocol, &|| pb.inc(1))?;
     pb.finish_and_clear();
-    print_table(&report);
+    report_out(&report, json)
+}
+
+/// GemBench's levels for a policy trained on `trained`.
+pub fn run_gembench(
+    agent: &Agent,
+    trained: &[&'static bridgevla_sim::Task],
+    protocol: &Protocol,
+    json: Option<&Path>,
+) -> Result<()> {
+    let levels = bridgevla_sim::gembench_levels(trained);
+    let total = levels.iter().map(Vec::len).sum::<usize>() * protocol.episodes * protocol.seeds;
+    let pb =
+        crate::train_cmds::bar("{spinner} gembench [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
+    pb.set_length(total as u64);
+    let report = gembench(agent, trained, protocol, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    report_out(&report, json)
+}
+
+/// The table on the terminal, and with `json` the JSON and its heat table beside it.
+fn report_out(report: &SuiteReport, json: Option<&Path>) -> Result<()> {
+    print_table(report);
     if let Some(path) = json {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
         }
-        crate::write_json(path, &report)?;
+        crate::write_json(path, report)?;
         let picture = path.with_extension("png");
-        heat_table(&report, &picture)?;
+        heat_table(report, &picture)?;
         println!("results -> {} and {}", path.display(), picture.display());
     }
     Ok(())

@@ -366,8 +366,10 @@ pub struct EvalArgs {
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
     /// Run a generalisation suite: `colosseum`, every task unperturbed, under each
-    /// perturbation factor and under all of them at once.
-    #[arg(long, value_parser = ["colosseum"])]
+    /// perturbation factor and under all of them at once; `gembench`, the tasks (level
+    /// 1, new placements) and the held-out tasks based on them (levels 2-4; `bridgevla
+    /// tasks --suite gembench` lists them).
+    #[arg(long, value_parser = ["colosseum", "gembench"])]
     suite: Option<String>,
     /// The suite's factors, comma-separated (default: every one; `bridgevla tasks
     /// --factors` lists them).
@@ -465,8 +467,14 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         (Some(size), _) | (None, Some(size)) => size,
         (None, None) => 128,
     };
+    let protocol = Protocol::new(args.episodes, args.seeds, image_size);
+    if args.suite.as_deref() == Some("gembench") {
+        if args.factors.is_some() {
+            bail!("--factors belongs to --suite colosseum; gembench's levels are unperturbed");
+        }
+        return crate::suite_cmd::run_gembench(&agent, &tasks, &protocol, args.json.as_deref());
+    }
     if args.suite.is_some() {
-        let protocol = Protocol::new(args.episodes, args.seeds, image_size);
         let factors = crate::suite_cmd::parse_factors(args.factors.as_deref())?;
         return crate::suite_cmd::run_colosseum(
             &agent,

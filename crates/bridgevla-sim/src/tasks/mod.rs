@@ -452,7 +452,10 @@ mod tests {
     fn catalog_describes_every_task() {
         let names: Vec<_> = TASKS.iter().map(|t| t.name()).collect();
         let listed: Vec<_> = catalog().iter().map(|i| i.name.as_str()).collect();
-        assert_eq!(listed, names, "catalog.toml lists the tasks of TASKS, in order");
+        assert_eq!(
+            listed, names,
+            "catalog.toml lists the tasks of TASKS, in order"
+        );
         for task in &TASKS {
             let info = task.info();
             assert!(
