@@ -927,3 +927,39 @@ fn perturbations_are_listed_shown_recorded_and_evaluated() {
     assert_eq!(v["mean"]["light_color+distractor_object"], 1.0, "{v}");
     assert!(json.with_extension("png").is_file());
 }
+
+#[test]
+fn gembench_levels_are_listed_and_evaluated() {
+    let dir = temp_dir("gembench");
+    let listed = bridgevla()
+        .args(["tasks", "--suite", "gembench", "--tasks", "open_drawer"])
+        .succeeds();
+    let listed = String::from_utf8_lossy(&listed.stdout);
+    assert!(
+        listed.contains("close_drawer") && listed.contains("(none for these"),
+        "{listed}"
+    );
+    let json = dir.path().join("gembench.json");
+    let eval = |extra: &[&str]| {
+        let mut cmd = bridgevla();
+        cmd.args(["eval", "--policy", "expert", "--suite", "gembench"])
+            .args(["--tasks", "push_buttons", "--episodes", "1", "--seeds", "1"])
+            .args(["--image-size", "16"])
+            .args(extra)
+            .arg("--json")
+            .arg(&json);
+        cmd
+    };
+    eval(&[]).succeeds();
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["settings"], serde_json::json!(["L1", "L2", "L4"]), "{v}");
+    assert_eq!(
+        v["rows"]["push_buttons_in_order"]["L4"]["success_mean"], 1.0,
+        "{v}"
+    );
+    let err = eval(&["--factors", "light_color"]).fails();
+    assert!(
+        err.contains("--factors belongs to --suite colosseum"),
+        "{err}"
+    );
+}
