@@ -12,13 +12,10 @@ use rand_chacha::ChaCha8Rng;
 
 /// Builds one episode of the task's variation `v`.
 pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
-    let cabinet = Cabinet::spawn(
-        scene,
-        rng.random_range(0.42..0.5),
-        rng.random_range(-0.2..0.2),
-    );
-    let drawer = v.index;
-    let out = rng.random_range(0.6..0.85) * TRAVEL;
+    // Further back than open_drawer's chest, so that the pulled-out drawer stays in reach.
+    let front_x = rng.random_range(0.42..0.5);
+    let cabinet = Cabinet::spawn(scene, front_x, rng.random_range(-0.2..0.2));
+    let (drawer, out) = (v.index, rng.random_range(0.6..0.85) * TRAVEL);
     let open = Pose::from_translation(cabinet.closed[drawer].translation - Vec3::X * out);
     scene.set_pose(cabinet.drawers[drawer], open);
     let expert = cabinet.close_actions(drawer, out);
