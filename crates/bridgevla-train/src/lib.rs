@@ -12,6 +12,8 @@
 //! - [`policy`]: coarse-to-fine inference, observation -> action.
 //! - [`eval`]: the evaluation protocol against `bridgevla-sim`.
 //! - [`validate`]: per-keyframe errors on held-out demos, without the simulator.
+//! - [`suite`]: the generalisation suites (COLOSSEUM's factors, GemBench's levels).
+//! - [`recipe`]: the measured recipes as named, versioned presets.
 
 pub mod config;
 mod error;
@@ -21,6 +23,7 @@ pub mod learner;
 mod loader;
 pub mod optim;
 pub mod plot;
+pub mod recipe;
 pub mod run;
 pub mod samples;
 pub mod suite;

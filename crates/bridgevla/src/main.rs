@@ -5,6 +5,7 @@ mod bench_serve;
 mod data_cmds;
 mod device;
 mod model_cmds;
+mod recipe_cmd;
 mod render;
 mod serve_cmd;
 mod show_cmd;
@@ -102,7 +103,9 @@ enum Command {
     /// Score a checkpoint's action at every keyframe of held-out demos (position, rotation, flags).
     Validate(train_cmds::ValidateArgs),
     /// Record demos, train the small preset, evaluate: the whole pipeline on a laptop CPU.
-    Quickstart(train_cmds::QuickstartArgs),
+    Quickstart(recipe_cmd::QuickstartArgs),
+    /// Run a measured recipe (demos, stage 1, fine-tuning, a 25 x 3 evaluation), resumable.
+    Recipe(recipe_cmd::RecipeArgs),
     /// Serve a checkpoint to robots: WebSocket (openpi's msgpack framing) and HTTP.
     Serve(serve_cmd::ServeArgs),
     /// Measure end-to-end inference latency (observation -> action, both passes).
@@ -129,7 +132,8 @@ fn main() -> std::process::ExitCode {
         Command::Train(args) => train_cmds::run_train(&args, &sub),
         Command::Eval(args) => train_cmds::run_eval(&args),
         Command::Validate(args) => train_cmds::run_validate(&args),
-        Command::Quickstart(args) => train_cmds::run_quickstart(&args),
+        Command::Quickstart(args) => recipe_cmd::run_quickstart(&args),
+        Command::Recipe(args) => recipe_cmd::run_recipe(&args),
         Command::Gen(args) => sim_cmds::run_gen(&args),
         Command::Show(args) => sim_cmds::run_show(&args),
         Command::Check(args) => data_cmds::run_check(&args),

@@ -1,10 +1,9 @@
-//! `train`, `eval` and `quickstart`: learn from demos, act in the benchmark, report.
+//! `train`, `pretrain`, `eval` and `validate`: learn from demos, act in the benchmark, report.
 
 use crate::device::DeviceArgs;
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
-use bridgevla_sim::demos;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
@@ -178,7 +177,12 @@ pub(crate) fn bar(template: &str) -> Result<ProgressBar> {
         .with_style(ProgressStyle::with_template(template)?.progress_chars("=> ")))
 }
 
-fn run_training(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) -> Result<()> {
+pub(crate) fn run_training(
+    run: &Path,
+    cfg: &TrainConfig,
+    resume: bool,
+    device: &Device,
+) -> Result<()> {
     let mut progress = Bar(bar(
         "{spinner} training [{bar:30}] step {pos}/{len} ETA {eta} {msg}",
     )?);
@@ -393,7 +397,7 @@ fn print_report(report: &EvalReport) {
     println!("{:<30} {:>8} {:>8.1}%", "mean", "", 100.0 * report.mean);
 }
 
-fn run_evaluation(
+pub(crate) fn run_evaluation(
     agent: &Agent,
     tasks: &[&'static bridgevla_sim::Task],
     episodes: usize,
@@ -612,210 +616,4 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         println!("results -> {}", path.display());
     }
     Ok(())
-}
-
-#[derive(Debug, clap::Args)]
-pub struct QuickstartArgs {
-    #[command(flatten)]
-    device: DeviceArgs,
-    #[command(flatten)]
-    precision: crate::device::DtypeArgs,
-    /// Folder for the demos, both runs and `eval.json`.
-    #[arg(long, default_value = "runs/quickstart")]
-    out: PathBuf,
-    /// Tasks to learn.
-    #[arg(long, default_value = QUICKSTART_TASKS)]
-    tasks: String,
-    /// Expert demos recorded per task (seconds to record; the first N of `gen --seed 0`).
-    #[arg(long, default_value_t = 10)]
-    demos: usize,
-    /// Stage-1 (grounding) steps of the small preset, batch 8; 0 fine-tunes from random
-    /// weights. Grounding is what the quickstart's tasks need most; more steps ground
-    /// better, and the default is what the time budget leaves beside the fine-tuning
-    /// (docs/results.md).
-    #[arg(long, default_value_t = 1500)]
-    pretrain_steps: usize,
-    /// Stage 1's peak learning rate: half of `pretrain`'s, which grounds colours better
-    /// over this short schedule (docs/results.md), and colour is what push_buttons needs.
-    #[arg(long, default_value_t = 5e-4)]
-    pretrain_lr: f64,
-    /// Fine-tuning steps (batch 8, every 4th a grounding step). The defaults take about
-    /// 20 minutes in all on a fast 2-core machine (docs/results.md).
-    #[arg(long, default_value_t = 1100)]
-    steps: usize,
-    /// Seed of both stages' random weights and batches; the demos and the evaluation
-    /// episodes stay the same, so another seed measures the recipe's spread.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-}
-
-/// The quickstart's tasks: what the small preset learns within its budget (a button
-/// named by colour, a drawer, a tap); pick-and-place needs the longer recipe (docs/results.md).
-const QUICKSTART_TASKS: &str = "push_buttons,open_drawer,turn_tap";
-
-/// Evaluation episodes per task: the reference protocol's 25 (one seed), so that the
-/// printed rate is within a few points of what more seeds give.
-const QUICKSTART_EPISODES: usize = 25;
-
-/// The quickstart's two training configs for the folder `out`: stage 1 with its run
-/// folder (`None` with `--pretrain-steps 0`), and the fine-tuning on `out/demos`, which
-/// starts from stage 1's weights when there is one.
-fn quickstart_configs(
-    args: &QuickstartArgs,
-    out: &Path,
-    tasks: Vec<String>,
-) -> (Option<(PathBuf, TrainConfig)>, TrainConfig) {
-    let mut cfg = TrainConfig::new(out.join("demos"), tasks, "small");
-    // All on disk would include demos of an earlier quickstart with a larger --demos.
-    cfg.demos = Some(args.demos);
-    cfg.steps = args.steps;
-    cfg.seed = args.seed;
-    cfg.dtype = args.precision.dtype;
-    if args.pretrain_steps == 0 {
-        return (None, cfg);
-    }
-    let mut grounding = TrainConfig::grounding("small");
-    grounding.steps = args.pretrain_steps;
-    grounding.seed = args.seed;
-    grounding.dtype = args.precision.dtype;
-    grounding.lr = args.pretrain_lr;
-    grounding.save_every = 200;
-    let stage1 = out.join("stage1");
-    cfg.init = Some(stage1.clone());
-    cfg.grounding_every = Some(4);
-    (Some((stage1, grounding)), cfg)
-}
-
-pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
-    let device = args.device.open()?;
-    let tasks = parse_tasks(&args.tasks)?;
-    let names: Vec<String> = tasks.iter().map(|t| t.name().to_string()).collect();
-    // Absolute, so that the runs' configs (and `train --resume`) work from any directory.
-    let out = std::path::absolute(&args.out)
-        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
-    if args.demos == 0 {
-        bail!("--demos must be at least 1");
-    }
-    let (stage1, cfg) = quickstart_configs(args, &out, names);
-    println!(
-        "1/4 recording {} expert demos per task ({}) -> {}",
-        args.demos,
-        cfg.tasks.join(", "),
-        cfg.data.display()
-    );
-    let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
-    pb.set_length((tasks.len() * args.demos) as u64);
-    let report = demos::generate(
-        &tasks,
-        args.demos,
-        &demos::GenSettings {
-            seed: 0,
-            image_size: 128,
-            perturbation: Default::default(),
-        },
-        &cfg.data,
-        &|_, _| pb.inc(1),
-    )?;
-    pb.finish_and_clear();
-    for (name, t) in &report.tasks {
-        println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
-    }
-    match &stage1 {
-        Some((stage1, grounding)) => {
-            println!(
-                "2/4 stage 1: grounding pre-training for {} steps -> {}",
-                grounding.steps,
-                stage1.display()
-            );
-            // `resume`: continue an earlier quickstart's run; a fresh start when there is none.
-            run_training(stage1, grounding, true, &device)?;
-        }
-        None => println!("2/4 stage 1 skipped (--pretrain-steps 0)"),
-    }
-    let run = out.join("run");
-    println!(
-        "3/4 fine-tuning on the demos for {} steps -> {}",
-        args.steps,
-        run.display()
-    );
-    run_training(&run, &cfg, true, &device)?;
-    println!("4/4 evaluating ({QUICKSTART_EPISODES} episodes per task, 1 seed)");
-    let policy = load_policy(&checkpoint_dir(&run), &device, args.precision.dtype())?;
-    run_evaluation(
-        &Agent::Model(&policy),
-        &tasks,
-        QUICKSTART_EPISODES,
-        1,
-        128,
-        Some(&out.join("eval.json")),
-    )?;
-    Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Quickstart {
-        #[command(flatten)]
-        args: QuickstartArgs,
-    }
-
-    fn configs(flags: &[&str]) -> (Option<(PathBuf, TrainConfig)>, TrainConfig) {
-        let cli =
-            Quickstart::try_parse_from(std::iter::once("quickstart").chain(flags.iter().copied()))
-                .expect("flags parse");
-        quickstart_configs(&cli.args, Path::new("/q"), vec!["turn_tap".into()])
-    }
-
-    /// The flags reach the config of the stage they name, and only that one.
-    #[test]
-    fn quickstart_flags_reach_their_stage() {
-        let (stage1, ft) = configs(&[]);
-        let (folder, grounding) = stage1.expect("stage 1 by default");
-        assert_eq!(folder, Path::new("/q/stage1"));
-        assert_eq!(
-            (grounding.steps, grounding.lr, grounding.seed),
-            (1500, 5e-4, 0)
-        );
-        assert_eq!(
-            ft.lr,
-            TrainConfig::new(PathBuf::new(), Vec::new(), "small").lr
-        );
-        assert_eq!(
-            (ft.steps, ft.demos, ft.grounding_every),
-            (1100, Some(10), Some(4))
-        );
-        assert_eq!(
-            (ft.data.as_path(), ft.init.as_deref()),
-            (Path::new("/q/demos"), Some(folder.as_path()))
-        );
-
-        let flags = [
-            "--pretrain-lr",
-            "2e-4",
-            "--pretrain-steps",
-            "30",
-            "--steps",
-            "7",
-            "--seed",
-            "3",
-            "--demos",
-            "2",
-        ];
-        let (stage1, ft) = configs(&flags);
-        let (_, grounding) = stage1.expect("stage 1");
-        assert_eq!(
-            (grounding.steps, grounding.lr, grounding.seed),
-            (30, 2e-4, 3)
-        );
-        assert_eq!((ft.steps, ft.seed, ft.demos), (7, 3, Some(2)));
-        assert_ne!(ft.lr, 2e-4);
-
-        let (stage1, ft) = configs(&["--pretrain-steps", "0"]);
-        assert!(stage1.is_none());
-        assert_eq!((ft.init, ft.grounding_every), (None, None));
-    }
 }

@@ -963,3 +963,34 @@ fn gembench_levels_are_listed_and_evaluated() {
         "{err}"
     );
 }
+
+#[test]
+fn recipes_are_listed_and_a_folder_keeps_to_its_recipe() {
+    let listed = bridgevla().args(["recipe", "--list"]).succeeds();
+    let listed = String::from_utf8_lossy(&listed.stdout);
+    assert!(
+        listed.contains("twelve-task-3-demos") && listed.contains("25 x 3"),
+        "{listed}"
+    );
+    let err = bridgevla().args(["recipe", "thirteen-task"]).fails();
+    assert!(
+        err.contains("\"thirteen-task\"") && err.contains("six-task"),
+        "{err}"
+    );
+    // A folder another recipe made is refused before anything is written to it.
+    let dir = temp_dir("recipe");
+    let record = serde_json::json!({"recipe": {"name": "six-task", "version": 1, "about": "",
+        "tasks": ["turn_tap"], "demos": 1, "stage1": null, "finetune": {"steps": 1,
+        "grounding_every": null, "gripper_state_prompt": null, "eval_every": null,
+        "eval_episodes": 1}, "eval": {"episodes": 1, "seeds": 1}}, "seed": 0});
+    std::fs::write(dir.path().join("recipe.json"), record.to_string()).unwrap();
+    let err = bridgevla()
+        .args(["recipe", "quickstart", "--out"])
+        .arg(dir.path())
+        .fails();
+    assert!(
+        err.contains("holds recipe six-task v1 at seed 0, not quickstart v1"),
+        "{err}"
+    );
+    assert!(!dir.path().join("demos").exists());
+}
