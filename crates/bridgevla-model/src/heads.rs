@@ -396,20 +396,10 @@ mod tests {
                     .unwrap(),
             )
             .unwrap();
-        let lo: Vec<f32> = low
-            .get(0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let up: Vec<f32> = out
-            .get(0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let first = |t: &Tensor| -> Vec<f32> {
+            t.get(0).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let (lo, up) = (first(&low), first(&out));
         let (cy, cx) = (2usize, 2usize);
         let neigh: Vec<f32> = (0..3)
             .flat_map(|dy| (0..3).map(move |dx| (dy, dx)))

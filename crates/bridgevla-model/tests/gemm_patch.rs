@@ -1,8 +1,9 @@
 //! The workspace's patched gemm-common (vendor/gemm-common, see its PATCHED.md): a
 //! product's rounding does not depend on the CPU's L1 cache. gemm sums over k in blocks
 //! of kc, each block a chain of fused multiply-adds, the blocks added in order; upstream
-//! derives kc from the detected L1 (512 on an 8-way 32 KiB L1, 1024 on a 12-way 48 KiB
-//! one), so the same product rounded differently on different machines.
+//! derives kc from the detected L1 and the kernel's tile (with the AVX2 kernels: 512 on
+//! an 8-way 32 KiB L1, 1024 on a 12-way 48 KiB one), so the same product rounded
+//! differently on different machines. Patched, kc is at most 512 everywhere.
 
 use candle_core::{Device, Tensor};
 
@@ -38,20 +39,34 @@ fn random(len: usize, seed: u32) -> Vec<f32> {
 #[test]
 fn products_round_as_the_reference_l1_blocks_them_on_every_cpu() {
     let dev = Device::Cpu;
-    // n > 64: gemm's general path, whose kc the patch fixes (at most 1024 here, where an
-    // 8-way L1 gave 500 for k = 1500 and 512 for k = 1024).
+    // n > 64: gemm's general path, whose kc the patch fixes: k in equal blocks of at
+    // most 512 (upstream, a 12-way L1 with the AVX2 kernels made them up to 1024).
     for (m, n, k) in [(128, 96, 1500), (96, 128, 1024), (128, 80, 3000)] {
         let (a, b) = (random(m * k, 1), random(k * n, 2));
         let ta = Tensor::from_vec(a.clone(), (m, k), &dev).unwrap();
         let tb = Tensor::from_vec(b.clone(), (k, n), &dev).unwrap();
         let product = ta.matmul(&tb).unwrap();
         let got: Vec<f32> = product.flatten_all().unwrap().to_vec1().unwrap();
-        let want = blocked(&a, &b, (m, n, k), 1024);
+        let want = blocked(&a, &b, (m, n, k), 512);
         let same = (got.iter().zip(&want)).filter(|(g, w)| g.to_bits() == w.to_bits());
-        let what = format!("{m}x{k} @ {k}x{n}: not blocked as kc <= 1024");
+        let what = format!("{m}x{k} @ {k}x{n}: not blocked as kc <= 512");
         assert_eq!(same.count(), m * n, "{what}");
-        // The model is not trivially met: blocks of 512 round otherwise.
-        let other = blocked(&a, &b, (m, n, k), 512);
+        // The model is not trivially met: blocks of 1024 round otherwise.
+        let other = blocked(&a, &b, (m, n, k), 1024);
         assert!(other.iter().zip(&want).any(|(o, w)| o != w), "{m}x{k}x{n}");
+    }
+}
+
+#[test]
+fn block_depth_follows_the_reference_l1_not_the_detected_one() {
+    for k in [300, 600, 1024, 1500, 3000, 10_000] {
+        for (mr, nr) in [(16, 4), (32, 4), (24, 8)] {
+            let params = gemm_common::cache::kernel_params(512, 512, k, mr, nr, 4);
+            assert_eq!(
+                params.kc,
+                k.div_ceil(k.div_ceil(512)),
+                "k {k}, tile {mr}x{nr}"
+            );
+        }
     }
 }
