@@ -59,6 +59,10 @@ fn products_round_as_the_reference_l1_blocks_them_on_every_cpu() {
 
 #[test]
 fn block_depth_follows_the_reference_l1_not_the_detected_one() {
+    // Upstream has no REFERENCE_L1: without the patch this does not build.
+    let l1 = gemm_common::cache::REFERENCE_L1;
+    let l1 = (l1.cache_bytes, l1.associativity, l1.cache_line_bytes);
+    assert_eq!(l1, (32 * 1024, 8, 64));
     for k in [300, 600, 1024, 1500, 3000, 10_000] {
         for (mr, nr) in [(16, 4), (32, 4), (24, 8)] {
             let params = gemm_common::cache::kernel_params(512, 512, k, mr, nr, 4);

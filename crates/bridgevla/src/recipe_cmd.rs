@@ -5,10 +5,10 @@ use crate::device::{DeviceArgs, DtypeArgs};
 use crate::sim_cmds::parse_tasks;
 use crate::train_cmds::{bar, load_policy, run_evaluation, run_training};
 use anyhow::{Context, Result, bail};
-use bridgevla_sim::demos;
+use bridgevla_sim::{demos, task_by_name};
 use bridgevla_train::eval::{Agent, EvalReport};
 use bridgevla_train::recipe::{Layout, Recipe, Stage1, recipe, recipes};
-use bridgevla_train::train::checkpoint_dir;
+use bridgevla_train::train::{TrainConfig, checkpoint_dir};
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
@@ -109,7 +109,11 @@ pub fn run_steps(
     recipe.check()?;
     let out =
         std::path::absolute(out).with_context(|| format!("cannot resolve {}", out.display()))?;
-    let tasks = parse_tasks(&recipe.tasks.join(","))?;
+    let tasks = recipe
+        .tasks
+        .iter()
+        .map(|t| task_by_name(t))
+        .collect::<Result<Vec<_>, _>>()?;
     claim(
         &out,
         &Made {
@@ -258,14 +262,16 @@ fn quickstart_recipe(args: &QuickstartArgs) -> Result<Recipe> {
     r.finetune.steps = args.steps.unwrap_or(r.finetune.steps);
     r.finetune.eval_every = None;
     r.eval.seeds = 1;
-    let default = r.stage1.clone().unwrap_or(Stage1 { steps: 0, lr: 5e-4 });
-    r.stage1 = match args.pretrain_steps.unwrap_or(default.steps) {
-        0 => None,
-        steps => Some(Stage1 {
-            steps,
-            lr: args.pretrain_lr.unwrap_or(default.lr),
-        }),
-    };
+    let recipe_stage1 = r.stage1.take();
+    let steps = args
+        .pretrain_steps
+        .or(recipe_stage1.as_ref().map(|s| s.steps));
+    if let Some(steps) = steps.filter(|&s| s > 0) {
+        // The recipe's rate, or the stage-1 default where the recipe has no stage 1.
+        let lr = recipe_stage1.map_or(TrainConfig::grounding("small").lr, |s| s.lr);
+        let lr = args.pretrain_lr.unwrap_or(lr);
+        r.stage1 = Some(Stage1 { steps, lr });
+    }
     if r.stage1.is_none() {
         r.finetune.grounding_every = None;
     }

@@ -49,36 +49,30 @@ fn press_in_order(
         .map(|(&colour, &at)| Button::add(scene, colour, at))
         .collect();
     let (targets, others) = buttons.split_at(targets);
-    let mut expert = Vec::new();
-    for (k, button) in targets.iter().enumerate() {
+    let mut expert: Vec<Action> = Vec::new();
+    for button in targets {
         // Fingertips reach 5 mm below the tool centre point.
         let top = button.rest + CAP_HALF;
-        let press = top - 0.012 + 0.005;
-        let above = top_down(button.at.with_z(top + 0.1), 0.0);
-        if k > 0 {
+        let press = button.at.with_z(top - 0.012 + 0.005);
+        if let Some(pressed) = expert.last().map(|a| a.pose.translation) {
+            // Straight up off the button just pressed, before moving to the next.
             expert.push(Action::new(
-                top_down(expert_last(&expert), 0.0),
+                top_down(pressed + Vec3::Z * 0.1, 0.0),
                 false,
                 true,
             ));
         }
-        expert.push(Action::new(above, false, false));
         expert.push(Action::new(
-            top_down(button.at.with_z(press), 0.0),
+            top_down(button.at.with_z(top + 0.1), 0.0),
             false,
-            true,
+            false,
         ));
+        expert.push(Action::new(top_down(press, 0.0), false, true));
     }
     Ok(TaskInstance {
         expert,
         success: pressed_in_order(targets.to_vec(), others.to_vec()),
     })
-}
-
-/// Where the last keyframe lifts to: 10 cm above the button it pressed.
-fn expert_last(expert: &[Action]) -> Vec3 {
-    let at = expert.last().map_or(Vec3::ZERO, |a| a.pose.translation);
-    at + Vec3::Z * 0.1
 }
 
 /// A button: its cap's object, the cap's resting height and its place on the table.
