@@ -62,6 +62,76 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
     pub mean: f64,
+    /// Every episode, in task, seed, episode order (written apart, by `eval --log`).
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// One episode, step by step: what the agent did beside the expert's keyframe of the
+/// same index (planned at reset), so a log shows where a failing episode parts from it.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct EpisodeRecord {
+    pub task: String,
+    pub seed: usize,
+    pub episode: usize,
+    pub variation: usize,
+    pub instruction: String,
+    pub success: bool,
+    pub steps: Vec<StepRecord>,
+}
+
+/// One keyframe action of an episode.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StepRecord {
+    /// `[x, y, z, qx, qy, qz, qw, gripper_open, ignore_collisions]`.
+    pub action: [f32; 9],
+    /// The expert's keyframe of this index, if its plan has one.
+    pub expert: Option<[f32; 9]>,
+    /// Distance from the expert's position, metres.
+    pub position_error_m: Option<f64>,
+    /// Angle from the expert's orientation, degrees.
+    pub rotation_error_deg: Option<f64>,
+}
+
+/// How far a step may be from the expert's before it counts as departing from the plan.
+pub const DEPARTURE_M: f64 = 0.03;
+pub const DEPARTURE_DEG: f64 = 15.0;
+
+impl EpisodeRecord {
+    /// The first step more than [`DEPARTURE_M`] or [`DEPARTURE_DEG`] from the expert's
+    /// keyframe of its index, or with the other gripper state (`None`: none did, or the
+    /// episode ran past the expert's plan first).
+    pub fn departure(&self) -> Option<usize> {
+        self.steps.iter().position(|s| match s.expert {
+            None => false,
+            Some(e) => {
+                s.position_error_m.is_some_and(|d| d > DEPARTURE_M)
+                    || s.rotation_error_deg.is_some_and(|a| a > DEPARTURE_DEG)
+                    || (s.action[7] > 0.5) != (e[7] > 0.5)
+            }
+        })
+    }
+}
+
+/// Writes one JSON line per episode.
+pub fn write_episodes(path: &Path, episodes: &[EpisodeRecord]) -> Result<()> {
+    crate::run::write_lines(path, episodes)
+}
+
+impl StepRecord {
+    fn new(action: &Action, expert: Option<&Action>) -> Self {
+        let position = |e: &Action| f64::from(action.pose.translation.distance(e.pose.translation));
+        let rotation = |e: &Action| {
+            let [a, b] = [action.pose.rotation, e.pose.rotation].map(|q| q.as_dquat());
+            bridgevla_geom::rotation::angle_between(a, b).to_degrees()
+        };
+        Self {
+            action: action.to_vector(),
+            expert: expert.map(Action::to_vector),
+            position_error_m: expert.map(position),
+            rotation_error_deg: expert.map(rotation),
+        }
+    }
 }
 
 /// The simulator seed of evaluation episode `episode` of `seed` (disjoint from the
@@ -100,6 +170,14 @@ impl Protocol {
     }
 }
 
+/// What one episode did: its success, its instruction and each action beside the
+/// expert's.
+pub struct EpisodeOutcome {
+    pub success: bool,
+    pub instruction: String,
+    pub steps: Vec<StepRecord>,
+}
+
 /// One episode; `first_prediction` receives the model's first prediction (for pictures).
 pub fn run_episode(
     agent: &Agent,
@@ -108,13 +186,14 @@ pub fn run_episode(
     sim_seed: u64,
     protocol: &Protocol,
     first_prediction: Option<&mut Option<FirstPrediction>>,
-) -> Result<bool> {
+) -> Result<EpisodeOutcome> {
     let (size, perturbation) = (protocol.camera_size, &protocol.perturbation);
     let mut env = Env::perturbed(task.name(), variation, sim_seed, size, perturbation)?;
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
     let expert = env.expert_actions().to_vec();
     let mut rng = ChaCha8Rng::seed_from_u64(sim_seed ^ 0x5eed);
     let mut keep = first_prediction;
+    let mut steps = Vec::new();
     for k in 0..MAX_ACTIONS {
         let action = match agent {
             Agent::Model(policy) => {
@@ -143,11 +222,16 @@ pub fn run_episode(
             Agent::Noop => Action::new(env.gripper.pose(&env.scene), env.gripper.open, false),
             Agent::Random => bridgevla_sim::motion::random_action(&mut rng),
         };
+        steps.push(StepRecord::new(&action, expert.get(k)));
         if env.step(&action).done {
             break;
         }
     }
-    Ok(env.success())
+    Ok(EpisodeOutcome {
+        success: env.success(),
+        instruction,
+        steps,
+    })
 }
 
 /// Both passes' views and heatmaps of `first`, with the predicted point and the
@@ -201,7 +285,7 @@ pub fn evaluate(
     check_counts(episodes, seeds, protocol.camera_size)?;
     // Episodes are numbered, not listed: nothing is built per episode before it runs.
     let total = tasks.len() * seeds * episodes;
-    let wins = (0..total)
+    let records = (0..total)
         .into_par_iter()
         .map(|i| {
             let (t, s, e) = (i / (seeds * episodes), i / episodes % seeds, i % episodes);
@@ -210,26 +294,27 @@ pub fn evaluate(
             let mut first = None;
             let want_picture = pictures.is_some() && s == 0 && e == 0;
             let slot = if want_picture { Some(&mut first) } else { None };
-            let ok = run_episode(agent, task, variation, eval_seed(s, e), protocol, slot)?;
+            let outcome = run_episode(agent, task, variation, eval_seed(s, e), protocol, slot)?;
             if let (Some(dir), Some(first), Agent::Model(policy)) = (pictures, first, agent) {
                 let path = dir.join(format!("{}.png", task.name()));
                 picture(&path, task.name(), policy, &first)?;
             }
             progress();
-            Ok((t * seeds + s, ok))
+            Ok(EpisodeRecord {
+                task: task.name().to_string(),
+                seed: s,
+                episode: e,
+                variation,
+                instruction: outcome.instruction,
+                success: outcome.success,
+                steps: outcome.steps,
+            })
         })
-        .try_fold(
-            || vec![0usize; tasks.len() * seeds],
-            |mut wins, outcome: Result<(usize, bool)>| -> Result<Vec<usize>> {
-                let (slot, ok) = outcome?;
-                wins[slot] += usize::from(ok);
-                Ok(wins)
-            },
-        )
-        .try_reduce(
-            || vec![0usize; tasks.len() * seeds],
-            |a, b| -> Result<Vec<usize>> { Ok(a.iter().zip(&b).map(|(x, y)| x + y).collect()) },
-        )?;
+        .collect::<Result<Vec<EpisodeRecord>>>()?;
+    let mut wins = vec![0usize; tasks.len() * seeds];
+    for (i, record) in records.iter().enumerate() {
+        wins[i / episodes] += usize::from(record.success);
+    }
     let mut tasks_out = BTreeMap::new();
     for (t, task) in tasks.iter().enumerate() {
         let per_seed: Vec<f64> = wins[t * seeds..(t + 1) * seeds]
@@ -253,5 +338,42 @@ pub fn evaluate(
     Ok(EvalReport {
         tasks: tasks_out,
         mean,
+        episodes: records,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episodes_of(agent: &Agent) -> Vec<EpisodeRecord> {
+        let tasks = [bridgevla_sim::tasks::by_name("open_drawer").expect("a task")];
+        let report =
+            evaluate(agent, &tasks, &Protocol::new(2, 2, 16), None, &|| {}).expect("an evaluation");
+        report.episodes
+    }
+
+    #[test]
+    fn the_expert_never_departs_and_doing_nothing_departs_at_once() {
+        let expert = episodes_of(&Agent::Expert);
+        assert_eq!(expert.len(), 4);
+        let order: Vec<_> = expert.iter().map(|r| (r.seed, r.episode)).collect();
+        assert_eq!(order, [(0, 0), (0, 1), (1, 0), (1, 1)]);
+        for record in &expert {
+            assert!(record.success);
+            assert_eq!(record.departure(), None);
+            assert!(record.steps.iter().all(|s| s.position_error_m == Some(0.0)));
+            assert!(!record.instruction.is_empty());
+        }
+        for record in episodes_of(&Agent::Noop) {
+            assert!(!record.success);
+            assert_eq!(record.departure(), Some(0));
+            assert_eq!(record.steps.len(), MAX_ACTIONS);
+            assert!(
+                record.steps[0]
+                    .position_error_m
+                    .is_some_and(|d| d > DEPARTURE_M)
+            );
+        }
+    }
 }

@@ -14,6 +14,7 @@ use bridgevla_train::train::{
 use bridgevla_train::validate::{grounding_accuracy, validate};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The defaults of every training flag: [`TrainConfig::default`], the one place they live.
@@ -395,6 +396,42 @@ fn print_report(report: &EvalReport) {
         );
     }
     println!("{:<30} {:>8} {:>8.1}%", "mean", "", 100.0 * report.mean);
+    print_departures(report);
+}
+
+/// Per task, the failed episodes counted by the step at which they first left the
+/// expert's plan: where a policy goes wrong, not only how often.
+fn print_departures(report: &EvalReport) {
+    let mut by_task: BTreeMap<&str, BTreeMap<String, usize>> = BTreeMap::new();
+    for record in report.episodes.iter().filter(|r| !r.success) {
+        let step = match record.departure() {
+            Some(k) => format!("step {}", k + 1),
+            None => "never".to_string(),
+        };
+        *by_task
+            .entry(&record.task)
+            .or_default()
+            .entry(step)
+            .or_default() += 1;
+    }
+    if by_task.is_empty() {
+        return;
+    }
+    println!(
+        "failed episodes by the first action off the expert's (> {} cm, > {} deg or the other gripper state):",
+        100.0 * bridgevla_train::eval::DEPARTURE_M,
+        bridgevla_train::eval::DEPARTURE_DEG
+    );
+    for (task, steps) in by_task {
+        let counts: Vec<String> = steps.iter().map(|(k, n)| format!("{k}: {n}")).collect();
+        println!("  {task:<28} {}", counts.join(", "));
+    }
+}
+
+/// `DIR/eval.json` -> `DIR/eval_episodes.jsonl`.
+fn episodes_path(json: &Path) -> PathBuf {
+    let stem = json.file_stem().and_then(|s| s.to_str()).unwrap_or("eval");
+    json.with_file_name(format!("{stem}_episodes.jsonl"))
 }
 
 pub(crate) fn run_evaluation(
@@ -418,7 +455,13 @@ pub(crate) fn run_evaluation(
     print_report(&report);
     if let Some(path) = json {
         crate::write_json(path, &report)?;
-        println!("results -> {}", path.display());
+        let episodes = episodes_path(path);
+        bridgevla_train::eval::write_episodes(&episodes, &report.episodes)?;
+        println!(
+            "results -> {} (each episode: {})",
+            path.display(),
+            episodes.display()
+        );
         if let (Some(dir), Agent::Model(_)) = (&pictures, agent) {
             println!("views and predicted heatmaps per task -> {}", dir.display());
         }

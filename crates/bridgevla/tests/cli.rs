@@ -646,6 +646,11 @@ fn a_served_checkpoint_evaluates_as_the_local_one() {
     let local = eval(&["--checkpoint", &run_text], &dir.join("local/eval.json"));
     let remote = eval(&["--remote", &url], &dir.join("remote/eval.json"));
     assert_eq!(local, remote);
+    // The same actions, step by step, in each episode's log.
+    let log =
+        |side: &str| std::fs::read_to_string(dir.join(side).join("eval_episodes.jsonl")).unwrap();
+    assert_eq!(log("local").lines().count(), 2);
+    assert_eq!(log("local"), log("remote"));
     // SIGINT: the server finishes and exits cleanly.
     let pid = server.id().to_string();
     std::process::Command::new("kill")
