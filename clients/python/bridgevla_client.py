@@ -7,11 +7,12 @@ openpi's `msgpack_numpy`, so openpi's own `WebsocketClientPolicy` talks to the s
     from bridgevla_client import Client
     client = Client("ws://gpu-box:8000")
     print(client.metadata)                  # bounds, cameras, action layout, ...
-    while True:
+    for step in range(25):                  # one episode: at most 25 keyframe actions
         cameras = {                          # every camera: RGB, depth (m), K, camera-to-base
             "front": {"rgb": rgb, "depth": depth, "intrinsics": K, "extrinsics": T},
         }
-        reply = client.act("open the top drawer", cameras=cameras, gripper_open=True)
+        reply = client.act("open the top drawer", cameras=cameras, gripper_open=True,
+                           actions_taken=step)
         x, y, z, qx, qy, qz, qw, gripper_open, ignore_collisions = reply["action"]
         robot.move_to((x, y, z), (qx, qy, qz, qw), ignore_collisions=ignore_collisions > 0.5)
         robot.set_gripper(open=gripper_open > 0.5)
@@ -98,11 +99,16 @@ class Client:
         return reply
 
     def act(self, instruction, cameras=None, point_cloud=None, colors=None,
-            gripper_open=True, return_heatmaps=False):
+            gripper_open=True, actions_taken=None, return_heatmaps=False):
         """The action for cameras ({name: {rgb, depth, intrinsics, extrinsics}}) or a
-        point cloud (N x 3 float32, metres, base frame) with colours (N x 3 uint8)."""
+        point cloud (N x 3 float32, metres, base frame) with colours (N x 3 uint8).
+        `actions_taken`: the keyframe actions already taken in this episode (0 for the
+        first), which a policy trained with the step in its prompt needs
+        (`metadata["needs_actions_taken"]`)."""
         observation = {"instruction": instruction, "gripper_open": bool(gripper_open),
                        "return_heatmaps": bool(return_heatmaps)}
+        if actions_taken is not None:
+            observation["actions_taken"] = int(actions_taken)
         if cameras is not None:
             observation["cameras"] = cameras
         else:

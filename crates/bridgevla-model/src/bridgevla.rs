@@ -208,6 +208,12 @@ impl BridgeVla {
         self.config.bridgevla.gripper_state_prompt = on;
     }
 
+    /// Whether prompts carry the step (see [`crate::BridgeVlaConfig::step_prompt`]),
+    /// chosen by fine-tuning as the gripper state is.
+    pub fn set_step_prompt(&mut self, on: bool) {
+        self.config.bridgevla.step_prompt = on;
+    }
+
     /// Records what the policy is trained on ([`crate::TrainedOn`]), saved with it.
     pub fn set_trained_on(&mut self, trained_on: crate::TrainedOn) {
         self.config.bridgevla.trained_on = Some(trained_on);

@@ -216,6 +216,12 @@ pub struct BridgeVlaConfig {
     /// views. A small model trained on ten demos does not: with a block in the gripper it
     /// goes back for the block, and the held block is a few pixels in 112-px views.
     pub gripper_state_prompt: bool,
+    /// Append the number of the action asked for to the prompt ("... . step 2": the
+    /// episode's second keyframe action), as RVT feeds its time step. Off in the
+    /// reference. With ten demos a small model does not tell "above the tap handle,
+    /// about to grasp it" from "on the way to above it" in the views, and repeats the
+    /// approach; the step number makes the two prompts differ.
+    pub step_prompt: bool,
     /// What the policy was trained to see, written by training (absent from a config
     /// that was never trained here): deployment and evaluation use it.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -234,14 +240,48 @@ pub struct TrainedOn {
     pub camera_size: usize,
 }
 
-/// The prompt for `instruction` when the gripper is open (`gripper_open`) or closed,
-/// under `config`'s [`BridgeVlaConfig::gripper_state_prompt`].
-pub fn prompt_text(config: &BridgeVlaConfig, instruction: &str, gripper_open: bool) -> String {
-    if !config.gripper_state_prompt {
-        return instruction.to_string();
+/// What a robot knows of itself when it asks for an action, as prompts may carry it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RobotState {
+    pub gripper_open: bool,
+    /// Keyframe actions already taken in this episode (0 for the first action).
+    pub actions_taken: Option<usize>,
+}
+
+impl RobotState {
+    /// The state at the start of an episode's `actions_taken`-th action.
+    pub fn at(gripper_open: bool, actions_taken: usize) -> Self {
+        Self {
+            gripper_open,
+            actions_taken: Some(actions_taken),
+        }
     }
-    let state = if gripper_open { "open" } else { "closed" };
-    format!("{instruction}. gripper {state}")
+}
+
+/// The prompt for `instruction` in robot state `state`, under `config`'s
+/// [`BridgeVlaConfig::gripper_state_prompt`] and [`BridgeVlaConfig::step_prompt`]; an
+/// error naming the missing count when the step is asked for and `state` has none.
+pub fn prompt_text(
+    config: &BridgeVlaConfig,
+    instruction: &str,
+    state: RobotState,
+) -> Result<String, String> {
+    let mut text = instruction.to_string();
+    if config.gripper_state_prompt {
+        let word = if state.gripper_open { "open" } else { "closed" };
+        text.push_str(&format!(". gripper {word}"));
+    }
+    if config.step_prompt {
+        let Some(taken) = state.actions_taken else {
+            return Err(
+                "this policy was trained with the step in its prompt (step_prompt): \
+                 give the number of actions already taken in the episode"
+                    .into(),
+            );
+        };
+        text.push_str(&format!(". step {}", taken + 1));
+    }
+    Ok(text)
 }
 
 /// The translation output of each pass.
@@ -296,6 +336,7 @@ impl Default for BridgeVlaConfig {
             translation: TranslationHead::Heatmap,
             text_attention_bias: 0.0,
             gripper_state_prompt: false,
+            step_prompt: false,
             trained_on: None,
         }
     }
@@ -679,25 +720,35 @@ mod tests {
     }
 
     #[test]
-    fn the_gripper_state_enters_the_prompt_only_when_asked() {
+    fn the_gripper_state_and_step_enter_the_prompt_only_when_asked() {
         let mut c = BridgeVlaConfig::default();
-        assert_eq!(prompt_text(&c, "open the drawer", false), "open the drawer");
+        let text = |c: &BridgeVlaConfig, open, taken| {
+            prompt_text(c, "open the drawer", RobotState::at(open, taken)).unwrap()
+        };
+        assert_eq!(text(&c, false, 3), "open the drawer");
         c.gripper_state_prompt = true;
+        assert_eq!(text(&c, true, 0), "open the drawer. gripper open");
+        assert_eq!(text(&c, false, 0), "open the drawer. gripper closed");
+        c.step_prompt = true;
         assert_eq!(
-            prompt_text(&c, "open the drawer", true),
-            "open the drawer. gripper open"
+            text(&c, false, 1),
+            "open the drawer. gripper closed. step 2"
         );
-        assert_eq!(
-            prompt_text(&c, "open the drawer", false),
-            "open the drawer. gripper closed"
-        );
+        let unknown = RobotState {
+            gripper_open: true,
+            actions_taken: None,
+        };
+        let err = prompt_text(&c, "open the drawer", unknown).unwrap_err();
+        assert!(err.contains("step_prompt"), "{err}");
         // Older checkpoints' config.json has no such field: off.
         let mut old: serde_json::Value =
             serde_json::from_str(&PaliGemmaConfig::paligemma_3b_pt_224().to_json()).unwrap();
         let fields = old["bridgevla"].as_object_mut().unwrap();
         assert!(fields.remove("gripper_state_prompt").is_some());
+        assert!(fields.remove("step_prompt").is_some());
         let back = PaliGemmaConfig::from_json(&old.to_string()).unwrap();
         assert!(!back.bridgevla.gripper_state_prompt);
+        assert!(!back.bridgevla.step_prompt);
     }
 
     #[test]

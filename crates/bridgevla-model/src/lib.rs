@@ -26,8 +26,8 @@ pub mod weights;
 
 pub use bridgevla::{ActionOutputs, BridgeVla, PassOutputs, Translation};
 pub use config::{
-    BridgeVlaConfig, PaliGemmaConfig, TextConfig, TrainedOn, TranslationHead, VisionConfig,
-    prompt_text,
+    BridgeVlaConfig, PaliGemmaConfig, RobotState, TextConfig, TrainedOn, TranslationHead,
+    VisionConfig, prompt_text,
 };
 pub use error::ModelError;
 pub use nn::{max_abs_diff, relative_l2};

@@ -39,6 +39,7 @@ fn from_scratch(
             translation: crate::TranslationHead::Heatmap,
             text_attention_bias: TEXT_ATTENTION_BIAS,
             gripper_state_prompt: GRIPPER_STATE_PROMPT,
+            step_prompt: false,
             trained_on: None,
         },
     }

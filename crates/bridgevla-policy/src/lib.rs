@@ -13,6 +13,7 @@ pub mod policy;
 pub mod preparer;
 
 pub use bridgevla_data::Action;
+pub use bridgevla_model::RobotState;
 pub use error::PolicyError;
 pub use policy::{Policy, Prediction, Request};
 pub use preparer::{Preparer, SIGMA};

@@ -3,7 +3,7 @@
 //! users call.
 
 use crate::preparer::{Preparer, SIGMA};
-use crate::{Action, PolicyError, Result};
+use crate::{Action, PolicyError, Result, RobotState};
 use bridgevla_data::{CameraFrame, fused_cloud};
 use bridgevla_geom::heatmap::{decode, target_heatmaps};
 use bridgevla_geom::{
@@ -25,7 +25,7 @@ pub struct Request {
     /// The fused cloud, base frame (cropped to the workspace by the policy).
     pub cloud: PointCloud<World>,
     pub instruction: String,
-    pub gripper_open: bool,
+    pub state: RobotState,
 }
 
 /// A pass's probability maps and the point they decode to, in the pass's cube frame.
@@ -147,33 +147,33 @@ impl Policy {
     }
 
     /// The action for RGB-D `cameras` (fused into one base-frame cloud) under
-    /// `instruction`, seen with the gripper open (`gripper_open`) or closed.
+    /// `instruction`, seen in robot state `state`.
     pub fn act(
         &self,
         cameras: &[CameraFrame],
         instruction: &str,
-        gripper_open: bool,
+        state: RobotState,
     ) -> Result<Prediction> {
         if cameras.is_empty() {
             return Err(PolicyError::Observation(
                 "the observation has no camera".into(),
             ));
         }
-        self.act_on_cloud(fused_cloud(cameras)?, instruction, gripper_open)
+        self.act_on_cloud(fused_cloud(cameras)?, instruction, state)
     }
 
-    /// The action for a fused world-frame cloud (cropped to the workspace here) seen
-    /// with the gripper open (`gripper_open`) or closed.
+    /// The action for a fused world-frame cloud (cropped to the workspace here) seen in
+    /// robot state `state`.
     pub fn act_on_cloud(
         &self,
         cloud: PointCloud<World>,
         instruction: &str,
-        gripper_open: bool,
+        state: RobotState,
     ) -> Result<Prediction> {
         let mut out = self.act_batch(vec![Request {
             cloud,
             instruction: instruction.to_string(),
-            gripper_open,
+            state,
         }]);
         out.pop()
             .unwrap_or_else(|| Err(PolicyError::Observation("no prediction".into())))
@@ -188,7 +188,7 @@ impl Policy {
         for (i, r) in requests.into_iter().enumerate() {
             results.push(None);
             let prepared = self.workspace_cloud(r.cloud).and_then(|cube| {
-                let prompt = self.preparer.prompt(&r.instruction, r.gripper_open)?;
+                let prompt = self.preparer.prompt(&r.instruction, r.state)?;
                 Ok((cube, prompt))
             });
             match prepared {
@@ -300,7 +300,7 @@ mod tests {
         let request = |cloud: &PointCloud<World>, instruction: &str, open| Request {
             cloud: cloud.clone(),
             instruction: instruction.into(),
-            gripper_open: open,
+            state: RobotState::at(open, 0),
         };
         let batch = policy.act_batch(vec![
             request(&table, "push the red button", true),
@@ -315,7 +315,7 @@ mod tests {
             (2, ("open the top drawer", false)),
         ] {
             let alone = policy
-                .act_on_cloud(table.clone(), instruction, open)
+                .act_on_cloud(table.clone(), instruction, RobotState::at(open, 0))
                 .unwrap();
             let together = batch[b].as_ref().unwrap();
             let (a, t) = (alone.action.to_vector(), together.action.to_vector());

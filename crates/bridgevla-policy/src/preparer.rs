@@ -4,7 +4,9 @@
 
 use crate::Result;
 use bridgevla_geom::{Bounds, Cube, PointCloud, Renderer, RotationBins, Vec3, ViewImage};
-use bridgevla_model::{BridgeVlaConfig, PaliGemma, PaliGemmaConfig, PromptTokenizer, prompt_text};
+use bridgevla_model::{
+    BridgeVlaConfig, PaliGemma, PaliGemmaConfig, PromptTokenizer, RobotState, prompt_text,
+};
 use candle_core::{Device, Tensor};
 
 /// Standard deviation of the ground-truth Gaussians (pixels), as the reference.
@@ -17,7 +19,7 @@ pub struct Preparer {
     pub bounds: Bounds,
     pub bins: RotationBins,
     pub tokenizer: PromptTokenizer,
-    /// How prompts are written (the gripper state or not).
+    /// How prompts are written (the gripper state and the step, or not).
     pub prompt_config: BridgeVlaConfig,
     pub device: Device,
 }
@@ -46,11 +48,11 @@ impl Preparer {
         })
     }
 
-    /// The tokens of `instruction` for an observation whose gripper is open or closed.
-    pub fn prompt(&self, instruction: &str, gripper_open: bool) -> Result<Vec<u32>> {
-        Ok(self
-            .tokenizer
-            .encode(&prompt_text(&self.prompt_config, instruction, gripper_open))?)
+    /// The tokens of `instruction` for an observation in robot state `state`.
+    pub fn prompt(&self, instruction: &str, state: RobotState) -> Result<Vec<u32>> {
+        let text = prompt_text(&self.prompt_config, instruction, state)
+            .map_err(crate::PolicyError::Observation)?;
+        Ok(self.tokenizer.encode(&text)?)
     }
 
     /// The views of a cube-space cloud as pixel values `[V, 3, S, S]`, and the images.
@@ -71,25 +73,38 @@ mod tests {
     use bridgevla_model::preset::preset;
     use bridgevla_model::tokenizer::instruction_tokenizer;
 
-    fn preparer(gripper_state_prompt: bool) -> Preparer {
+    fn preparer(gripper_state_prompt: bool, step_prompt: bool) -> Preparer {
         let mut config = preset("tiny").unwrap();
         config.bridgevla.gripper_state_prompt = gripper_state_prompt;
+        config.bridgevla.step_prompt = step_prompt;
         let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
         Preparer::new(&config, tokenizer, &Device::Cpu).unwrap()
     }
 
     #[test]
-    fn prompts_carry_the_gripper_state_when_configured() {
-        let plain = preparer(false);
+    fn prompts_carry_the_gripper_state_and_step_when_configured() {
+        let at = RobotState::at;
+        let plain = preparer(false, false);
         let words = plain.tokenizer.encode("close the jar").unwrap();
-        assert_eq!(plain.prompt("close the jar", true).unwrap(), words);
-        assert_eq!(plain.prompt("close the jar", false).unwrap(), words);
-        let with_state = preparer(true);
-        let open = with_state.prompt("close the jar", true).unwrap();
-        let closed = with_state.prompt("close the jar", false).unwrap();
+        assert_eq!(plain.prompt("close the jar", at(true, 0)).unwrap(), words);
+        assert_eq!(plain.prompt("close the jar", at(false, 2)).unwrap(), words);
+        let with_state = preparer(true, false);
+        let open = with_state.prompt("close the jar", at(true, 0)).unwrap();
+        let closed = with_state.prompt("close the jar", at(false, 0)).unwrap();
         assert_ne!(open, closed);
         // The instruction comes first, unchanged (the state is appended).
         assert!(open.len() > words.len() && closed.len() > words.len());
         assert_eq!(open[..words.len() - 1], words[..words.len() - 1]);
+        let with_step = preparer(true, true);
+        let first = with_step.prompt("close the jar", at(true, 0)).unwrap();
+        let second = with_step.prompt("close the jar", at(true, 1)).unwrap();
+        assert_ne!(first, second);
+        assert_eq!(first[..open.len() - 1], open[..open.len() - 1]);
+        let unknown = RobotState {
+            gripper_open: true,
+            actions_taken: None,
+        };
+        let err = with_step.prompt("close the jar", unknown).unwrap_err();
+        assert!(err.to_string().contains("step_prompt"), "{err}");
     }
 }

@@ -14,7 +14,7 @@ pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) ->
         let heatmaps = obs.return_heatmaps;
         let r = obs.into_request()?;
         let prediction = policy
-            .act_on_cloud(r.cloud, &r.instruction, r.gripper_open)
+            .act_on_cloud(r.cloud, &r.instruction, r.state)
             .map_err(policy_error)?;
         Ok((heatmaps, prediction))
     });
@@ -32,6 +32,9 @@ pub fn policy_error(e: PolicyError) -> WireError {
     match e {
         PolicyError::Observation(m) if m.contains("no point inside the workspace") => {
             WireError::new(ErrorKind::EmptyCloud, m)
+        }
+        PolicyError::Observation(m) if m.contains("step_prompt") => {
+            WireError::new(ErrorKind::MissingKey, format!("no \"actions_taken\": {m}"))
         }
         other => WireError::new(ErrorKind::Policy, other.to_string()),
     }

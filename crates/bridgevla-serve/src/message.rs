@@ -3,13 +3,15 @@
 //! Observation keys: `instruction` (str); then `point_cloud` (N x 3, metres, base frame)
 //! with `colors` (N x 3 |u1), or `cameras`: camera name -> `{rgb: H x W x 3 |u1, depth:
 //! H x W metres, intrinsics: 3 x 3, extrinsics: 4 x 4 camera-to-base}` (x right, y down,
-//! z forward); optional `gripper_open` (bool, default true) and `return_heatmaps` (bool).
+//! z forward); optional `gripper_open` (bool, default true), `actions_taken` (the
+//! keyframe actions already taken this episode, 0 for the first; required by a policy
+//! trained with the step in its prompt) and `return_heatmaps` (bool).
 //! A depth pixel that is 0, negative or not finite has no return and gives no point.
 
 use crate::codec::{ErrorKind, NdArray, WireError, decode_array, get, key_text};
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::{Camera, DepthImage, Intrinsics, PointCloud, Pose, RgbImage, World, limits};
-use bridgevla_policy::Request;
+use bridgevla_policy::{Request, RobotState};
 use rmpv::Value;
 
 /// Nesting a message may have (an observation needs 4 levels).
@@ -30,6 +32,8 @@ pub struct ObservationMessage {
     pub instruction: String,
     pub input: Input,
     pub gripper_open: bool,
+    /// Keyframe actions already taken in the episode, when the client counts them.
+    pub actions_taken: Option<usize>,
     pub return_heatmaps: bool,
 }
 
@@ -49,7 +53,10 @@ impl ObservationMessage {
         Ok(Request {
             cloud,
             instruction: self.instruction,
-            gripper_open: self.gripper_open,
+            state: RobotState {
+                gripper_open: self.gripper_open,
+                actions_taken: self.actions_taken,
+            },
         })
     }
 }
@@ -123,8 +130,28 @@ pub fn decode_observation_value(
         instruction,
         input,
         gripper_open: flag("gripper_open", true)?,
+        actions_taken: actions_taken(get(map, "actions_taken"))?,
         return_heatmaps: flag("return_heatmaps", false)?,
     })
+}
+
+/// The optional `actions_taken`: a non-negative integer under [`limits::MAX_EPISODES`]
+/// (an episode of more keyframe actions than that is no episode).
+fn actions_taken(value: Option<&Value>) -> Result<Option<usize>, WireError> {
+    let Some(value) = value.filter(|v| !v.is_nil()) else {
+        return Ok(None);
+    };
+    let n = value
+        .as_u64()
+        .and_then(|n| usize::try_from(n).ok())
+        .filter(|&n| n < limits::MAX_EPISODES)
+        .ok_or_else(|| {
+            wrong(format!(
+                "\"actions_taken\" must be an integer from 0 to {}, got {value}",
+                limits::MAX_EPISODES - 1
+            ))
+        })?;
+    Ok(Some(n))
 }
 
 fn shape_error(key: &str, want: &str, shape: &[usize]) -> WireError {
@@ -435,7 +462,8 @@ pub fn reply_to_json(reply: &[u8]) -> serde_json::Value {
 }
 
 /// An observation as a client sends it: `instruction`, `point_cloud` + `colors` or
-/// `cameras`, `gripper_open`, `return_heatmaps` (str keys; arrays with bin keys).
+/// `cameras`, `gripper_open`, `actions_taken` (when known), `return_heatmaps` (str keys;
+/// arrays with bin keys).
 pub fn encode_observation(obs: &ObservationMessage) -> Vec<u8> {
     let u8s = |shape: Vec<usize>, data: Vec<u8>| NdArray::from_u8(shape, data).to_value();
     let mut map = vec![(
@@ -492,6 +520,9 @@ pub fn encode_observation(obs: &ObservationMessage) -> Vec<u8> {
         Value::from("gripper_open"),
         Value::Boolean(obs.gripper_open),
     ));
+    if let Some(n) = obs.actions_taken {
+        map.push((Value::from("actions_taken"), Value::from(n as u64)));
+    }
     map.push((
         Value::from("return_heatmaps"),
         Value::Boolean(obs.return_heatmaps),

@@ -78,6 +78,7 @@ fn metadata(policy: &Policy, model: &str, config: &ServeConfig) -> serde_json::V
         "cameras": trained.map(|t| t.cameras.clone()).unwrap_or_default(),
         "camera_size": trained.map(|t| t.camera_size),
         "action_layout": ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collisions"],
+        "needs_actions_taken": policy.model.config().bridgevla.step_prompt,
         "max_message_bytes": config.max_message_bytes,
         "max_batch": config.max_batch,
     })

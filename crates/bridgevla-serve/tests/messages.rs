@@ -132,6 +132,28 @@ fn replace(message: &Value, key: &str, value: Value) -> Value {
     Value::Map(map)
 }
 
+/// A policy trained with the step in its prompt needs the action count (which the
+/// preparer's test shows changing the prompt).
+#[test]
+fn a_step_prompt_policy_asks_for_actions_taken() {
+    let mut policy = policy();
+    policy.model.set_step_prompt(true);
+    policy.preparer.prompt_config.step_prompt = true;
+    let missing = decode(&answer(&policy, &bytes(&cloud_message(vec![])), LIMIT, 0.0));
+    let (kind, message) = error_kind(&missing).expect("an error");
+    assert_eq!(kind, "missing_key");
+    assert!(message.contains("actions_taken"), "{message}");
+    let at = |n: i64| {
+        let frame = bytes(&cloud_message(vec![(
+            Value::from("actions_taken"),
+            Value::from(n),
+        )]));
+        action(&decode(&answer(&policy, &frame, LIMIT, 0.0)))
+    };
+    assert_eq!(at(0), at(0));
+    assert_eq!(at(3).len(), 9);
+}
+
 #[test]
 fn malformed_messages_get_named_errors_and_the_next_good_one_an_action() {
     let policy = policy();
@@ -208,6 +230,16 @@ fn malformed_messages_get_named_errors_and_the_next_good_one_an_action() {
             bytes(&replace(&base, "gripper_open", Value::from("yes"))),
             "wrong_type",
             "gripper_open",
+        ),
+        (
+            bytes(&replace(&base, "actions_taken", Value::from(-1))),
+            "wrong_type",
+            "actions_taken",
+        ),
+        (
+            bytes(&replace(&base, "actions_taken", Value::from("2"))),
+            "wrong_type",
+            "actions_taken",
         ),
         (
             bytes(&cameras_message(camera(Some(vec![]), 16))),

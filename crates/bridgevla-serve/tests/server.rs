@@ -25,6 +25,7 @@ fn observation(instruction: &str) -> ObservationMessage {
         instruction: instruction.into(),
         input: Input::Cloud(example::tabletop(0.02)),
         gripper_open: true,
+        actions_taken: None,
         return_heatmaps: false,
     }
 }

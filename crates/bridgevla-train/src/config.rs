@@ -68,6 +68,9 @@ pub struct TrainConfig {
     /// ([`bridgevla_model::BridgeVlaConfig::gripper_state_prompt`]); `None` keeps the
     /// preset's (or the `init` checkpoint's) choice.
     pub gripper_state_prompt: Option<bool>,
+    /// Whether prompts carry the step ([`bridgevla_model::BridgeVlaConfig::step_prompt`]);
+    /// `None` keeps the preset's (or the `init` checkpoint's) choice.
+    pub step_prompt: Option<bool>,
     /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
     /// for the grounding steps, beside or instead of the generated 3D scenes.
     pub grounding_data: Option<PathBuf>,
@@ -104,6 +107,7 @@ impl Default for TrainConfig {
             init: None,
             grounding_every: None,
             gripper_state_prompt: None,
+            step_prompt: None,
             grounding_data: None,
             grounding_mix: None,
             dtype: Precision::F32,
@@ -244,6 +248,7 @@ impl TrainConfig {
             init,
             grounding_every,
             gripper_state_prompt,
+            step_prompt,
             grounding_data,
             grounding_mix,
             dtype,
@@ -270,6 +275,7 @@ impl TrainConfig {
                 gripper_state_prompt,
                 &s.gripper_state_prompt,
             ),
+            differs("--step-prompt", step_prompt, &s.step_prompt),
             differs(
                 "--data (grounding records)",
                 grounding_data,

@@ -5,7 +5,7 @@
 use crate::plot::PassPanels;
 use crate::{Result, TrainError};
 use bridgevla_geom::{PointCloud, World, WorldPoint, Zoom, limits};
-use bridgevla_policy::{Policy, Prediction};
+use bridgevla_policy::{Policy, Prediction, RobotState};
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::perturb::Perturbation;
 use bridgevla_sim::{Action, Env, Task};
@@ -19,12 +19,8 @@ use std::path::Path;
 /// Something outside this process that acts on observations: a policy server, say.
 pub trait Actor: Sync {
     /// The action for the fused cloud of the observation (base frame).
-    fn act(
-        &self,
-        cloud: PointCloud<World>,
-        instruction: &str,
-        gripper_open: bool,
-    ) -> Result<Action>;
+    fn act(&self, cloud: PointCloud<World>, instruction: &str, state: RobotState)
+    -> Result<Action>;
 
     /// The camera size the policy was trained on, when it says.
     fn camera_size(&self) -> Option<usize> {
@@ -195,11 +191,12 @@ pub fn run_episode(
     let mut keep = first_prediction;
     let mut steps = Vec::new();
     for k in 0..MAX_ACTIONS {
+        let state = |o: &bridgevla_sim::env::Observation| RobotState::at(o.gripper_open, k);
         let action = match agent {
             Agent::Model(policy) => {
                 let observation = env.observe();
                 let prediction =
-                    policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
+                    policy.act(&observation.cameras, &instruction, state(&observation))?;
                 let action = prediction.action;
                 if let Some(slot) = keep.take() {
                     *slot = Some(FirstPrediction {
@@ -213,7 +210,7 @@ pub fn run_episode(
             Agent::Remote(actor) => {
                 let observation = env.observe();
                 let cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
-                actor.act(cloud, &instruction, observation.gripper_open)?
+                actor.act(cloud, &instruction, state(&observation))?
             }
             Agent::Expert => match expert.get(k) {
                 Some(a) => *a,

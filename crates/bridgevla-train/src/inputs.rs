@@ -116,7 +116,7 @@ impl TrainingInputs for Preparer {
             rotation,
             gripper: u32::from(sample.target.gripper_open),
             collision: u32::from(sample.target.ignore_collisions),
-            prompt: self.prompt(&sample.instruction, sample.gripper_open)?,
+            prompt: self.prompt(&sample.instruction, sample.state)?,
         })
     }
 

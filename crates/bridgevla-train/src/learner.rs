@@ -79,6 +79,9 @@ pub(crate) fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     if let Some(on) = cfg.gripper_state_prompt {
         learner.model.set_gripper_state_prompt(on);
     }
+    if let Some(on) = cfg.step_prompt {
+        learner.model.set_step_prompt(on);
+    }
     Ok(learner)
 }
 

@@ -46,6 +46,8 @@ pub struct Finetune {
     pub grounding_every: Option<usize>,
     /// Whether the prompt carries the gripper state (none: the preset's choice).
     pub gripper_state_prompt: Option<bool>,
+    /// Whether the prompt carries the step (none: the preset's choice).
+    pub step_prompt: Option<bool>,
     /// An evaluation every this many steps, for the success curve.
     pub eval_every: Option<usize>,
     /// Episodes per task of those evaluations.
@@ -121,6 +123,7 @@ impl Recipe {
         cfg.seed = seed;
         cfg.dtype = dtype;
         cfg.gripper_state_prompt = self.finetune.gripper_state_prompt;
+        cfg.step_prompt = self.finetune.step_prompt;
         cfg.eval_every = self.finetune.eval_every;
         cfg.eval_episodes = self.finetune.eval_episodes;
         let Some(stage1) = &self.stage1 else {

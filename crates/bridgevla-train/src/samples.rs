@@ -5,6 +5,7 @@
 use crate::{Result, TrainError};
 use bridgevla_data::{Episode, LazyEpisode, keyframes, training_pairs};
 use bridgevla_geom::{Bounds, PointCloud, Pose, World};
+use bridgevla_policy::RobotState;
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -44,8 +45,9 @@ pub struct Pair {
 pub struct Sample {
     pub cloud: PointCloud<World>,
     pub instruction: String,
-    /// The gripper state at the observation frame.
-    pub gripper_open: bool,
+    /// The gripper state at the observation frame, and the actions an episode has
+    /// taken when it asks for this keyframe (the keyframes before it).
+    pub state: RobotState,
     pub target: Target,
 }
 
@@ -209,7 +211,13 @@ impl Dataset {
         Ok(Sample {
             cloud: self.cloud(pair.episode, pair.observation, bounds)?,
             instruction,
-            gripper_open: frames[pair.observation].gripper_open,
+            state: RobotState::at(
+                frames[pair.observation].gripper_open,
+                self.keyframes[pair.episode]
+                    .iter()
+                    .filter(|&&k| k < pair.keyframe)
+                    .count(),
+            ),
             target: Target {
                 pose: key.gripper_pose,
                 gripper_open: key.gripper_open,

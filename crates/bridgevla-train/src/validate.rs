@@ -114,7 +114,7 @@ pub fn validate(
         .map(|&(k, pair)| {
             let sample = data.sample_pair(pair, 0, &bounds)?;
             let prediction =
-                policy.act_on_cloud(sample.cloud, &sample.instruction, sample.gripper_open)?;
+                policy.act_on_cloud(sample.cloud, &sample.instruction, sample.state)?;
             let target = sample.target;
             let action = prediction.action;
             let fine_m = action.pose.translation.distance(target.pose.translation);

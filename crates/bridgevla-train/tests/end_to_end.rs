@@ -1,5 +1,6 @@
 //! A tiny run end to end: demos -> train -> checkpoint -> resume -> evaluate.
 
+use bridgevla_geom::Bounds;
 use bridgevla_model::BridgeVla;
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::{GenSettings, generate};
@@ -7,6 +8,7 @@ use bridgevla_sim::task_by_name;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, Protocol, evaluate};
 use bridgevla_train::optim::learning_rate;
+use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{
     Learner, Progress, StepMetrics, TrainConfig, checkpoint_dir, read_metrics, read_successes,
     train,
@@ -61,6 +63,19 @@ fn train_checkpoint_resume_evaluate() {
     let list: Vec<_> = tasks.iter().map(|t| task_by_name(t).unwrap()).collect();
     let report = generate(&list, 2, &small_cameras(), &data, &|_, _| {}).unwrap();
     assert!(report.tasks.values().all(|t| t.expert_success == 2));
+    // Each pair asks for its keyframe with the keyframes before it counted as taken,
+    // as an episode counts its actions.
+    let demos = Dataset::open(&data, &tasks.map(String::from), None).unwrap();
+    let taken = |pair| {
+        let sample = demos.sample_pair(pair, 0, &Bounds::RLBENCH).unwrap();
+        sample.state.actions_taken
+    };
+    for &pair in demos.pairs.iter().step_by(5) {
+        let keys = &demos.keyframes[pair.episode];
+        assert_eq!(taken(pair), keys.iter().position(|&k| k == pair.keyframe));
+    }
+    let chain: Vec<_> = demos.first_chain(0).into_iter().map(taken).collect();
+    assert_eq!(chain, (0..chain.len()).map(Some).collect::<Vec<_>>());
 
     let mut cfg = TrainConfig::new(data.clone(), tasks.map(String::from).to_vec(), "tiny");
     cfg.steps = 6;
@@ -279,6 +294,8 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     // The small presets put the gripper state in the prompt; a run may turn it off.
     assert!(model.config().bridgevla.gripper_state_prompt);
     stage2.gripper_state_prompt = Some(false);
+    // And may put the step in it instead.
+    stage2.step_prompt = Some(true);
     // A schedule longer than the run: it stops part-way down the cosine.
     stage2.schedule_steps = Some(400);
     let run_tmp = tempfile::tempdir().unwrap();
@@ -296,6 +313,17 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     assert!(steps[0].rotation > 0.0 && steps[1].rotation == 0.0);
     let policy = Policy::from_checkpoint(&checkpoint_dir(&run), &Device::Cpu).unwrap();
     assert!(!policy.model.config().bridgevla.gripper_state_prompt);
+    assert!(policy.model.config().bridgevla.step_prompt);
+    // The benchmark counts its actions for such a policy.
+    let tasks = [task_by_name(&stage2.tasks[0]).unwrap()];
+    let report = evaluate(
+        &Agent::Model(&policy),
+        &tasks,
+        &Protocol::new(1, 1, 32),
+        None,
+        &|| {},
+    );
+    assert_eq!(report.unwrap().episodes.len(), 1);
     stage2.schedule_steps = Some(3);
     let short = train(
         &run_tmp.path().join("short-schedule"),

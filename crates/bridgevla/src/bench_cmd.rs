@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use bridgevla_model::tokenizer::instruction_tokenizer;
-use bridgevla_model::{BridgeVla, PromptTokenizer, preset};
+use bridgevla_model::{BridgeVla, PromptTokenizer, RobotState, preset};
 use bridgevla_sim::Env;
 use bridgevla_train::Policy;
 use bridgevla_train::inputs::{Batch, Preparer, TrainingInputs};
@@ -93,7 +93,7 @@ fn first_observation_batch(task: &str, batch: usize, prep: &Preparer) -> Result<
     let sample = Sample {
         cloud,
         instruction,
-        gripper_open: observation.gripper_open,
+        state: RobotState::at(observation.gripper_open, 0),
         target: Target {
             pose: target.pose,
             gripper_open: target.gripper_open,
@@ -351,13 +351,14 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
     let env = Env::new(&args.task, 0, 0, 128)?;
     let observation = env.observe();
     let instruction = env.instructions().into_iter().next().unwrap_or_default();
+    let state = RobotState::at(observation.gripper_open, 0);
     for _ in 0..3 {
-        policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
+        policy.act(&observation.cameras, &instruction, state)?;
     }
     let mut times = Vec::with_capacity(args.calls);
     for _ in 0..args.calls.max(1) {
         let start = Instant::now();
-        policy.act(&observation.cameras, &instruction, observation.gripper_open)?;
+        policy.act(&observation.cameras, &instruction, state)?;
         times.push(start.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);

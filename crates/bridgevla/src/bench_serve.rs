@@ -109,6 +109,7 @@ pub fn observation(task: &str) -> Result<ObservationMessage> {
         instruction: env.instructions().into_iter().next().unwrap_or_default(),
         input: Input::Cameras(names.into_iter().zip(obs.cameras).collect()),
         gripper_open: obs.gripper_open,
+        actions_taken: Some(0),
         return_heatmaps: false,
     })
 }

@@ -85,7 +85,7 @@ impl Actor for Remote {
         &self,
         cloud: PointCloud<World>,
         instruction: &str,
-        gripper_open: bool,
+        state: bridgevla_policy::RobotState,
     ) -> bridgevla_train::Result<bridgevla_policy::Action> {
         let fail = |e: bridgevla_serve::ClientError| {
             bridgevla_train::TrainError::Invalid(format!("{}: {e}", self.url))
@@ -98,7 +98,8 @@ impl Actor for Remote {
         let observation = ObservationMessage {
             instruction: instruction.to_string(),
             input: Input::Cloud(cloud),
-            gripper_open,
+            gripper_open: state.gripper_open,
+            actions_taken: state.actions_taken,
             return_heatmaps: false,
         };
         let answer = client.act(&observation).map_err(fail)?;

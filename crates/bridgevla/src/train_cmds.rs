@@ -117,6 +117,12 @@ pub struct TrainArgs {
     /// `false` (default: the preset's, or the `--init` checkpoint's, choice).
     #[arg(long, value_name = "BOOL")]
     gripper_state_prompt: Option<bool>,
+    /// Append the number of the action asked for to every prompt ("... . step 2"), as
+    /// RVT feeds its time step, `true` or `false` (default: the preset's, or the
+    /// `--init` checkpoint's, choice); a robot then sends its action count with each
+    /// observation.
+    #[arg(long, value_name = "BOOL")]
+    step_prompt: Option<bool>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -124,7 +130,7 @@ pub struct TrainArgs {
     /// config it was started with; only --steps, --save-every, --workers, --eval-every
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
-        "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt",
+        "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed",
     ])]
@@ -284,6 +290,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.init = args.init.as_deref().map(absolute).transpose()?;
     cfg.grounding_every = args.grounding_every;
     cfg.gripper_state_prompt = args.gripper_state_prompt;
+    cfg.step_prompt = args.step_prompt;
     run_training(out, &cfg, false, &args.device.open()?)
 }
 
