@@ -73,73 +73,62 @@ fn augmented(
     (cloud.to_cube(&prep.bounds), pose)
 }
 
-/// What training prepares beyond what acting does: augmented examples with their targets.
-pub trait TrainingInputs {
+impl Inputs {
     /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
-    fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs>;
-    /// A grounding example: `cloud` and the named object's `centre` moved by one random
-    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
-    fn grounding(
-        &self,
-        cloud: &PointCloud<World>,
-        centre: WorldPoint,
-        phrase: &str,
-        seed: u64,
-    ) -> Result<GroundingInputs>;
-    /// A 2D grounding record as one view: the image letterboxed to the view size, the
-    /// target the average of Gaussians at its boxes' centres (the reference's stage 1).
-    fn grounding_record(&self, record: &GroundingRecord) -> Result<GroundingInputs>;
-}
-
-impl TrainingInputs for Preparer {
-    fn training(&self, sample: &Sample, seed: u64) -> Result<Inputs> {
+    pub fn training(prep: &Preparer, sample: &Sample, seed: u64) -> Result<Self> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (cube, pose) = augmented(self, &sample.cloud, &sample.target.pose, rng.random());
-        let target = self.bounds.to_cube(WorldPoint(pose.translation));
-        let (pixels1, _) = self.views(&cube)?;
-        let targets1 = targets(self, target)?;
+        let (cube, pose) = augmented(prep, &sample.cloud, &sample.target.pose, rng.random());
+        let target = prep.bounds.to_cube(WorldPoint(pose.translation));
+        let (pixels1, _) = prep.views(&cube)?;
+        let targets1 = targets(prep, target)?;
         let mut noise = || rng.random_range(-ZOOM_NOISE..=ZOOM_NOISE);
         let centre = CubePoint(target.0 + glam::Vec3::new(noise(), noise(), noise()));
         let zoom = Zoom::around(centre);
         let zoomed_target = zoom.apply(target);
-        let (pixels2, _) = self.views(&cube.zoomed(&zoom))?;
-        let targets2 = targets(self, zoomed_target)?;
+        let (pixels2, _) = prep.views(&cube.zoomed(&zoom))?;
+        let targets2 = targets(prep, zoomed_target)?;
         let q = pose.rotation;
-        let rotation = self.bins.quat_to_bins(DQuat::from_xyzw(
+        let rotation = prep.bins.quat_to_bins(DQuat::from_xyzw(
             q.x as f64, q.y as f64, q.z as f64, q.w as f64,
         ))?;
         Ok(Inputs {
             pixels: [pixels1, pixels2],
             targets: [targets1, targets2],
             positions: [target, zoomed_target],
-            points: self.renderer.project(zoomed_target).to_vec(),
+            points: prep.renderer.project(zoomed_target).to_vec(),
             rotation,
             gripper: u32::from(sample.target.gripper_open),
             collision: u32::from(sample.target.ignore_collisions),
-            prompt: self.prompt(&sample.instruction, sample.state)?,
+            prompt: prep.prompt(&sample.instruction, sample.state)?,
         })
     }
+}
 
-    fn grounding(
-        &self,
+impl GroundingInputs {
+    /// A grounding example: `cloud` and the named object's `centre` moved by one random
+    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
+    pub fn of_scene(
+        prep: &Preparer,
         cloud: &PointCloud<World>,
         centre: WorldPoint,
         phrase: &str,
         seed: u64,
-    ) -> Result<GroundingInputs> {
-        let (cube, pose) = augmented(self, cloud, &Pose::from_translation(centre.0), seed);
-        let (pixels, _) = self.views(&cube)?;
-        let target = self.bounds.to_cube(WorldPoint(pose.translation));
+    ) -> Result<Self> {
+        let (cube, pose) = augmented(prep, cloud, &Pose::from_translation(centre.0), seed);
+        let (pixels, _) = prep.views(&cube)?;
+        let target = prep.bounds.to_cube(WorldPoint(pose.translation));
         Ok(GroundingInputs {
             pixels,
-            targets: targets(self, target)?,
+            targets: targets(prep, target)?,
             position: target,
-            prompt: self.tokenizer.encode(phrase)?,
+            prompt: prep.tokenizer.encode(phrase)?,
         })
     }
 
-    fn grounding_record(&self, record: &GroundingRecord) -> Result<GroundingInputs> {
-        let size = self.renderer.size();
+    /// A 2D grounding record as one view: the image letterboxed to the view size, the
+    /// target the average of Gaussians at its boxes' centres (the reference's stage 1).
+    pub fn of_record(prep: &Preparer, record: &GroundingRecord) -> Result<Self> {
+        let size = prep.renderer.size();
         let view = letterbox(record, size)?;
         let centres: Vec<PixelCoord> = view
             .centres()
@@ -148,11 +137,11 @@ impl TrainingInputs for Preparer {
             .collect();
         let map = Heatmap::multi_target(size, &centres, PRETRAIN_SIGMA)?;
         Ok(GroundingInputs {
-            pixels: PaliGemma::pixels_from_rgb(&view.rgb, size, &self.device)?.unsqueeze(0)?,
-            targets: Tensor::from_vec(map.into_values(), (1, size, size), &self.device)?,
+            pixels: PaliGemma::pixels_from_rgb(&view.rgb, size, &prep.device)?.unsqueeze(0)?,
+            targets: Tensor::from_vec(map.into_values(), (1, size, size), &prep.device)?,
             // Unused: records train heatmaps only (the config refuses regression with them).
             position: CubePoint(glam::Vec3::splat(0.5)),
-            prompt: self.tokenizer.encode(&record.prompt)?,
+            prompt: prep.tokenizer.encode(&record.prompt)?,
         })
     }
 }

@@ -4,7 +4,7 @@
 //! the number of workers.
 
 use crate::config::{GROUNDING_CAMERA_SIZE, TrainConfig};
-use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer, TrainingInputs};
+use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer};
 use crate::samples::Dataset;
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
@@ -40,7 +40,7 @@ fn make_item(
     let pairs = &data.by_task[task];
     let pair = pairs[rng.random_range(0..pairs.len())];
     let sample = data.sample(pair, rng.random_range(0..16), &prep.bounds)?;
-    prep.training(&sample, rng.random())
+    Inputs::training(prep, &sample, rng.random())
 }
 
 /// Objects asked about per grounding scene in one batch: the same views with different
@@ -66,7 +66,8 @@ fn grounding_items(
         objects.shuffle(&mut rng);
         let take = OBJECTS_PER_SCENE.min(cfg.batch - items.len());
         for object in objects.into_iter().take(take) {
-            items.push(prep.grounding(
+            items.push(GroundingInputs::of_scene(
+                prep,
                 &cloud,
                 WorldPoint(object.centre),
                 &object.phrase,
@@ -89,7 +90,7 @@ fn record_items(
         .map(|i| {
             let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, i));
             let record = &records.records[rng.random_range(0..records.records.len())];
-            prep.grounding_record(record)
+            GroundingInputs::of_record(prep, record)
         })
         .collect()
 }

@@ -5,7 +5,7 @@ use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::{BridgeVla, PromptTokenizer, RobotState, preset};
 use bridgevla_sim::Env;
 use bridgevla_train::Policy;
-use bridgevla_train::inputs::{Batch, Preparer, TrainingInputs};
+use bridgevla_train::inputs::{Batch, Inputs, Preparer};
 use bridgevla_train::optim::AdamW;
 use bridgevla_train::samples::{Sample, Target};
 use bridgevla_train::train::{Learner, TrainConfig};
@@ -101,7 +101,7 @@ fn first_observation_batch(task: &str, batch: usize, prep: &Preparer) -> Result<
         },
     };
     let items = (0..batch)
-        .map(|i| prep.training(&sample, i as u64))
+        .map(|i| Inputs::training(prep, &sample, i as u64))
         .collect::<bridgevla_train::Result<Vec<_>>>()?;
     Ok(Batch::stack(&items)?)
 }
