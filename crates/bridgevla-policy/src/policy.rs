@@ -222,25 +222,14 @@ impl Policy {
     fn act_prepared(&self, inputs: &[&(PointCloud<Cube>, Vec<u32>)]) -> Result<Vec<Prediction>> {
         let p = &self.preparer;
         let prompts: Vec<Vec<u32>> = inputs.iter().map(|(_, prompt)| prompt.clone()).collect();
-        // Rendering is per sample: the batch's samples render in parallel.
-        let (pixels1, views1): (Vec<_>, Vec<_>) = inputs
-            .par_iter()
-            .map(|(cube, _)| p.views(cube))
-            .collect::<Result<Vec<_>>>()?
-            .into_iter()
-            .unzip();
+        let (pixels1, views1) = render_each(inputs.len(), |b| p.views(&inputs[b].0))?;
         let (_, found1) = self.pass(&pixels1, &prompts)?;
         let zooms: Vec<Zoom> = found1
             .iter()
             .map(|(_, coarse)| Zoom::around(*coarse))
             .collect();
-        let (pixels2, views2): (Vec<_>, Vec<_>) = inputs
-            .par_iter()
-            .zip(&zooms)
-            .map(|((cube, _), zoom)| p.views(&cube.zoomed(zoom)))
-            .collect::<Result<Vec<_>>>()?
-            .into_iter()
-            .unzip();
+        let (pixels2, views2) =
+            render_each(inputs.len(), |b| p.views(&inputs[b].0.zoomed(&zooms[b])))?;
         let (tokens, found2) = self.pass(&pixels2, &prompts)?;
         let points: Vec<_> = found2
             .iter()
@@ -276,6 +265,19 @@ impl Policy {
         }
         Ok(out)
     }
+}
+
+/// The views of `n` samples, `views(b)` rendering sample `b`'s; rendering is per
+/// sample, so the batch's samples render in parallel.
+fn render_each<F>(n: usize, views: F) -> Result<(Vec<Tensor>, Vec<[ViewImage; 3]>)>
+where
+    F: Fn(usize) -> Result<(Tensor, [ViewImage; 3])> + Sync + Send,
+{
+    let rendered = (0..n)
+        .into_par_iter()
+        .map(views)
+        .collect::<Result<Vec<_>>>()?;
+    Ok(rendered.into_iter().unzip())
 }
 
 #[cfg(test)]
