@@ -7,7 +7,7 @@
 use crate::Result;
 use crate::camera::CameraRig;
 use crate::gripper::{FINGER_Z, Gripper, top_down};
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use crate::tasks::spread_positions;
 use bridgevla_data::CameraFrame;
 use bridgevla_geom::Pose;
@@ -39,7 +39,7 @@ pub struct GroundedObject {
     pub phrase: String,
     /// The noun the phrase uses (one of [`NOUNS`], or "gripper").
     pub noun: &'static str,
-    /// The colour's name in [`COLOURS`] (`None` for the gripper).
+    /// The colour's name in [`colours`] (`None` for the gripper).
     pub colour: Option<&'static str>,
     pub centre: Vec3,
 }
@@ -103,7 +103,7 @@ fn new_label(
     used: &[(usize, &str)],
 ) -> (usize, &'static str) {
     loop {
-        let c = rng.random_range(0..COLOURS.len());
+        let c = rng.random_range(0..colours().len());
         let noun = nouns.choose(rng).copied().unwrap_or("block");
         if !used
             .iter()
@@ -119,7 +119,7 @@ fn phrase(rng: &mut ChaCha8Rng, colour: usize, noun: &str) -> String {
     TEMPLATES
         .choose(rng)
         .unwrap_or(&TEMPLATES[0])
-        .replace("{c}", COLOURS[colour].0)
+        .replace("{c}", colours()[colour].name.as_str())
         .replace("{n}", noun)
 }
 
@@ -147,10 +147,10 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     for at in spots {
         let (colour, noun) = new_label(&mut rng, nouns, &used);
         used.push((colour, noun));
-        let (parts, height) = shape(noun, COLOURS[colour].1, &mut rng);
+        let (parts, height) = shape(noun, colours()[colour].rgb, &mut rng);
         let centre = at.with_z(TABLE_TOP + height);
         let yaw = rng.random_range(0.0..std::f32::consts::TAU);
-        let name = format!("{}_{noun}", COLOURS[colour].0);
+        let name = format!("{}_{noun}", colours()[colour].name.as_str());
         scene.add_object(
             &name,
             BodyKind::Fixed,
@@ -160,7 +160,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
             noun,
-            colour: Some(COLOURS[colour].0),
+            colour: Some(colours()[colour].name.as_str()),
             centre,
         });
     }
@@ -173,10 +173,10 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
     let mut gripper = Gripper::spawn(&mut scene, pose);
     if rng.random_bool(HELD_SHARE) {
         let (colour, noun) = new_label(&mut rng, &HELD_NOUNS, &used);
-        let (parts, _) = shape(noun, COLOURS[colour].1, &mut rng);
+        let (parts, _) = shape(noun, colours()[colour].rgb, &mut rng);
         let centre = pose.transform_point(Vec3::new(0.0, 0.0, FINGER_Z));
         scene.add_object(
-            &format!("held_{}_{noun}", COLOURS[colour].0),
+            &format!("held_{}_{noun}", colours()[colour].name.as_str()),
             BodyKind::Dynamic,
             Pose::new(pose.rotation, centre),
             &parts,
@@ -188,7 +188,7 @@ pub fn grounding_scene(seed: u64, camera_size: usize) -> Result<GroundingScene> 
         objects.push(GroundedObject {
             phrase: phrase(&mut rng, colour, noun),
             noun,
-            colour: Some(COLOURS[colour].0),
+            colour: Some(colours()[colour].name.as_str()),
             centre,
         });
     }

@@ -11,7 +11,7 @@
 
 use crate::camera::CameraRig;
 use crate::motion::Action;
-use crate::scene::{COLOURS, Rgb, Scene, TABLE_TOP};
+use crate::scene::{Rgb, Scene, TABLE_TOP, colours};
 use crate::tasks::Roles;
 use crate::texture::Texture;
 use crate::{Result, SimError};
@@ -193,10 +193,10 @@ pub struct Target<'a> {
 /// The colours the instruction names.
 fn named_colours(instruction: &str) -> Vec<Rgb> {
     let words: Vec<&str> = instruction.split_whitespace().collect();
-    COLOURS
+    colours()
         .iter()
-        .filter(|(name, _)| words.contains(name))
-        .map(|(_, c)| *c)
+        .filter(|c| words.contains(&c.name.as_str()))
+        .map(|c| c.rgb)
         .collect()
 }
 
@@ -241,7 +241,7 @@ fn unnamed_colour(rng: &mut ChaCha8Rng, instruction: &str) -> Rgb {
             d.sqrt() > 0.3
         })
     };
-    let palette: Vec<Rgb> = COLOURS.iter().map(|(_, c)| *c).filter(far).collect();
+    let palette: Vec<Rgb> = colours().iter().map(|c| c.rgb).filter(far).collect();
     palette.choose(rng).copied().unwrap_or([0.5, 0.5, 0.5])
 }
 

@@ -13,6 +13,7 @@ use rapier3d::prelude::{
     PhysicsWorld, PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder, RigidBodyHandle,
     SharedShape,
 };
+use std::sync::OnceLock;
 
 /// Height of the table's top surface (m), as in RLBench.
 pub const TABLE_TOP: f32 = 0.752;
@@ -22,28 +23,34 @@ pub const PHYSICS_DT: f32 = 0.01;
 /// An RGB colour in `[0, 1]`.
 pub type Rgb = [f32; 3];
 
-/// The named colours of RLBench's variations (a subset that stays distinct on camera).
-pub const COLOURS: [(&str, Rgb); 12] = [
-    ("red", [0.85, 0.1, 0.1]),
-    ("green", [0.1, 0.7, 0.15]),
-    ("blue", [0.1, 0.25, 0.9]),
-    ("yellow", [0.95, 0.85, 0.1]),
-    ("cyan", [0.1, 0.85, 0.85]),
-    ("magenta", [0.85, 0.1, 0.85]),
-    ("orange", [1.0, 0.5, 0.0]),
-    ("purple", [0.45, 0.1, 0.6]),
-    ("white", [0.95, 0.95, 0.95]),
-    ("black", [0.08, 0.08, 0.08]),
-    ("navy", [0.0, 0.0, 0.45]),
-    ("olive", [0.5, 0.5, 0.0]),
-];
+/// A named colour of RLBench's variations: the word instructions use, and its RGB.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct NamedColour {
+    pub name: String,
+    pub rgb: Rgb,
+}
 
-/// The colour called `name` in [`COLOURS`].
+/// The named colours of RLBench's variations (a subset that stays distinct on camera),
+/// as `colours.toml` lists them; tasks refer to a colour by its index here.
+pub fn colours() -> &'static [NamedColour] {
+    #[derive(serde::Deserialize)]
+    struct Table {
+        colour: Vec<NamedColour>,
+    }
+    static COLOURS: OnceLock<Vec<NamedColour>> = OnceLock::new();
+    COLOURS.get_or_init(|| {
+        let table: Table = toml::from_str(include_str!("colours.toml"))
+            .expect("colours.toml parses (tested by the_colour_table_parses)");
+        table.colour
+    })
+}
+
+/// The colour called `name` in [`colours`] (grey for a name it does not have).
 pub fn colour(name: &str) -> Rgb {
-    COLOURS
+    colours()
         .iter()
-        .find(|(n, _)| *n == name)
-        .map_or([0.5, 0.5, 0.5], |(_, c)| *c)
+        .find(|c| c.name == name)
+        .map_or([0.5, 0.5, 0.5], |c| c.rgb)
 }
 
 const TABLE_COLOUR: Rgb = [0.62, 0.48, 0.33];
@@ -482,5 +489,30 @@ impl Scene {
             }
         }
         top
+    }
+}
+
+#[cfg(test)]
+mod colour_tests {
+    use super::*;
+
+    #[test]
+    fn the_colour_table_parses() {
+        let table = colours();
+        assert_eq!(table.len(), 12);
+        let mut names: Vec<_> = table.iter().map(|c| c.name.as_str()).collect();
+        names.sort_unstable();
+        names.dedup();
+        assert_eq!(names.len(), 12, "names are distinct");
+        assert!(
+            table
+                .iter()
+                .flat_map(|c| c.rgb)
+                .all(|v| (0.0..=1.0).contains(&v))
+        );
+        // Read as the f32 literals they were: the scenes stay bit-identical.
+        assert_eq!(colour("red"), [0.85, 0.1, 0.1]);
+        assert_eq!(colour("navy"), [0.0, 0.0, 0.45]);
+        assert_eq!(colour("no such colour"), [0.5, 0.5, 0.5]);
     }
 }

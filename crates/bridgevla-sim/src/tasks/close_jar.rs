@@ -3,7 +3,7 @@
 
 use super::{TaskInstance, Variation, colours_with, pick, place, rests_at, spread_positions};
 use crate::Result;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{self, BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
@@ -19,14 +19,14 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     let mut jars = Vec::new();
     for (&colour, at) in colours.iter().zip(&spots) {
         jars.push(scene.add_object(
-            &format!("{}_jar", COLOURS[colour].0),
+            &format!("{}_jar", scene::colours()[colour].name),
             BodyKind::Dynamic,
             Pose::from_translation(at.with_z(TABLE_TOP + JAR_HALF)),
             &[Part::cylinder(
                 JAR_HALF,
                 RADIUS,
                 Vec3::ZERO,
-                COLOURS[colour].1,
+                scene::colours()[colour].rgb,
             )],
         ));
     }

@@ -6,7 +6,7 @@ use super::{TaskInstance, Variation, colours_with, pick, spread_positions, yaw};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{self, BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand_chacha::ChaCha8Rng;
@@ -32,7 +32,7 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
         parts.push(Part::cuboid(
             PEG_HALF,
             Vec3::new(0.0, y, 0.01 + PEG_HALF.z),
-            COLOURS[c].1,
+            scene::colours()[c].rgb,
         ));
     }
     let pegs_order: Vec<f32> = (0..3).map(|k| (k as f32 - 1.0) * 0.13).collect();
@@ -43,7 +43,7 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     let span = HOLE + BAR;
     let long = Vec3::new(BAR, HOLE + 2.0 * BAR, RING_HALF_HEIGHT);
     let wide = Vec3::new(HOLE, BAR, RING_HALF_HEIGHT);
-    let orange = COLOURS[6].1;
+    let orange = scene::colours()[6].rgb;
     let ring_parts = [
         Part::cuboid(long, Vec3::new(span, 0.0, 0.0), orange),
         Part::cuboid(long, Vec3::new(-span, 0.0, 0.0), orange),

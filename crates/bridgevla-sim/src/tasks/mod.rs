@@ -19,7 +19,7 @@ mod turn_tap;
 
 use crate::gripper::{Gripper, top_down};
 use crate::motion::Action;
-use crate::scene::{COLOURS, Scene};
+use crate::scene::{Scene, colours};
 use crate::{Result, SimError};
 use bridgevla_geom::Pose;
 use glam::Vec3;
@@ -123,12 +123,12 @@ impl Variation {
             })
     }
 
-    /// The index into [`COLOURS`] of the variation's colour word for `{key}`.
+    /// The index into [`colours`] of the variation's colour word for `{key}`.
     pub fn colour(&self, key: &str) -> Result<usize> {
         let word = self.word(key)?;
-        COLOURS
+        colours()
             .iter()
-            .position(|(name, _)| *name == word)
+            .position(|c| c.name == word)
             .ok_or_else(|| SimError::Task(format!("{}: {word:?} is not a colour", self.info.name)))
     }
 }
@@ -317,9 +317,9 @@ pub fn by_name(name: &str) -> Result<&'static Task> {
     })
 }
 
-/// `n` distinct colour indices into [`COLOURS`], the first being `first`.
+/// `n` distinct colour indices into [`colours`], the first being `first`.
 pub(crate) fn colours_with(first: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    let mut rest: Vec<usize> = (0..COLOURS.len()).filter(|&c| c != first).collect();
+    let mut rest: Vec<usize> = (0..colours().len()).filter(|&c| c != first).collect();
     rest.shuffle(rng);
     std::iter::once(first)
         .chain(rest.into_iter().take(n - 1))

@@ -7,7 +7,7 @@ use super::{
     yaw,
 };
 use crate::Result;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand_chacha::ChaCha8Rng;
@@ -41,14 +41,14 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
         if is_plate {
             let pose = Pose::from_translation(at.with_z(TABLE_TOP + PLATE_HALF));
             scene.add_object(
-                &format!("{}_plate", COLOURS[colour].0),
+                &format!("{}_plate", colours()[colour].name.as_str()),
                 BodyKind::Fixed,
                 pose,
                 &[Part::cylinder(
                     PLATE_HALF,
                     PLATE_RADIUS,
                     Vec3::ZERO,
-                    COLOURS[colour].1,
+                    colours()[colour].rgb,
                 )],
             );
             if i == 2 {
@@ -58,13 +58,13 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
             let a = yaw(rng, std::f32::consts::FRAC_PI_4);
             let pose = Pose::new(Quat::from_rotation_z(a), at.with_z(TABLE_TOP + BLOCK));
             let index = scene.add_object(
-                &format!("{}_block", COLOURS[colour].0),
+                &format!("{}_block", colours()[colour].name.as_str()),
                 BodyKind::Dynamic,
                 pose,
                 &[Part::cuboid(
                     Vec3::splat(BLOCK),
                     Vec3::ZERO,
-                    COLOURS[colour].1,
+                    colours()[colour].rgb,
                 )],
             );
             if i == 0 {

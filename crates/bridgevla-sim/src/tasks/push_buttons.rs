@@ -6,7 +6,7 @@ use super::{SuccessCheck, TaskInstance, Variation, colours_with, spread_position
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{self, BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
@@ -87,7 +87,7 @@ impl Button {
     /// A cap on a sprung prismatic joint in a fixed housing, at `at` on the table.
     fn add(scene: &mut Scene, colour: usize, at: Vec3) -> Self {
         let housing = scene.add_object(
-            &format!("{}_button_housing", COLOURS[colour].0),
+            &format!("{}_button_housing", scene::colours()[colour].name),
             BodyKind::Fixed,
             Pose::from_translation(at.with_z(TABLE_TOP + HOUSING_HALF)),
             &[Part::cuboid(
@@ -98,14 +98,14 @@ impl Button {
         );
         let rest = TABLE_TOP + 2.0 * HOUSING_HALF + CAP_HALF + 0.001;
         let cap = scene.add_object(
-            &format!("{}_button", COLOURS[colour].0),
+            &format!("{}_button", scene::colours()[colour].name),
             BodyKind::Dynamic,
             Pose::from_translation(at.with_z(rest)),
             &[Part::cylinder(
                 CAP_HALF,
                 CAP_RADIUS,
                 Vec3::ZERO,
-                COLOURS[colour].1,
+                scene::colours()[colour].rgb,
             )],
         );
         scene.slide(

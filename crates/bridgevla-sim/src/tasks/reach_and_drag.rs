@@ -5,7 +5,7 @@ use super::{TaskInstance, Variation, pick};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand::Rng;
@@ -37,10 +37,10 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
         );
         let colour = TARGETS[k];
         scene.add_object(
-            &format!("{}_target", COLOURS[colour].0),
+            &format!("{}_target", colours()[colour].name),
             BodyKind::Fixed,
             Pose::from_translation(at),
-            &[Part::marker(TARGET, Vec3::ZERO, COLOURS[colour].1)],
+            &[Part::marker(TARGET, Vec3::ZERO, colours()[colour].rgb)],
         );
         if k == v.index {
             goal = at;

@@ -6,7 +6,7 @@ use super::{TaskInstance, Variation};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand::Rng;
@@ -31,10 +31,10 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
         let at = block_at + Vec3::new(a.cos(), a.sin(), 0.0) * rng.random_range(0.16..0.2);
         let pose = Pose::from_translation(at.with_z(TABLE_TOP + 0.0005));
         scene.add_object(
-            &format!("{}_target", COLOURS[colour].0),
+            &format!("{}_target", colours()[colour].name),
             BodyKind::Fixed,
             pose,
-            &[Part::marker(TARGET, Vec3::ZERO, COLOURS[colour].1)],
+            &[Part::marker(TARGET, Vec3::ZERO, colours()[colour].rgb)],
         );
         if k == v.index {
             goal = at;

@@ -5,7 +5,7 @@ use super::{
     TaskInstance, Variation, block_yaw, colours_with, pick, place, rests_at, spread_positions, yaw,
 };
 use crate::Result;
-use crate::scene::{BodyKind, COLOURS, Part, Scene, TABLE_TOP};
+use crate::scene::{self, BodyKind, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand_chacha::ChaCha8Rng;
@@ -33,13 +33,13 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
             at.with_z(TABLE_TOP + BLOCK),
         );
         indices.push(scene.add_object(
-            &format!("{}_block", COLOURS[*colour].0),
+            &format!("{}_block", scene::colours()[*colour].name),
             BodyKind::Dynamic,
             pose,
             &[Part::cuboid(
                 Vec3::splat(BLOCK),
                 Vec3::ZERO,
-                COLOURS[*colour].1,
+                scene::colours()[*colour].rgb,
             )],
         ));
     }
