@@ -197,9 +197,12 @@ mod tests {
         assert_eq!(ft.init.as_deref(), Some(Path::new("/r/stage1")));
         assert_eq!((ft.steps, ft.demos, ft.seed), (3000, Some(10), 2));
         assert_eq!(
-            (ft.grounding_every, ft.gripper_state_prompt),
-            (Some(4), Some(true))
+            (ft.grounding_every, ft.gripper_state_prompt, ft.step_prompt),
+            (Some(4), Some(true), None)
         );
+        let quick = recipe("quickstart").unwrap();
+        let (_, ft) = quick.configs(Path::new("/r"), 0, Precision::F32);
+        assert_eq!(ft.step_prompt, Some(true));
         assert_eq!(ft.data, Path::new("/r/demos"));
         let mut scratch = six.clone();
         scratch.stage1 = None;

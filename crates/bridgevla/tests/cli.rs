@@ -994,7 +994,7 @@ fn recipes_are_listed_and_a_folder_keeps_to_its_recipe() {
         .arg(dir.path())
         .fails();
     assert!(
-        err.contains("holds recipe six-task v1 at seed 0, not quickstart v1"),
+        err.contains("holds recipe six-task v1 at seed 0, not quickstart v2"),
         "{err}"
     );
     assert!(!dir.path().join("demos").exists());
