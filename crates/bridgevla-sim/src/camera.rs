@@ -59,6 +59,12 @@ pub struct CameraRig {
     pub size: usize,
     mounts: Vec<(&'static str, Mount, f32)>,
     pub lighting: Lighting,
+    /// How far the table, and everything on it, stands above its usual height relative
+    /// to the robot and its cameras (m; the `height` perturbation). The robot's base
+    /// frame, in which cameras, observations and actions are given, is then the world
+    /// frame moved down by this much: the fixed cameras render from that far lower, and
+    /// every pose the rig reports is in the base frame.
+    pub table_lift: f32,
 }
 
 impl CameraRig {
@@ -99,7 +105,31 @@ impl CameraRig {
                 ("wrist", Mount::Wrist(wrist), 70.0),
             ],
             lighting: Lighting::default(),
+            table_lift: 0.0,
         })
+    }
+
+    /// The robot's base frame from the world frame: world points are `table_lift` higher
+    /// in it.
+    pub fn base_from_world(&self) -> Pose {
+        Pose::from_translation(Vec3::Z * self.table_lift)
+    }
+
+    /// A world-frame pose in the robot's base frame (unchanged, to the bit, without a
+    /// lift).
+    pub fn to_base(&self, world: &Pose) -> Pose {
+        if self.table_lift == 0.0 {
+            return *world;
+        }
+        self.base_from_world().compose(world)
+    }
+
+    /// A base-frame pose in the world frame.
+    pub fn to_world(&self, base: &Pose) -> Pose {
+        if self.table_lift == 0.0 {
+            return *base;
+        }
+        self.base_from_world().inverse().compose(base)
     }
 
     /// Moves every fixed camera by `offset(name)`, a pose composed onto its own
@@ -116,13 +146,14 @@ impl CameraRig {
         }
     }
 
-    /// The calibrated cameras for the gripper at `gripper_pose`.
+    /// The calibrated cameras for the gripper at `gripper_pose`, world frame (fixed
+    /// cameras stand on the robot's base frame).
     pub fn cameras(&self, gripper_pose: &Pose) -> Vec<Camera> {
         self.mounts
             .iter()
             .map(|(_, mount, fov)| {
                 let extrinsics = match mount {
-                    Mount::World(p) => *p,
+                    Mount::World(p) => self.to_world(p),
                     Mount::Wrist(p) => gripper_pose.compose(p),
                 };
                 Camera {
@@ -137,7 +168,8 @@ impl CameraRig {
             .collect()
     }
 
-    /// Renders every camera: RGB, metric depth along the optical axis and object masks.
+    /// Renders every camera, the gripper at world pose `gripper_pose`: RGB, metric depth
+    /// along the optical axis and object masks, each camera's pose in the base frame.
     ///
     /// Each collider is ray cast only over the pixels its bounding box covers on
     /// screen, nearest boxes first, skipping pixels that already hold something nearer
@@ -214,7 +246,9 @@ impl CameraRig {
                 let rays = pixel_rays(&camera);
                 let mut hits = Hits::none(camera.width * camera.height);
                 cast(&camera, &rays, &mut hits);
-                self.shade(scene, camera, &rays, &hits)
+                let mut frame = self.shade(scene, camera, &rays, &hits);
+                frame.camera.extrinsics = self.to_base(&frame.camera.extrinsics);
+                frame
             })
             .collect()
     }

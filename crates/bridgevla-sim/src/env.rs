@@ -52,6 +52,8 @@ pub struct Env {
     pub variation: usize,
     pub seed: u64,
     instance: TaskInstance,
+    /// The expert's actions in the robot's base frame.
+    expert: Vec<Action>,
     rig: CameraRig,
     actions_taken: usize,
     success: bool,
@@ -92,7 +94,13 @@ impl Env {
             let mut stream = ChaCha8Rng::seed_from_u64(seed ^ PERTURBATION_STREAM);
             perturb::apply(perturbation, &mut target, &mut stream)?;
         }
-        let gripper = Gripper::spawn(&mut scene, home_pose());
+        // The robot's home is in its base frame.
+        let gripper = Gripper::spawn(&mut scene, rig.to_world(&home_pose()));
+        let expert = instance
+            .expert
+            .iter()
+            .map(|a| Action::new(rig.to_base(&a.pose), a.gripper_open, a.ignore_collisions))
+            .collect();
         scene.settle(SETTLE_STEPS);
         let mut env = Self {
             scene,
@@ -101,6 +109,7 @@ impl Env {
             variation,
             seed,
             instance,
+            expert,
             rig,
             actions_taken: 0,
             success: false,
@@ -119,9 +128,14 @@ impl Env {
         self.task.instructions(self.variation)
     }
 
-    /// The scripted expert's keyframe actions for this episode.
+    /// The scripted expert's keyframe actions for this episode (base frame).
     pub fn expert_actions(&self) -> &[Action] {
-        &self.instance.expert
+        &self.expert
+    }
+
+    /// The gripper's pose in the robot's base frame.
+    pub fn gripper_pose(&self) -> Pose {
+        self.rig.to_base(&self.gripper.pose(&self.scene))
     }
 
     pub fn success(&self) -> bool {
@@ -136,12 +150,12 @@ impl Env {
         &self.rig
     }
 
-    /// The current observation (all cameras rendered).
+    /// The current observation (all cameras rendered), in the robot's base frame.
     pub fn observe(&self) -> Observation {
         let pose = self.gripper.pose(&self.scene);
         Observation {
             cameras: self.rig.render(&self.scene, &pose),
-            gripper_pose: pose,
+            gripper_pose: self.rig.to_base(&pose),
             gripper_open: self.gripper.open,
         }
     }
@@ -150,8 +164,9 @@ impl Env {
         self.success || self.failure.is_some() || self.actions_taken >= MAX_ACTIONS
     }
 
-    /// Carries out one keyframe action, calling `on_frame` at every recorded frame.
-    /// Success is checked at every frame and latches, as RLBench checks it every step.
+    /// Carries out one keyframe action (base frame), calling `on_frame` at every
+    /// recorded frame. Success is checked at every frame and latches, as RLBench checks
+    /// it every step.
     pub fn step_with(
         &mut self,
         action: &Action,
@@ -161,10 +176,14 @@ impl Env {
             self.actions_taken += 1;
             let instance = &self.instance;
             let mut success = false;
+            let world = Action {
+                pose: self.rig.to_world(&action.pose),
+                ..*action
+            };
             let result = execute(
                 &mut self.scene,
                 &mut self.gripper,
-                action,
+                &world,
                 &mut |s, g, info| {
                     success |= (instance.success)(s, g);
                     on_frame(s, g, info);
@@ -192,11 +211,11 @@ impl Env {
     }
 }
 
-/// One recorded frame: the gripper's state and every camera.
+/// One recorded frame: the gripper's state and every camera (base frame).
 fn record_frame(rig: &CameraRig, scene: &Scene, gripper: &Gripper, info: FrameInfo) -> Frame {
     let pose = gripper.pose(scene);
     Frame {
-        gripper_pose: pose,
+        gripper_pose: rig.to_base(&pose),
         gripper_open: gripper.open,
         joint_velocities: info.twist.to_vec(),
         ignore_collisions: info.ignore_collisions,

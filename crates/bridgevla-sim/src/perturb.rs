@@ -36,11 +36,12 @@ pub enum Factor {
     CameraPose,
     ObjectFriction,
     ObjectMass,
+    Height,
 }
 
 impl Factor {
-    /// Every factor, in COLOSSEUM's order.
-    pub const ALL: [Factor; 12] = [
+    /// Every factor, in COLOSSEUM's order, then the real-robot paper's height.
+    pub const ALL: [Factor; 13] = [
         Self::ManipObjColor,
         Self::ManipObjTexture,
         Self::RecvObjColor,
@@ -53,6 +54,7 @@ impl Factor {
         Self::CameraPose,
         Self::ObjectFriction,
         Self::ObjectMass,
+        Self::Height,
     ];
 
     /// COLOSSEUM's name.
@@ -70,6 +72,7 @@ impl Factor {
             Self::CameraPose => "camera_pose",
             Self::ObjectFriction => "object_friction",
             Self::ObjectMass => "object_mass",
+            Self::Height => "height",
         }
     }
 
@@ -98,6 +101,9 @@ impl Factor {
             }
             Self::ObjectFriction => "the friction of every movable object, x0.75-1.0",
             Self::ObjectMass => "the density (so the mass) of every movable object, x0.75-1.25",
+            Self::Height => {
+                "the table and everything on it 3-10 cm higher relative to the robot and its cameras (the real-robot paper's raised platform)"
+            }
         }
     }
 
@@ -314,6 +320,7 @@ fn apply_one(factor: Factor, t: &mut Target, rng: &mut ChaCha8Rng) -> Result<()>
             let scale = rng.random_range(0.75..=1.25);
             for_each_movable_collider(t.scene, |c| c.set_density(c.density() * scale));
         }
+        Factor::Height => t.rig.table_lift = rng.random_range(0.03..=0.10),
     }
     Ok(())
 }
@@ -554,6 +561,38 @@ mod tests {
                 assert_ne!(rgb(&env), rgb(&plain), "{factor} changed nothing on camera");
             }
         }
+    }
+
+    /// `height` raises the task relative to the robot: the robot starts where it always
+    /// does in its own frame, and the expert's poses and what the cameras see are higher
+    /// by the lift there.
+    #[test]
+    fn height_raises_the_task_in_the_robots_frame() {
+        let task = "push_buttons";
+        let plain = Env::new(task, 0, 2, CAMERA).unwrap();
+        let high = perturbed(task, Factor::Height, 2).unwrap();
+        let lift = high.camera_rig().table_lift;
+        assert!((0.03..=0.10).contains(&lift), "{lift}");
+        let home = |env: &Env| env.observe().gripper_pose.translation;
+        assert!(home(&high).abs_diff_eq(home(&plain), 1e-5));
+        for (a, b) in high.expert_actions().iter().zip(plain.expert_actions()) {
+            let rise = a.pose.translation - b.pose.translation;
+            assert!(rise.abs_diff_eq(Vec3::Z * lift, 1e-5), "{rise}");
+        }
+        let median_z = |env: &Env| {
+            let cloud = bridgevla_data::fused_cloud(&env.observe().cameras).unwrap();
+            let mut z: Vec<f32> = (cloud.points().iter())
+                .filter(|p| (0.05..0.45).contains(&p.x) && p.y.abs() < 0.2)
+                .map(|p| p.z)
+                .collect();
+            z.sort_by(f32::total_cmp);
+            z[z.len() / 2]
+        };
+        let rise = median_z(&high) - median_z(&plain);
+        assert!(
+            (rise - lift).abs() < 0.01,
+            "the cloud rose {rise} m, the table {lift} m"
+        );
     }
 
     #[test]

@@ -216,7 +216,7 @@ pub fn run_episode(
                 Some(a) => *a,
                 None => break,
             },
-            Agent::Noop => Action::new(env.gripper.pose(&env.scene), env.gripper.open, false),
+            Agent::Noop => Action::new(env.gripper_pose(), env.gripper.open, false),
             Agent::Random => bridgevla_sim::motion::random_action(&mut rng),
         };
         steps.push(StepRecord::new(&action, expert.get(k)));
