@@ -206,7 +206,7 @@ impl Task {
 }
 
 /// Every task, in the catalog's order: the benchmark's, then the held-out ones.
-static TASKS: [Task; 19] = [
+static TASKS: [Task; 20] = [
     Task {
         name: "open_drawer",
         build: open_drawer::build,
@@ -278,6 +278,10 @@ static TASKS: [Task; 19] = [
     Task {
         name: "close_drawer",
         build: close_drawer::build,
+    },
+    Task {
+        name: "turn_tap_clockwise",
+        build: turn_tap::build_clockwise,
     },
     Task {
         name: "push_buttons_in_order",
@@ -566,8 +570,25 @@ mod tests {
         insert_onto_square_peg_new_colour,
         place_block_in_plate_new_pair,
         close_drawer,
+        turn_tap_clockwise,
         push_buttons_in_order,
     );
+
+    /// The held-out motion is the opposite one: the trained turn, done on the same
+    /// scene, fails the clockwise task.
+    #[test]
+    fn turning_the_tap_the_trained_way_fails_the_clockwise_task() {
+        for seed in 0..3 {
+            let trained = Env::new("turn_tap", 1, seed, CAMERA).unwrap();
+            let mut held_out = Env::new("turn_tap_clockwise", 1, seed, CAMERA).unwrap();
+            for action in trained.expert_actions() {
+                if held_out.step(action).done {
+                    break;
+                }
+            }
+            assert!(!held_out.success(), "seed {seed}");
+        }
+    }
 
     #[test]
     fn gembench_levels_hold_the_held_out_tasks_of_the_trained_ones() {
@@ -575,12 +596,16 @@ mod tests {
         let trained = [
             by_name("push_buttons").unwrap(),
             by_name("open_drawer").unwrap(),
+            by_name("turn_tap").unwrap(),
         ];
         let names = |level: &[&Task]| level.iter().map(|t| t.name()).collect::<Vec<_>>();
         let levels = gembench(&trained);
-        assert_eq!(names(&levels[0]), ["push_buttons", "open_drawer"]);
+        assert_eq!(
+            names(&levels[0]),
+            ["push_buttons", "open_drawer", "turn_tap"]
+        );
         assert_eq!(names(&levels[1]), ["push_buttons_new_colour"]);
-        assert_eq!(names(&levels[2]), ["close_drawer"]);
+        assert_eq!(names(&levels[2]), ["close_drawer", "turn_tap_clockwise"]);
         assert_eq!(names(&levels[3]), ["push_buttons_in_order"]);
         let every = gembench(&all());
         assert_eq!(every.iter().map(Vec::len).sum::<usize>(), TASKS.len());

@@ -1,6 +1,7 @@
 //! turn_tap (RLBench): turn the left or the right handle of a tap by a quarter turn.
 //! Each handle is a bar on a revolute joint about the vertical; success is an
-//! anticlockwise turn of 60 to 120 degrees.
+//! anticlockwise turn of 60 to 120 degrees. GemBench-style level 3 holds out the
+//! opposite motion: the same taps turned clockwise.
 
 use super::{TaskInstance, Variation};
 use crate::Result;
@@ -16,8 +17,28 @@ const SIDES: [&str; 2] = ["left", "right"];
 const POST_HALF: f32 = 0.05;
 const BAR_HALF: Vec3 = Vec3::new(0.045, 0.01, 0.012);
 
-/// Builds one episode of the task's variation `v`.
+/// Builds one episode of the task's variation `v`: an anticlockwise quarter turn.
 pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
+    build_turning(scene, v, rng, 1.0)
+}
+
+/// The same taps, turned clockwise (the held-out motion).
+pub fn build_clockwise(
+    scene: &mut Scene,
+    v: &Variation,
+    rng: &mut ChaCha8Rng,
+) -> Result<TaskInstance> {
+    build_turning(scene, v, rng, -1.0)
+}
+
+/// One episode whose handle must turn a quarter turn in `direction` (+1 anticlockwise
+/// seen from above, -1 clockwise).
+fn build_turning(
+    scene: &mut Scene,
+    v: &Variation,
+    rng: &mut ChaCha8Rng,
+    direction: f32,
+) -> Result<TaskInstance> {
     let centre = Vec3::new(rng.random_range(0.2..0.4), rng.random_range(-0.2..0.2), 0.0);
     let base_yaw = rng.random_range(-0.5..0.5f32);
     let metal = [0.7, 0.72, 0.75];
@@ -69,7 +90,7 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     let at = scene.pose(handle).translation;
     // Fingers close across the bar's width (its local y).
     let grip_yaw = base_yaw;
-    let turn = std::f32::consts::FRAC_PI_2;
+    let turn = direction * std::f32::consts::FRAC_PI_2;
     let expert = vec![
         Action::new(top_down(at + Vec3::Z * 0.1, grip_yaw), true, false),
         Action::new(top_down(at, grip_yaw), false, false),
@@ -78,11 +99,11 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
     let rest = scene.pose(handle).rotation;
     Ok(TaskInstance {
         expert,
-        // Turned anticlockwise (seen from above) by 60 to 120 degrees.
+        // Turned in `direction` (seen from above) by 60 to 120 degrees.
         success: Box::new(move |scene, _| {
             let (axis, angle) = (rest.inverse() * scene.pose(handle).rotation).to_axis_angle();
             let signed = if axis.z < 0.0 { -angle } else { angle };
-            (60f32.to_radians()..120f32.to_radians()).contains(&signed)
+            (60f32.to_radians()..120f32.to_radians()).contains(&(direction * signed))
         }),
     })
 }
