@@ -206,7 +206,7 @@ impl Task {
 }
 
 /// Every task, in the catalog's order: the benchmark's, then the held-out ones.
-static TASKS: [Task; 20] = [
+static TASKS: [Task; 21] = [
     Task {
         name: "open_drawer",
         build: open_drawer::build,
@@ -286,6 +286,10 @@ static TASKS: [Task; 20] = [
     Task {
         name: "push_buttons_in_order",
         build: push_buttons::build_in_order,
+    },
+    Task {
+        name: "stack_three_blocks",
+        build: stack_blocks::build_three,
     },
 ];
 
@@ -572,6 +576,7 @@ mod tests {
         close_drawer,
         turn_tap_clockwise,
         push_buttons_in_order,
+        stack_three_blocks,
     );
 
     /// The held-out motion is the opposite one: the trained turn, done on the same
