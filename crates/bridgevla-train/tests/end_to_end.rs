@@ -4,9 +4,9 @@ use bridgevla_geom::Bounds;
 use bridgevla_model::BridgeVla;
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::{GenSettings, generate};
-use bridgevla_sim::task_by_name;
+use bridgevla_sim::{Task, task_by_name};
 use bridgevla_train::Policy;
-use bridgevla_train::eval::{Agent, Protocol, evaluate};
+use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::optim::learning_rate;
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{
@@ -40,6 +40,12 @@ fn small_cameras() -> GenSettings {
         image_size: 32,
         perturbation: Default::default(),
     }
+}
+
+/// One 32-pixel episode of each task, acted on by `policy`.
+fn one_episode_each(policy: &Policy, tasks: &[&'static Task]) -> EvalReport {
+    let protocol = Protocol::new(1, 1, 32);
+    evaluate(&Agent::Model(policy), tasks, &protocol, None, &|| {}).unwrap()
 }
 
 /// A stage-1 run of the tiny preset for `steps` steps, checkpointed and measured (on 2
@@ -228,14 +234,7 @@ fn regression_ablation_trains_and_acts() {
         policy.model.config().bridgevla.translation,
         TranslationHead::Regression
     );
-    let report = evaluate(
-        &Agent::Model(&policy),
-        &list,
-        &Protocol::new(1, 1, 32),
-        None,
-        &|| {},
-    )
-    .unwrap();
+    let report = one_episode_each(&policy, &list);
     assert_eq!(report.tasks["push_buttons"].episodes, 1);
     for dir in [pre, data, run] {
         std::fs::remove_dir_all(dir).ok();
@@ -316,14 +315,7 @@ fn grounding_pretraining_then_fine_tuning_from_it() {
     assert!(policy.model.config().bridgevla.step_prompt);
     // The benchmark counts its actions for such a policy.
     let tasks = [task_by_name(&stage2.tasks[0]).unwrap()];
-    let report = evaluate(
-        &Agent::Model(&policy),
-        &tasks,
-        &Protocol::new(1, 1, 32),
-        None,
-        &|| {},
-    );
-    assert_eq!(report.unwrap().episodes.len(), 1);
+    assert_eq!(one_episode_each(&policy, &tasks).episodes.len(), 1);
     stage2.schedule_steps = Some(3);
     let short = train(
         &run_tmp.path().join("short-schedule"),
