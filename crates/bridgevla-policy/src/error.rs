@@ -13,4 +13,10 @@ pub enum PolicyError {
     /// An observation the policy cannot act on.
     #[error("{0}")]
     Observation(String),
+    /// Nothing of the observation lies inside the workspace the policy was trained on.
+    #[error("the observation has no point inside the workspace")]
+    EmptyWorkspace,
+    /// The policy's prompt carries the step, and the request does not say it.
+    #[error("{0}")]
+    NeedsActionsTaken(String),
 }

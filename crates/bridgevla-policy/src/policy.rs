@@ -107,9 +107,7 @@ impl Policy {
         let bounds = &self.preparer.bounds;
         cloud.crop(bounds);
         if cloud.is_empty() {
-            return Err(PolicyError::Observation(
-                "the observation has no point inside the workspace".into(),
-            ));
+            return Err(PolicyError::EmptyWorkspace);
         }
         Ok(cloud.to_cube(bounds))
     }

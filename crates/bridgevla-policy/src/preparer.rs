@@ -51,7 +51,7 @@ impl Preparer {
     /// The tokens of `instruction` for an observation in robot state `state`.
     pub fn prompt(&self, instruction: &str, state: RobotState) -> Result<Vec<u32>> {
         let text = prompt_text(&self.prompt_config, instruction, state)
-            .map_err(crate::PolicyError::Observation)?;
+            .map_err(crate::PolicyError::NeedsActionsTaken)?;
         Ok(self.tokenizer.encode(&text)?)
     }
 
@@ -106,5 +106,6 @@ mod tests {
         };
         let err = with_step.prompt("close the jar", unknown).unwrap_err();
         assert!(err.to_string().contains("step_prompt"), "{err}");
+        assert!(matches!(err, crate::PolicyError::NeedsActionsTaken(_)));
     }
 }

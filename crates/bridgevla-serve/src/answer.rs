@@ -30,10 +30,8 @@ pub fn answer(policy: &Policy, frame: &[u8], max_bytes: usize, queue_ms: f64) ->
 /// The wire's name for a policy's error.
 pub fn policy_error(e: PolicyError) -> WireError {
     match e {
-        PolicyError::Observation(m) if m.contains("no point inside the workspace") => {
-            WireError::new(ErrorKind::EmptyCloud, m)
-        }
-        PolicyError::Observation(m) if m.contains("step_prompt") => {
+        e @ PolicyError::EmptyWorkspace => WireError::new(ErrorKind::EmptyCloud, e.to_string()),
+        PolicyError::NeedsActionsTaken(m) => {
             WireError::new(ErrorKind::MissingKey, format!("no \"actions_taken\": {m}"))
         }
         other => WireError::new(ErrorKind::Policy, other.to_string()),

@@ -11,7 +11,10 @@ use rmpv::Value;
 const LIMIT: usize = 8 << 20;
 
 fn policy() -> Policy {
-    let config = preset::preset("tiny").unwrap();
+    policy_of(preset::preset("tiny").unwrap())
+}
+
+fn policy_of(config: bridgevla_model::PaliGemmaConfig) -> Policy {
     let (model, _) = BridgeVla::random(&config, 0, &Device::Cpu, false).unwrap();
     let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
     Policy::new(model, tokenizer, &Device::Cpu).unwrap()
@@ -132,26 +135,42 @@ fn replace(message: &Value, key: &str, value: Value) -> Value {
     Value::Map(map)
 }
 
-/// A policy trained with the step in its prompt needs the action count (which the
-/// preparer's test shows changing the prompt).
+/// A policy trained with the step in its prompt needs the action count, and acts on the
+/// count it is sent: the reply's heatmaps are the local policy's at that count.
 #[test]
 fn a_step_prompt_policy_asks_for_actions_taken() {
-    let mut policy = policy();
-    policy.model.set_step_prompt(true);
-    policy.preparer.prompt_config.step_prompt = true;
+    let mut config = preset::preset("tiny").unwrap();
+    config.bridgevla.step_prompt = true;
+    let policy = policy_of(config);
     let missing = decode(&answer(&policy, &bytes(&cloud_message(vec![])), LIMIT, 0.0));
     let (kind, message) = error_kind(&missing).expect("an error");
     assert_eq!(kind, "missing_key");
     assert!(message.contains("actions_taken"), "{message}");
-    let at = |n: i64| {
-        let frame = bytes(&cloud_message(vec![(
-            Value::from("actions_taken"),
-            Value::from(n),
-        )]));
-        action(&decode(&answer(&policy, &frame, LIMIT, 0.0)))
+    let served = |n: i64| {
+        let extra = vec![
+            (Value::from("actions_taken"), Value::from(n)),
+            (Value::from("return_heatmaps"), Value::Boolean(true)),
+        ];
+        let reply = decode(&answer(&policy, &bytes(&cloud_message(extra)), LIMIT, 0.0));
+        let map = reply.as_map().expect("a reply");
+        let maps = codec::get(map, "heatmaps").expect("heatmaps");
+        codec::decode_array(maps, "heatmaps", 1 << 20)
+            .unwrap()
+            .to_f32("heatmaps")
+            .unwrap()
     };
-    assert_eq!(at(0), at(0));
-    assert_eq!(at(3).len(), 9);
+    let local = |n: usize| {
+        let state = bridgevla_policy::RobotState::at(true, n);
+        let cloud = example::tabletop(0.02);
+        let p = policy
+            .act_on_cloud(cloud, "push the red button", state)
+            .unwrap();
+        let maps = p.heatmaps.iter().flatten();
+        maps.flat_map(|m| m.values().to_vec()).collect::<Vec<f32>>()
+    };
+    assert_eq!(served(0), local(0));
+    assert_eq!(served(3), local(3));
+    assert_ne!(local(0), local(3), "the count changes what the policy sees");
 }
 
 #[test]
