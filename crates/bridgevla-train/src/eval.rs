@@ -58,7 +58,8 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
     pub mean: f64,
-    /// Every episode, in task, seed, episode order (written apart, by `eval --log`).
+    /// Every episode, in task, seed, episode order (`eval --json F` writes them to
+    /// `F_episodes.jsonl`).
     #[serde(skip)]
     pub episodes: Vec<EpisodeRecord>,
 }
@@ -81,12 +82,19 @@ pub struct EpisodeRecord {
 pub struct StepRecord {
     /// `[x, y, z, qx, qy, qz, qw, gripper_open, ignore_collisions]`.
     pub action: [f32; 9],
-    /// The expert's keyframe of this index, if its plan has one.
-    pub expert: Option<[f32; 9]>,
+    /// The expert's keyframe of this index and how far the action is from it, if the
+    /// expert's plan has that many keyframes.
+    pub expert: Option<ExpertStep>,
+}
+
+/// The expert's keyframe beside an action.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ExpertStep {
+    pub action: [f32; 9],
     /// Distance from the expert's position, metres.
-    pub position_error_m: Option<f64>,
+    pub position_error_m: f64,
     /// Angle from the expert's orientation, degrees.
-    pub rotation_error_deg: Option<f64>,
+    pub rotation_error_deg: f64,
 }
 
 /// How far a step may be from the expert's before it counts as departing from the plan.
@@ -98,15 +106,25 @@ impl EpisodeRecord {
     /// keyframe of its index, or with the other gripper state (`None`: none did, or the
     /// episode ran past the expert's plan first).
     pub fn departure(&self) -> Option<usize> {
-        self.steps.iter().position(|s| match s.expert {
-            None => false,
-            Some(e) => {
-                s.position_error_m.is_some_and(|d| d > DEPARTURE_M)
-                    || s.rotation_error_deg.is_some_and(|a| a > DEPARTURE_DEG)
-                    || (s.action[7] > 0.5) != (e[7] > 0.5)
-            }
+        self.steps.iter().position(|s| {
+            s.expert.as_ref().is_some_and(|e| {
+                e.position_error_m > DEPARTURE_M
+                    || e.rotation_error_deg > DEPARTURE_DEG
+                    || s.action[7] != e.action[7]
+            })
         })
     }
+}
+
+/// Per task, the failed episodes counted by the step at which they first left the
+/// expert's plan (`None`: they never did), steps in order.
+pub fn departures(episodes: &[EpisodeRecord]) -> BTreeMap<&str, BTreeMap<Option<usize>, usize>> {
+    let mut by_task: BTreeMap<&str, BTreeMap<Option<usize>, usize>> = BTreeMap::new();
+    for record in episodes.iter().filter(|r| !r.success) {
+        let counts = by_task.entry(record.task.as_str()).or_default();
+        *counts.entry(record.departure()).or_default() += 1;
+    }
+    by_task
 }
 
 /// Writes one JSON line per episode.
@@ -116,16 +134,17 @@ pub fn write_episodes(path: &Path, episodes: &[EpisodeRecord]) -> Result<()> {
 
 impl StepRecord {
     fn new(action: &Action, expert: Option<&Action>) -> Self {
-        let position = |e: &Action| f64::from(action.pose.translation.distance(e.pose.translation));
-        let rotation = |e: &Action| {
+        let beside = |e: &Action| {
             let [a, b] = [action.pose.rotation, e.pose.rotation].map(|q| q.as_dquat());
-            bridgevla_geom::rotation::angle_between(a, b).to_degrees()
+            ExpertStep {
+                action: e.to_vector(),
+                position_error_m: f64::from(action.pose.translation.distance(e.pose.translation)),
+                rotation_error_deg: bridgevla_geom::rotation::angle_between(a, b).to_degrees(),
+            }
         };
         Self {
             action: action.to_vector(),
-            expert: expert.map(Action::to_vector),
-            position_error_m: expert.map(position),
-            rotation_error_deg: expert.map(rotation),
+            expert: expert.map(beside),
         }
     }
 }
@@ -359,18 +378,21 @@ mod tests {
         for record in &expert {
             assert!(record.success);
             assert_eq!(record.departure(), None);
-            assert!(record.steps.iter().all(|s| s.position_error_m == Some(0.0)));
+            let mut errors = record.steps.iter().map(|s| s.expert.as_ref());
+            assert!(errors.all(|e| e.is_some_and(|e| e.position_error_m == 0.0)));
             assert!(!record.instruction.is_empty());
         }
         for record in episodes_of(&Agent::Noop) {
             assert!(!record.success);
             assert_eq!(record.departure(), Some(0));
             assert_eq!(record.steps.len(), MAX_ACTIONS);
-            assert!(
-                record.steps[0]
-                    .position_error_m
-                    .is_some_and(|d| d > DEPARTURE_M)
-            );
+            let first = record.steps[0].expert.as_ref().map(|e| e.position_error_m);
+            assert!(first.is_some_and(|d| d > DEPARTURE_M));
         }
+        // Counted per task by that step, the successes left out.
+        let noop = episodes_of(&Agent::Noop);
+        let counts = departures(&noop);
+        assert_eq!(counts["open_drawer"], BTreeMap::from([(Some(0), 4)]));
+        assert!(departures(&expert).is_empty());
     }
 }

@@ -14,7 +14,6 @@ use bridgevla_train::train::{
 use bridgevla_train::validate::{grounding_accuracy, validate};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The defaults of every training flag: [`TrainConfig::default`], the one place they live.
@@ -409,18 +408,7 @@ fn print_report(report: &EvalReport) {
 /// Per task, the failed episodes counted by the step at which they first left the
 /// expert's plan: where a policy goes wrong, not only how often.
 fn print_departures(report: &EvalReport) {
-    let mut by_task: BTreeMap<&str, BTreeMap<String, usize>> = BTreeMap::new();
-    for record in report.episodes.iter().filter(|r| !r.success) {
-        let step = match record.departure() {
-            Some(k) => format!("step {}", k + 1),
-            None => "never".to_string(),
-        };
-        *by_task
-            .entry(&record.task)
-            .or_default()
-            .entry(step)
-            .or_default() += 1;
-    }
+    let by_task = bridgevla_train::eval::departures(&report.episodes);
     if by_task.is_empty() {
         return;
     }
@@ -430,7 +418,14 @@ fn print_departures(report: &EvalReport) {
         bridgevla_train::eval::DEPARTURE_DEG
     );
     for (task, steps) in by_task {
-        let counts: Vec<String> = steps.iter().map(|(k, n)| format!("{k}: {n}")).collect();
+        // Steps in order, the episodes that never left the plan last.
+        let (never, left): (Vec<_>, Vec<_>) = steps.iter().partition(|(k, _)| k.is_none());
+        let counts: Vec<String> = (left.iter().chain(&never))
+            .map(|(k, n)| match k {
+                Some(k) => format!("step {}: {n}", k + 1),
+                None => format!("never: {n}"),
+            })
+            .collect();
         println!("  {task:<28} {}", counts.join(", "));
     }
 }
