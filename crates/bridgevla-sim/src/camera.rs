@@ -111,7 +111,7 @@ impl CameraRig {
 
     /// The robot's base frame from the world frame: world points are `table_lift` higher
     /// in it.
-    pub fn base_from_world(&self) -> Pose {
+    fn base_from_world(&self) -> Pose {
         Pose::from_translation(Vec3::Z * self.table_lift)
     }
 
