@@ -150,20 +150,6 @@ pub fn decode_depth(rgb: [u8; 3], near: f32, far: f32) -> f32 {
     (near as f64 + v as f64 / DEPTH_SCALE * (far - near) as f64) as f32
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> DataError {
-    DataError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-fn image_err(path: &Path, source: image::ImageError) -> DataError {
-    DataError::Image {
-        path: path.to_path_buf(),
-        source: Box::new(source),
-    }
-}
-
 fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
     let len = bytes.len();
     let img = image::RgbImage::from_raw(w as u32, h as u32, bytes).ok_or_else(|| {
@@ -172,11 +158,13 @@ fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
             message: format!("{len} bytes are not a {w}x{h} RGB image"),
         }
     })?;
-    crate::picture::save_rgb(path, &img).map_err(|e| image_err(path, e))
+    crate::picture::save_rgb(path, &img).map_err(|e| DataError::image(path, e))
 }
 
 fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
-    let img = image::open(path).map_err(|e| image_err(path, e))?.to_rgb8();
+    let img = image::open(path)
+        .map_err(|e| DataError::image(path, e))?
+        .to_rgb8();
     if img.dimensions() != (w as u32, h as u32) {
         return Err(DataError::Inconsistent {
             path: path.to_path_buf(),
@@ -214,7 +202,7 @@ fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Resu
         .collect();
     for (kind, bytes) in [("rgb", rgb), ("depth", depth), ("mask", mask)] {
         let folder = dir.join(format!("{name}_{kind}"));
-        std::fs::create_dir_all(&folder).map_err(|e| io_err(&folder, e))?;
+        std::fs::create_dir_all(&folder).map_err(|e| DataError::io(&folder, e))?;
         save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
     }
     Ok(())
@@ -297,11 +285,8 @@ pub fn write_episode_json(
         source: source.map(String::from),
     };
     let path = dir.join("episode.json");
-    let text = serde_json::to_string(&meta).map_err(|source| DataError::Json {
-        path: path.clone(),
-        source,
-    })?;
-    bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(|e| io_err(&path, e))
+    let text = serde_json::to_string(&meta).map_err(|source| DataError::json(&path, source))?;
+    bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(|e| DataError::io(&path, e))
 }
 
 /// Reads an episode folder written by [`write_episode`].
@@ -369,10 +354,12 @@ fn check_meta(meta: &EpisodeMeta) -> std::result::Result<(), String> {
 /// Checks that a PNG exists with the size `episode.json` gives, reading its header only.
 fn check_png(path: &Path, w: usize, h: usize) -> Result<()> {
     let reader = image::ImageReader::open(path)
-        .map_err(|e| io_err(path, e))?
+        .map_err(|e| DataError::io(path, e))?
         .with_guessed_format()
-        .map_err(|e| io_err(path, e))?;
-    let (pw, ph) = reader.into_dimensions().map_err(|e| image_err(path, e))?;
+        .map_err(|e| DataError::io(path, e))?;
+    let (pw, ph) = reader
+        .into_dimensions()
+        .map_err(|e| DataError::image(path, e))?;
     if (pw as usize, ph as usize) != (w, h) {
         return Err(DataError::Inconsistent {
             path: path.to_path_buf(),
@@ -411,7 +398,7 @@ impl LazyEpisode {
     /// Reads and checks `episode.json` in `dir`.
     pub fn open(dir: &Path) -> Result<Self> {
         let path = dir.join("episode.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
         let meta: EpisodeMeta =
             serde_json::from_str(&text).map_err(|e| DataError::Inconsistent {
                 path: path.clone(),

@@ -75,7 +75,7 @@ impl GroundingSet {
 pub fn read_grounding(path: &Path) -> Result<GroundingSet> {
     let files: Vec<PathBuf> = if path.is_dir() {
         let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| io_err(path, e))?
+            .map_err(|e| DataError::io(path, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|x| x == "json" || x == "jsonl"))
             .collect();
@@ -109,15 +109,8 @@ pub fn read_grounding(path: &Path) -> Result<GroundingSet> {
     Ok(set)
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> DataError {
-    DataError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
 fn read_file(file: &Path, set: &mut GroundingSet) -> Result<()> {
-    let text = std::fs::read_to_string(file).map_err(|e| io_err(file, e))?;
+    let text = std::fs::read_to_string(file).map_err(|e| DataError::io(file, e))?;
     let folder = file.parent().unwrap_or(Path::new("."));
     let images = ImageFinder::new(folder);
     if file.extension().is_some_and(|x| x == "jsonl") {
@@ -129,10 +122,8 @@ fn read_file(file: &Path, set: &mut GroundingSet) -> Result<()> {
         }
         return Ok(());
     }
-    let value: Value = serde_json::from_str(&text).map_err(|source| DataError::Json {
-        path: file.to_path_buf(),
-        source,
-    })?;
+    let value: Value =
+        serde_json::from_str(&text).map_err(|source| DataError::json(file, source))?;
     match &value {
         Value::Array(items) => items
             .iter()
@@ -440,10 +431,7 @@ impl Letterboxed {
 /// Reads a record's image and letterboxes it with its boxes.
 pub fn letterbox(record: &GroundingRecord, size: usize) -> Result<Letterboxed> {
     let img = image::open(&record.image)
-        .map_err(|source| DataError::Image {
-            path: record.image.clone(),
-            source: Box::new(source),
-        })?
+        .map_err(|source| DataError::image(&record.image, source))?
         .to_rgb8();
     let (w, h) = img.dimensions();
     let scale = size as f32 / w.max(h) as f32;

@@ -67,21 +67,21 @@ fn watchdog(running: Arc<Running>, started: Instant, path: PathBuf) {
 /// budget is spent; panicking inputs are saved under `findings`. `tick` is called about
 /// every second with the report so far.
 pub fn fuzz(
-    target: &dyn targets::Target,
+    target: &targets::Target,
     budget: Budget,
     seed: u64,
     findings: &Path,
     tick: &mut dyn FnMut(&Report),
 ) -> std::io::Result<Report> {
     std::fs::create_dir_all(findings)?;
-    let seeds = target.seeds();
+    let seeds = &target.seeds;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let started = Instant::now();
     let running = Arc::new(Running {
         input: Mutex::new(Vec::new()),
         since_ms: AtomicU64::new(0),
     });
-    let hang_path = findings.join(format!("{}-hang-seed{seed}.bin", target.name()));
+    let hang_path = findings.join(format!("{}-hang-seed{seed}.bin", target.name));
     watchdog(running.clone(), started, hang_path);
     let message = Arc::new(Mutex::new(String::new()));
     let hook_message = message.clone();
@@ -113,8 +113,7 @@ pub fn fuzz(
         if outcome.is_err() {
             let path = findings.join(format!(
                 "{}-panic-seed{seed}-{}.bin",
-                target.name(),
-                report.inputs
+                target.name, report.inputs
             ));
             std::fs::write(&path, &input)?;
             let text = message.lock().map(|m| m.clone()).unwrap_or_default();

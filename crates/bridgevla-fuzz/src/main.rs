@@ -43,20 +43,14 @@ fn main() -> Result<std::process::ExitCode> {
     );
     for name in names {
         let target = targets::by_name(name, &scratch)?;
-        let report = fuzz(
-            target.as_ref(),
-            budget,
-            args.seed,
-            &args.findings,
-            &mut |r| {
-                eprint!(
-                    "\r{name}: {} inputs, {} panics, {:.0} s",
-                    r.inputs,
-                    r.panics.len(),
-                    r.seconds
-                );
-            },
-        )?;
+        let report = fuzz(&target, budget, args.seed, &args.findings, &mut |r| {
+            eprint!(
+                "\r{name}: {} inputs, {} panics, {:.0} s",
+                r.inputs,
+                r.panics.len(),
+                r.seconds
+            );
+        })?;
         eprint!("\r");
         println!(
             "{name:<12} {:>10} {:>8} {:>10.0} {:>12.3}",

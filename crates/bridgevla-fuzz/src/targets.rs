@@ -8,13 +8,30 @@ use bridgevla_model::{BridgeVla, PromptTokenizer, preset, tokenizer::instruction
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
-/// A reader under test.
-pub trait Target {
-    fn name(&self) -> &'static str;
-    /// Valid inputs, the starting points of the mutations.
-    fn seeds(&self) -> Vec<Vec<u8>>;
+/// What feeds one input to a reader.
+type Run = Box<dyn Fn(&[u8])>;
+
+/// A reader under test: its name, the valid inputs the mutations start from, and the
+/// call that feeds it one input.
+pub struct Target {
+    pub name: &'static str,
+    pub seeds: Vec<Vec<u8>>,
+    run: Run,
+}
+
+impl Target {
+    fn new(name: &'static str, seeds: Vec<Vec<u8>>, run: impl Fn(&[u8]) + 'static) -> Self {
+        Self {
+            name,
+            seeds,
+            run: Box::new(run),
+        }
+    }
+
     /// Feeds one input to the reader.
-    fn run(&self, input: &[u8]);
+    pub fn run(&self, input: &[u8]) {
+        (self.run)(input)
+    }
 }
 
 /// The names [`by_name`] knows.
@@ -28,36 +45,33 @@ pub const NAMES: [&str; 6] = [
 ];
 
 /// The target called `name`, set up in a scratch folder under `scratch`.
-pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Box<dyn Target>> {
+pub fn by_name(name: &str, scratch: &Path) -> anyhow::Result<Target> {
     let dir = scratch.join(name);
     std::fs::create_dir_all(&dir)?;
-    Ok(match name {
-        "ply" => Box::new(Ply::new(dir)?),
-        "episode" => Box::new(EpisodeFiles::new(dir)?),
-        "checkpoint" => Box::new(Checkpoint::new(dir)?),
-        "message" => Box::new(Message::new()),
-        "pickle" => Box::new(Pickle::new()?),
-        "grounding" => Box::new(Grounding::new(dir)?),
+    match name {
+        "ply" => ply_files(&dir),
+        "episode" => episode_files(dir),
+        "checkpoint" => checkpoint_files(dir),
+        "message" => Ok(messages()),
+        "pickle" => pickles(),
+        "grounding" => grounding_files(dir),
         other => anyhow::bail!("unknown target {other:?} (known: {})", NAMES.join(", ")),
-    })
+    }
 }
 
 /// `bridgevla_geom::ply::parse_ply`: ASCII and binary files, with and without colours
 /// and with an element before the vertices.
-pub struct Ply {
-    seeds: Vec<Vec<u8>>,
-}
-
-impl Ply {
-    fn new(dir: PathBuf) -> anyhow::Result<Self> {
-        let cloud = example::tabletop(0.02);
-        let path = dir.join("binary.ply");
-        ply::write_ply(&path, &cloud)?;
-        let binary = std::fs::read(&path)?;
-        Ok(Self {
-            seeds: vec![binary, ascii(&cloud, true), ascii(&cloud, false)],
-        })
-    }
+fn ply_files(dir: &Path) -> anyhow::Result<Target> {
+    let cloud = example::tabletop(0.02);
+    let path = dir.join("binary.ply");
+    ply::write_ply(&path, &cloud)?;
+    let binary = std::fs::read(&path)?;
+    let seeds = vec![binary, ascii(&cloud, true), ascii(&cloud, false)];
+    Ok(Target::new("ply", seeds, |input| {
+        if let Ok(cloud) = ply::parse_ply(input, Path::new("fuzz.ply")) {
+            let _ = cloud.check_finite();
+        }
+    }))
 }
 
 /// An ASCII PLY of the first 200 points, with colours and a face element or without.
@@ -83,48 +97,17 @@ fn ascii(cloud: &PointCloud<World>, colours: bool) -> Vec<u8> {
     text.into_bytes()
 }
 
-impl Target for Ply {
-    fn name(&self) -> &'static str {
-        "ply"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        self.seeds.clone()
-    }
-    fn run(&self, input: &[u8]) {
-        if let Ok(cloud) = ply::parse_ply(input, Path::new("fuzz.ply")) {
-            let _ = cloud.check_finite();
-        }
-    }
-}
-
 /// `episode.json` of a recorded demo (its images stay valid): opening, checking every
 /// image, reading frames, fusing clouds, finding keyframes.
-pub struct EpisodeFiles {
-    dir: PathBuf,
-    json: Vec<u8>,
-}
-
-impl EpisodeFiles {
-    fn new(dir: PathBuf) -> anyhow::Result<Self> {
-        let demo = bridgevla_sim::record_expert("push_buttons", 0, 0, 16, &Default::default())?;
-        write_episode(&dir, &demo.episode)?;
-        let json = std::fs::read(dir.join("episode.json"))?;
-        Ok(Self { dir, json })
-    }
-}
-
-impl Target for EpisodeFiles {
-    fn name(&self) -> &'static str {
-        "episode"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        vec![self.json.clone()]
-    }
-    fn run(&self, input: &[u8]) {
-        if std::fs::write(self.dir.join("episode.json"), input).is_err() {
+fn episode_files(dir: PathBuf) -> anyhow::Result<Target> {
+    let demo = bridgevla_sim::record_expert("push_buttons", 0, 0, 16, &Default::default())?;
+    write_episode(&dir, &demo.episode)?;
+    let json = std::fs::read(dir.join("episode.json"))?;
+    Ok(Target::new("episode", vec![json], move |input| {
+        if std::fs::write(dir.join("episode.json"), input).is_err() {
             return;
         }
-        let Ok(episode) = LazyEpisode::open(&self.dir) else {
+        let Ok(episode) = LazyEpisode::open(&dir) else {
             return;
         };
         let _ = episode.verify();
@@ -133,223 +116,157 @@ impl Target for EpisodeFiles {
         for frame in [0, episode.len() / 2, episode.len().saturating_sub(1)] {
             let _ = episode.cloud(frame, &Bounds::RLBENCH);
         }
-    }
+    }))
 }
 
 /// A checkpoint folder of the tiny preset: one of `config.json`, `model.safetensors`
 /// and `tokenizer.json` is replaced by the input (its first byte picks which), then the
 /// folder is loaded as `eval` and `train --init` load it.
-pub struct Checkpoint {
-    dir: PathBuf,
-    files: [(&'static str, Vec<u8>); 3],
-}
-
-impl Checkpoint {
-    fn new(dir: PathBuf) -> anyhow::Result<Self> {
-        let config = preset::preset("tiny")?;
-        let (model, params) = BridgeVla::random(&config, 0, &Device::Cpu, false)?;
-        model.save(&params, &dir)?;
-        instruction_tokenizer()?
-            .save(dir.join("tokenizer.json"), false)
-            .map_err(anyhow::Error::msg)?;
-        let read = |name: &str| std::fs::read(dir.join(name));
-        let files = [
-            ("config.json", read("config.json")?),
-            ("model.safetensors", read("model.safetensors")?),
-            ("tokenizer.json", read("tokenizer.json")?),
-        ];
-        Ok(Self { dir, files })
-    }
-}
-
-impl Target for Checkpoint {
-    fn name(&self) -> &'static str {
-        "checkpoint"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        (0u8..)
-            .zip(&self.files)
-            .map(|(i, (_, bytes))| [&[i][..], bytes].concat())
-            .collect()
-    }
-    fn run(&self, input: &[u8]) {
+fn checkpoint_files(dir: PathBuf) -> anyhow::Result<Target> {
+    let config = preset::preset("tiny")?;
+    let (model, params) = BridgeVla::random(&config, 0, &Device::Cpu, false)?;
+    model.save(&params, &dir)?;
+    instruction_tokenizer()?
+        .save(dir.join("tokenizer.json"), false)
+        .map_err(anyhow::Error::msg)?;
+    let read = |name: &str| std::fs::read(dir.join(name));
+    let files = [
+        ("config.json", read("config.json")?),
+        ("model.safetensors", read("model.safetensors")?),
+        ("tokenizer.json", read("tokenizer.json")?),
+    ];
+    let seeds = (0u8..)
+        .zip(&files)
+        .map(|(i, (_, bytes))| [&[i][..], bytes].concat())
+        .collect();
+    Ok(Target::new("checkpoint", seeds, move |input| {
         let Some((&pick, content)) = input.split_first() else {
             return;
         };
-        let (name, original) = &self.files[pick as usize % self.files.len()];
-        let path = self.dir.join(name);
+        let (name, original) = &files[pick as usize % files.len()];
+        let path = dir.join(name);
         if std::fs::write(&path, content).is_ok()
-            && let Ok((model, _)) = BridgeVla::from_dir(&self.dir, &Device::Cpu, false, 0)
+            && let Ok((model, _)) = BridgeVla::from_dir(&dir, &Device::Cpu, false, 0)
         {
-            let tokenizer = self.dir.join("tokenizer.json");
+            let tokenizer = dir.join("tokenizer.json");
             let _ = PromptTokenizer::from_file(&tokenizer, model.config())
                 .and_then(|t| t.encode("push the red button"));
         }
         // The other inputs mutate one file of a whole checkpoint again.
         let _ = std::fs::write(&path, original);
-    }
-}
-
-/// The server's decoder of observation frames (`bridgevla_serve::decode_observation`):
-/// a point-cloud message and a two-camera message, as openpi's client packs them.
-pub struct Message {
-    seeds: Vec<Vec<u8>>,
+    }))
 }
 
 /// The size limit the fuzzed decoder runs under (small, so that limits are hit too).
 const MESSAGE_LIMIT: usize = 1 << 20;
 
-impl Message {
-    fn new() -> Self {
-        use bridgevla_serve::NdArray;
-        use rmpv::Value;
-        let key = |k: &str| Value::Binary(k.as_bytes().to_vec());
-        let bytes = |v: &Value| {
-            let mut out = Vec::new();
-            let _ = rmpv::encode::write_value(&mut out, v);
-            out
-        };
-        let u8s = |shape: Vec<usize>, data: Vec<u8>| NdArray::from_u8(shape, data).to_value();
-        let cloud = example::tabletop(0.1);
-        let xyz: Vec<f32> = cloud.points().iter().flat_map(|p| p.to_array()).collect();
-        let rgb: Vec<u8> = cloud.colors().iter().flatten().copied().collect();
-        let n = cloud.len();
-        let with_cloud = Value::Map(vec![
-            (key("instruction"), Value::from("push the red button")),
-            (
-                key("point_cloud"),
-                NdArray::from_f32(vec![n, 3], &xyz).to_value(),
-            ),
-            (key("colors"), u8s(vec![n, 3], rgb)),
-            (key("gripper_open"), Value::Boolean(false)),
-        ]);
-        let (w, h) = (8, 6);
-        let camera = Value::Map(vec![
-            (key("rgb"), u8s(vec![h, w, 3], vec![90; w * h * 3])),
-            (
-                key("depth"),
-                NdArray::from_f32(vec![h, w], &[1.0; 48]).to_value(),
-            ),
-            (
-                key("intrinsics"),
-                NdArray::from_f32(vec![3, 3], &[5.0, 0.0, 4.0, 0.0, 5.0, 3.0, 0.0, 0.0, 1.0])
-                    .to_value(),
-            ),
-            (
-                key("extrinsics"),
-                NdArray::from_f32(
-                    vec![4, 4],
-                    &[
-                        1., 0., 0., 0.2, 0., -1., 0., 0., 0., 0., -1., 2., 0., 0., 0., 1.,
-                    ],
-                )
+/// The server's decoder of observation frames (`bridgevla_serve::decode_observation`):
+/// a point-cloud message and a two-camera message, as openpi's client packs them.
+fn messages() -> Target {
+    use bridgevla_serve::NdArray;
+    use rmpv::Value;
+    let key = |k: &str| Value::Binary(k.as_bytes().to_vec());
+    let bytes = |v: &Value| {
+        let mut out = Vec::new();
+        let _ = rmpv::encode::write_value(&mut out, v);
+        out
+    };
+    let u8s = |shape: Vec<usize>, data: Vec<u8>| NdArray::from_u8(shape, data).to_value();
+    let cloud = example::tabletop(0.1);
+    let xyz: Vec<f32> = cloud.points().iter().flat_map(|p| p.to_array()).collect();
+    let rgb: Vec<u8> = cloud.colors().iter().flatten().copied().collect();
+    let n = cloud.len();
+    let with_cloud = Value::Map(vec![
+        (key("instruction"), Value::from("push the red button")),
+        (
+            key("point_cloud"),
+            NdArray::from_f32(vec![n, 3], &xyz).to_value(),
+        ),
+        (key("colors"), u8s(vec![n, 3], rgb)),
+        (key("gripper_open"), Value::Boolean(false)),
+    ]);
+    let (w, h) = (8, 6);
+    let camera = Value::Map(vec![
+        (key("rgb"), u8s(vec![h, w, 3], vec![90; w * h * 3])),
+        (
+            key("depth"),
+            NdArray::from_f32(vec![h, w], &[1.0; 48]).to_value(),
+        ),
+        (
+            key("intrinsics"),
+            NdArray::from_f32(vec![3, 3], &[5.0, 0.0, 4.0, 0.0, 5.0, 3.0, 0.0, 0.0, 1.0])
                 .to_value(),
-            ),
-        ]);
-        let with_cameras = Value::Map(vec![
-            (Value::from("instruction"), Value::from("open the drawer")),
-            (
-                Value::from("cameras"),
-                Value::Map(vec![
-                    (Value::from("front"), camera.clone()),
-                    (Value::from("wrist"), camera),
-                ]),
-            ),
-            (Value::from("return_heatmaps"), Value::Boolean(true)),
-        ]);
-        Self {
-            seeds: vec![bytes(&with_cloud), bytes(&with_cameras)],
-        }
-    }
-}
-
-impl Target for Message {
-    fn name(&self) -> &'static str {
-        "message"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        self.seeds.clone()
-    }
-    fn run(&self, input: &[u8]) {
+        ),
+        (
+            key("extrinsics"),
+            NdArray::from_f32(
+                vec![4, 4],
+                &[
+                    1., 0., 0., 0.2, 0., -1., 0., 0., 0., 0., -1., 2., 0., 0., 0., 1.,
+                ],
+            )
+            .to_value(),
+        ),
+    ]);
+    let with_cameras = Value::Map(vec![
+        (Value::from("instruction"), Value::from("open the drawer")),
+        (
+            Value::from("cameras"),
+            Value::Map(vec![
+                (Value::from("front"), camera.clone()),
+                (Value::from("wrist"), camera),
+            ]),
+        ),
+        (Value::from("return_heatmaps"), Value::Boolean(true)),
+    ]);
+    let seeds = vec![bytes(&with_cloud), bytes(&with_cameras)];
+    Target::new("message", seeds, |input| {
         let _ = bridgevla_serve::decode_observation(input, MESSAGE_LIMIT);
-    }
+    })
 }
 
 /// `bridgevla_rlbench::demo::read_demo`: RLBench's `low_dim_obs.pkl` of every pickle
 /// protocol, from the importer's fixture.
-pub struct Pickle {
-    seeds: Vec<Vec<u8>>,
-}
-
-impl Pickle {
-    fn new() -> anyhow::Result<Self> {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../bridgevla-rlbench/tests/fixtures/rlbench");
-        let seeds = [
-            "peract/open_drawer/all_variations/episodes/episode0/low_dim_obs.pkl",
-            "peract/open_drawer/all_variations/episodes/episode1/low_dim_obs.pkl",
-            "upstream/push_buttons/variation2/episodes/episode0/low_dim_obs.pkl",
-            "upstream/push_buttons/variation2/episodes/episode1/low_dim_obs.pkl",
-        ]
-        .iter()
-        .map(|p| std::fs::read(root.join(p)))
-        .collect::<std::io::Result<_>>()?;
-        Ok(Self { seeds })
-    }
-}
-
-impl Target for Pickle {
-    fn name(&self) -> &'static str {
-        "pickle"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        self.seeds.clone()
-    }
-    fn run(&self, input: &[u8]) {
+fn pickles() -> anyhow::Result<Target> {
+    let root =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../bridgevla-rlbench/tests/fixtures/rlbench");
+    let seeds = [
+        "peract/open_drawer/all_variations/episodes/episode0/low_dim_obs.pkl",
+        "peract/open_drawer/all_variations/episodes/episode1/low_dim_obs.pkl",
+        "upstream/push_buttons/variation2/episodes/episode0/low_dim_obs.pkl",
+        "upstream/push_buttons/variation2/episodes/episode1/low_dim_obs.pkl",
+    ]
+    .iter()
+    .map(|p| std::fs::read(root.join(p)))
+    .collect::<std::io::Result<_>>()?;
+    Ok(Target::new("pickle", seeds, |input| {
         let _ = bridgevla_rlbench::demo::read_demo(input);
-    }
+    }))
 }
 
 /// `bridgevla_data::grounding::read_grounding` and `letterbox`: RoboPoint, COCO and JSONL
 /// files of the data crate's fixture, over its images (copied into the scratch folder).
-pub struct Grounding {
-    dir: PathBuf,
-    seeds: Vec<Vec<u8>>,
-}
-
-impl Grounding {
-    fn new(dir: PathBuf) -> anyhow::Result<Self> {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../bridgevla-data/tests/fixtures/grounding");
-        let images = dir.join("images");
-        std::fs::create_dir_all(&images)?;
-        for entry in std::fs::read_dir(root.join("images"))? {
-            let entry = entry?;
-            std::fs::copy(entry.path(), images.join(entry.file_name()))?;
-        }
-        // The first byte picks the file kind: even JSON, odd JSONL.
-        let seed = |kind: u8, file: &str| -> anyhow::Result<Vec<u8>> {
-            let mut bytes = vec![kind];
-            bytes.extend(std::fs::read(root.join(file))?);
-            Ok(bytes)
-        };
-        let seeds = vec![
-            seed(0, "robopoint.json")?,
-            seed(2, "coco/instances_val.json")?,
-            seed(1, "records.jsonl")?,
-        ];
-        Ok(Self { dir, seeds })
+fn grounding_files(dir: PathBuf) -> anyhow::Result<Target> {
+    let root =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../bridgevla-data/tests/fixtures/grounding");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images)?;
+    for entry in std::fs::read_dir(root.join("images"))? {
+        let entry = entry?;
+        std::fs::copy(entry.path(), images.join(entry.file_name()))?;
     }
-}
-
-impl Target for Grounding {
-    fn name(&self) -> &'static str {
-        "grounding"
-    }
-    fn seeds(&self) -> Vec<Vec<u8>> {
-        self.seeds.clone()
-    }
-    fn run(&self, input: &[u8]) {
+    // The first byte picks the file kind: even JSON, odd JSONL.
+    let seed = |kind: u8, file: &str| -> anyhow::Result<Vec<u8>> {
+        let mut bytes = vec![kind];
+        bytes.extend(std::fs::read(root.join(file))?);
+        Ok(bytes)
+    };
+    let seeds = vec![
+        seed(0, "robopoint.json")?,
+        seed(2, "coco/instances_val.json")?,
+        seed(1, "records.jsonl")?,
+    ];
+    Ok(Target::new("grounding", seeds, move |input| {
         let Some((&kind, body)) = input.split_first() else {
             return;
         };
@@ -358,7 +275,7 @@ impl Target for Grounding {
         } else {
             "records.jsonl"
         };
-        let path = self.dir.join(name);
+        let path = dir.join(name);
         if std::fs::write(&path, body).is_err() {
             return;
         }
@@ -367,5 +284,5 @@ impl Target for Grounding {
         {
             let _ = bridgevla_data::grounding::letterbox(record, 16);
         }
-    }
+    }))
 }

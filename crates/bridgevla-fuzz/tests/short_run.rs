@@ -20,7 +20,7 @@ fn every_target_survives_a_short_campaign() {
             inputs,
         };
         let findings = scratch.path().join("findings");
-        let report = fuzz(target.as_ref(), budget, 1, &findings, &mut |_| {}).expect("it runs");
+        let report = fuzz(&target, budget, 1, &findings, &mut |_| {}).expect("it runs");
         assert!(report.inputs > 0, "{name} ran no input");
         assert!(report.panics.is_empty(), "{name}: {:?}", report.panics);
     }

@@ -48,10 +48,26 @@ pub enum GeomError {
     TargetOutsideView { u: f32, v: f32, size: usize },
     #[error("{path}: {message}")]
     Ply { path: PathBuf, message: String },
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError<std::io::Error>),
+}
+
+/// What went wrong with one file: its path, and the cause kept as the source. The
+/// errors of every crate that reads or writes files wrap it, so that each names the
+/// file the same way.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {source}")]
+pub struct FileError<E> {
+    pub path: PathBuf,
+    #[source]
+    pub source: E,
+}
+
+impl<E> FileError<E> {
+    pub fn new(path: impl Into<PathBuf>, source: E) -> Self {
+        Self {
+            path: path.into(),
+            source,
+        }
+    }
 }

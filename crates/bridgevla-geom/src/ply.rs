@@ -5,7 +5,7 @@
 //! elements (faces, ...) are read past and ignored. Points without colour are white.
 
 use crate::cloud::{PointCloud, World};
-use crate::{GeomError, Result};
+use crate::{FileError, GeomError, Result};
 use std::io::Write;
 use std::path::Path;
 
@@ -93,10 +93,7 @@ enum Format {
 /// Reads a PLY file into a world-frame cloud.
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PointCloud<World>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| GeomError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| FileError::new(path, source))?;
     parse_ply(&bytes, path)
 }
 
@@ -353,10 +350,7 @@ fn read_binary(
 /// Writes a binary little-endian PLY with float `x y z` and uchar `red green blue`.
 pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud<World>) -> Result<()> {
     let path = path.as_ref();
-    let io = |source| GeomError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| GeomError::from(FileError::new(path, source));
     let mut out = Vec::with_capacity(200 + cloud.len() * 15);
     write!(
         out,

@@ -1,3 +1,4 @@
+use bridgevla_geom::FileError;
 use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong in the model crate; each variant names the offending value.
@@ -5,24 +6,12 @@ use std::path::{Path, PathBuf};
 pub enum ModelError {
     #[error("invalid model configuration: {0}")]
     Config(String),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}: {source}")]
-    TensorFile {
-        path: PathBuf,
-        #[source]
-        source: Box<candle_core::Error>,
-    },
-    #[error("{path}: {source}")]
-    TokenizerFile {
-        path: PathBuf,
-        #[source]
-        source: tokenizers::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError<std::io::Error>),
+    #[error(transparent)]
+    TensorFile(#[from] FileError<Box<candle_core::Error>>),
+    #[error(transparent)]
+    TokenizerFile(#[from] FileError<TokenizerError>),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("tensor {name}: expected shape {expected:?}, the checkpoint has {actual:?}")]
@@ -43,11 +32,22 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
 }
 
+/// The tokenizers crate's error: a boxed error, which is not itself an `Error` type, so
+/// that it can be a [`FileError`]'s source.
+#[derive(Debug, thiserror::Error)]
+#[error(transparent)]
+pub struct TokenizerError(pub tokenizers::Error);
+
 impl ModelError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.to_path_buf(),
-            source,
-        }
+        FileError::new(path, source).into()
+    }
+
+    pub(crate) fn tensor_file(path: &Path, source: candle_core::Error) -> Self {
+        FileError::new(path, Box::new(source)).into()
+    }
+
+    pub(crate) fn tokenizer_file(path: &Path, source: tokenizers::Error) -> Self {
+        FileError::new(path, TokenizerError(source)).into()
     }
 }

@@ -29,7 +29,7 @@ pub use config::{
     BridgeVlaConfig, PaliGemmaConfig, RobotState, TextConfig, TrainedOn, TranslationHead,
     VisionConfig, prompt_text,
 };
-pub use error::ModelError;
+pub use error::{ModelError, TokenizerError};
 pub use nn::{max_abs_diff, relative_l2};
 pub use paligemma::PaliGemma;
 pub use tokenizer::PromptTokenizer;

@@ -128,10 +128,7 @@ fn write_instruction_tokenizer(dir: &std::path::Path) -> Result<std::path::PathB
     let path = dir.join("tokenizer.json");
     crate::tokenizer::instruction_tokenizer()?
         .save(&path, true)
-        .map_err(|source| ModelError::TokenizerFile {
-            path: path.clone(),
-            source,
-        })?;
+        .map_err(|source| ModelError::tokenizer_file(&path, source))?;
     Ok(path)
 }
 

@@ -350,10 +350,8 @@ impl LoadedParams {
     pub fn save(&self, path: &Path) -> Result<()> {
         let map: BTreeMap<String, Tensor> = self.all.iter().cloned().collect();
         let map: HashMap<String, Tensor> = map.into_iter().collect();
-        candle_core::safetensors::save(&map, path).map_err(|source| ModelError::TensorFile {
-            path: path.to_path_buf(),
-            source: Box::new(source),
-        })
+        candle_core::safetensors::save(&map, path)
+            .map_err(|source| ModelError::tensor_file(path, source))
     }
 }
 
@@ -456,10 +454,7 @@ impl LoadedParams {
             }
             let path = dir.join(&name);
             let partial = dir.join(format!(".{name}.partial"));
-            let file_err = |source| ModelError::TensorFile {
-                path: path.clone(),
-                source: Box::new(source),
-            };
+            let file_err = |source| ModelError::tensor_file(&path, source);
             candle_core::safetensors::save(&map, &partial).map_err(file_err)?;
             std::fs::rename(&partial, &path).map_err(|e| ModelError::io(&path, e))?;
             written.push(path);

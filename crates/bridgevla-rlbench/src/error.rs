@@ -1,14 +1,11 @@
+use bridgevla_geom::FileError;
 use std::path::PathBuf;
 
 /// What can go wrong reading RLBench's files; each names the file and the problem.
 #[derive(Debug, thiserror::Error)]
 pub enum RlbenchError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError<std::io::Error>),
     #[error("{path}: {message}")]
     Invalid { path: PathBuf, message: String },
     #[error(transparent)]
@@ -27,9 +24,6 @@ impl RlbenchError {
     }
 
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.into(),
-            source,
-        }
+        FileError::new(path, source).into()
     }
 }

@@ -4,6 +4,7 @@ use crate::env::record_expert;
 use crate::tasks::Task;
 use crate::{Result, SimError};
 use bridgevla_data::{Episode, write_episode};
+use bridgevla_geom::FileError;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -116,10 +117,7 @@ impl GenSettings {
     /// Records these settings in `out`, or checks them against those recorded there.
     pub fn claim(&self, out: &Path) -> Result<()> {
         let path = out.join("gen.json");
-        let io = |source| SimError::Io {
-            path: path.clone(),
-            source,
-        };
+        let io = |source| SimError::from(FileError::new(&path, source));
         if !path.is_file() {
             let text = serde_json::to_string_pretty(self).unwrap_or_default();
             return bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(io);
@@ -162,10 +160,7 @@ pub fn generate(
     progress: &(dyn Fn(&str, &EpisodeOutcome) + Sync),
 ) -> Result<GenReport> {
     check_sizes(episodes, settings.image_size)?;
-    std::fs::create_dir_all(out).map_err(|source| SimError::Io {
-        path: out.to_path_buf(),
-        source,
-    })?;
+    std::fs::create_dir_all(out).map_err(|source| FileError::new(out, source))?;
     settings.claim(out)?;
     // Episodes are numbered, not listed: nothing is built per episode before it runs.
     let outcomes: Vec<(usize, EpisodeOutcome, f64)> = (0..tasks.len() * episodes)

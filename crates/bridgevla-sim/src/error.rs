@@ -9,10 +9,6 @@ pub enum SimError {
     Task(String),
     #[error(transparent)]
     Data(#[from] bridgevla_data::DataError),
-    #[error("{path}: {source}")]
-    Io {
-        path: std::path::PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] bridgevla_geom::FileError<std::io::Error>),
 }

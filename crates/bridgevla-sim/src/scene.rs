@@ -9,9 +9,9 @@ use crate::{Result, SimError};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rapier3d::prelude::{
-    ColliderBuilder, ColliderHandle, FixedJointBuilder, ImpulseJointHandle, MotorModel,
-    PhysicsWorld, PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder, RigidBodyHandle,
-    SharedShape,
+    ColliderBuilder, ColliderHandle, FixedJointBuilder, GenericJoint, ImpulseJointHandle,
+    MotorModel, PhysicsWorld, PrismaticJointBuilder, RevoluteJointBuilder, RigidBodyBuilder,
+    RigidBodyHandle, SharedShape,
 };
 use std::sync::OnceLock;
 
@@ -96,6 +96,15 @@ impl Part {
         }
     }
 
+    /// The side walls (at +y, then -y) of a box whose inside has half extents `inner`
+    /// above its floor's top face (z = 0), each wall `wall` half thick.
+    pub fn side_walls(inner: Vec3, wall: f32, colour: Rgb) -> [Self; 2] {
+        [1.0, -1.0].map(|side| {
+            let at = Vec3::new(0.0, side * (inner.y + wall), inner.z);
+            Self::cuboid(Vec3::new(inner.x, wall, inner.z), at, colour)
+        })
+    }
+
     pub fn ball(radius: f32, at: Vec3, colour: Rgb) -> Self {
         Self {
             shape: Shape::Ball { radius },
@@ -161,6 +170,50 @@ pub(crate) fn to_rapier(p: &Pose) -> rapier3d::math::Pose {
 
 pub(crate) fn from_rapier(p: &rapier3d::math::Pose) -> Pose {
     Pose::new(p.rotation, p.translation)
+}
+
+/// How a joint lets its moving object move relative to its base, in the base's frame.
+#[derive(Debug, Clone, Copy)]
+pub enum Joint {
+    /// Along `axis` within `limits` (m). `spring` pulls it back to 0 with that stiffness
+    /// (N/m); without one it has friction-like damping.
+    Slide {
+        axis: Vec3,
+        limits: [f32; 2],
+        spring: Option<f32>,
+    },
+    /// About `axis` within `limits` (rad), damped so that it stays where it is left.
+    Hinge { axis: Vec3, limits: [f32; 2] },
+}
+
+impl Joint {
+    fn generic(self) -> GenericJoint {
+        match self {
+            Self::Slide {
+                axis,
+                limits,
+                spring,
+            } => {
+                let joint = PrismaticJointBuilder::new(axis).limits(limits);
+                match spring {
+                    // Force-based, so that `k` is a physical stiffness in N/m.
+                    Some(k) => joint.motor_model(MotorModel::ForceBased).motor_position(
+                        0.0,
+                        k,
+                        0.15 * k.sqrt(),
+                    ),
+                    None => joint.motor_velocity(0.0, 5.0),
+                }
+                .build()
+                .into()
+            }
+            Self::Hinge { axis, limits } => RevoluteJointBuilder::new(axis)
+                .limits(limits)
+                .motor_velocity(0.0, 2.0)
+                .build()
+                .into(),
+        }
+    }
 }
 
 /// The physics world and the objects in it.
@@ -390,52 +443,21 @@ impl Scene {
             .length()
     }
 
-    /// A prismatic joint: object `moving` slides along `axis` (in `base`'s frame) within
-    /// `limits` (m), anchored at `anchor` in both bodies' frames. `spring` pulls it back
-    /// to 0 with that stiffness (N/m); without one the joint has friction-like damping.
-    pub fn slide(
+    /// Joins object `moving` to `base` as `joint` says, anchored at `anchor_base` in
+    /// `base`'s frame (and at the moving object's origin), with contacts between the two
+    /// off.
+    pub fn join(
         &mut self,
         base: usize,
         moving: usize,
-        axis: Vec3,
         anchor_base: Vec3,
-        limits: [f32; 2],
-        spring: Option<f32>,
+        joint: Joint,
     ) -> ImpulseJointHandle {
-        let mut joint = PrismaticJointBuilder::new(axis)
-            .local_anchor1(anchor_base)
-            .local_anchor2(Vec3::ZERO)
-            .limits(limits)
-            .contacts_enabled(false);
-        joint = match spring {
-            // Force-based, so that `k` is a physical stiffness in N/m.
-            Some(k) => {
-                joint
-                    .motor_model(MotorModel::ForceBased)
-                    .motor_position(0.0, k, 0.15 * k.sqrt())
-            }
-            None => joint.motor_velocity(0.0, 5.0),
-        };
-        let (a, b) = (self.objects[base].body, self.objects[moving].body);
-        self.world.insert_impulse_joint(a, b, joint)
-    }
-
-    /// A revolute joint: object `moving` turns about `axis` through `anchor_base` (in
-    /// `base`'s frame), damped so that it stays where it is left.
-    pub fn hinge(
-        &mut self,
-        base: usize,
-        moving: usize,
-        axis: Vec3,
-        anchor_base: Vec3,
-        limits: [f32; 2],
-    ) -> ImpulseJointHandle {
-        let joint = RevoluteJointBuilder::new(axis)
-            .local_anchor1(anchor_base)
-            .local_anchor2(Vec3::ZERO)
-            .limits(limits)
-            .motor_velocity(0.0, 2.0)
-            .contacts_enabled(false);
+        let mut joint = joint.generic();
+        joint
+            .set_local_anchor1(anchor_base)
+            .set_local_anchor2(Vec3::ZERO)
+            .set_contacts_enabled(false);
         let (a, b) = (self.objects[base].body, self.objects[moving].body);
         self.world.insert_impulse_joint(a, b, joint)
     }

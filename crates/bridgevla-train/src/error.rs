@@ -1,3 +1,5 @@
+use bridgevla_geom::FileError;
+use bridgevla_model::TokenizerError;
 use std::path::{Path, PathBuf};
 
 /// Errors of training and evaluation; those about a file name it and keep the error
@@ -16,24 +18,16 @@ pub enum TrainError {
     Geom(#[from] bridgevla_geom::GeomError),
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError<std::io::Error>),
     #[error("{path} is not valid JSON of the kind expected: {source}")]
     Json {
         path: PathBuf,
         #[source]
         source: serde_json::Error,
     },
-    #[error("{path}: {source}")]
-    Image {
-        path: PathBuf,
-        #[source]
-        source: Box<image::ImageError>,
-    },
+    #[error(transparent)]
+    Image(#[from] FileError<Box<image::ImageError>>),
     /// Drawing a picture failed (plotters).
     #[error("{path}: drawing failed: {source}")]
     Plot {
@@ -41,18 +35,10 @@ pub enum TrainError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
-    #[error("{path}: {source}")]
-    Tensors {
-        path: PathBuf,
-        #[source]
-        source: Box<candle_core::Error>,
-    },
-    #[error("{path}: {source}")]
-    Tokenizer {
-        path: PathBuf,
-        #[source]
-        source: tokenizers::Error,
-    },
+    #[error(transparent)]
+    Tensors(#[from] FileError<Box<candle_core::Error>>),
+    #[error(transparent)]
+    Tokenizer(#[from] FileError<TokenizerError>),
     /// A step of a crash-safe file or folder replacement ([`bridgevla_geom::atomic`]);
     /// its message names the path.
     #[error("{0}")]
@@ -63,10 +49,7 @@ pub enum TrainError {
 
 impl TrainError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.to_path_buf(),
-            source,
-        }
+        FileError::new(path, source).into()
     }
 
     pub(crate) fn json(path: &Path, source: serde_json::Error) -> Self {
@@ -77,10 +60,7 @@ impl TrainError {
     }
 
     pub(crate) fn image(path: &Path, source: image::ImageError) -> Self {
-        Self::Image {
-            path: path.to_path_buf(),
-            source: Box::new(source),
-        }
+        FileError::new(path, Box::new(source)).into()
     }
 
     pub(crate) fn plot(
@@ -94,10 +74,11 @@ impl TrainError {
     }
 
     pub(crate) fn tensors(path: &Path, source: candle_core::Error) -> Self {
-        Self::Tensors {
-            path: path.to_path_buf(),
-            source: Box::new(source),
-        }
+        FileError::new(path, Box::new(source)).into()
+    }
+
+    pub(crate) fn tokenizer(path: &Path, source: tokenizers::Error) -> Self {
+        FileError::new(path, TokenizerError(source)).into()
     }
 }
 

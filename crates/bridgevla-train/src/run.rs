@@ -93,10 +93,7 @@ pub(crate) fn save_checkpoint_with_hook(
             .tokenizer
             .tokenizer()
             .save(&tok, false)
-            .map_err(|source| TrainError::Tokenizer {
-                path: tok.clone(),
-                source,
-            })?;
+            .map_err(|source| TrainError::tokenizer(&tok, source))?;
         state.opt.save(&tmp.join("optimizer.safetensors"))?;
         let s = tmp.join("state.json");
         let json = serde_json::to_string(&CheckpointState { step: state.step })

@@ -162,25 +162,14 @@ impl Attention {
     }
 }
 
-impl CustomOp3 for Attention {
+impl TernaryOp for Attention {
     fn name(&self) -> &'static str {
         "bridgevla-attention"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Forward {
-        let (g, n, m, d, e) = attention_dims(l1.dims(), l2.dims(), l3.dims())?;
+    fn fwd(&self, [(q, lq), (k, lk), (v, lv)]: [(&[f32], &Layout); 3]) -> Forward {
+        let (g, n, m, d, e) = attention_dims(lq.dims(), lk.dims(), lv.dims())?;
         self.check_bias(g, m)?;
-        let q = cpu_slice(s1, l1, self.name())?;
-        let k = cpu_slice(s2, l2, self.name())?;
-        let v = cpu_slice(s3, l3, self.name())?;
         let mut out = vec![0f32; g * n * e];
         if n > 0 && e > 0 {
             for_each_row_block(&mut out, (g, n, e), ATTENTION_BLOCK, |gi, r0, ob| {
@@ -190,47 +179,25 @@ impl CustomOp3 for Attention {
                 let vg = &v[gi * m * e..(gi + 1) * m * e];
                 let mut p = vec![0f32; rows * m];
                 self.probabilities(&mut p, qb, kg, gi, (rows, m, d));
-                matmul_into(
-                    ob,
-                    (rows, e, m),
-                    Mat::rows(&p, m),
-                    Mat::rows(vg, e),
-                    1.0,
-                    false,
-                );
+                let (p, vg) = (Mat::rows(&p, m), Mat::rows(vg, e));
+                matmul_into(ob, (rows, e, m), p, vg, 1.0, false);
             });
         }
-        let mut shape = l1.dims().to_vec();
+        let mut shape = lq.dims().to_vec();
         if let Some(last) = shape.last_mut() {
             *last = e;
         }
         Ok((CpuStorage::F32(out), Shape::from(shape)))
     }
 
-    fn bwd(
-        &self,
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (g, n, m, d, e) = attention_dims(q.dims(), k.dims(), v.dims())?;
+    fn bwd(&self, [q, k, v]: [&Tensor; 3], grad: &Tensor) -> CResult<[Vec<f32>; 3]> {
+        let dims = attention_dims(q.dims(), k.dims(), v.dims())?;
         let name = self.name();
-        let (dq, dk, dv) = with_data(q, name, |q| {
-            with_data(k, name, |k| {
-                with_data(v, name, |v| {
-                    with_data(grad, name, |go| {
-                        Ok(self.backward(q, k, v, go, (g, n, m, d, e)))
-                    })
-                })
+        with_data(q, name, |q| {
+            with_data3(k, v, grad, name, |k, v, go| {
+                Ok(self.gradients(q, k, v, go, dims))
             })
-        })?;
-        Ok((
-            Some(Tensor::from_vec(dq, q.shape(), q.device())?),
-            Some(Tensor::from_vec(dk, k.shape(), k.device())?),
-            Some(Tensor::from_vec(dv, v.shape(), v.device())?),
-        ))
+        })
     }
 }
 
@@ -238,20 +205,19 @@ impl Attention {
     /// Flash-style backward: per head, per block of query rows, recompute the
     /// probabilities, then `dV += P^T dO`, `dS = P (dO V^T - rowsum(P dO V^T))`,
     /// `dQ = scale dS K`, `dK += scale dS^T Q`.
-    #[allow(clippy::type_complexity)]
-    fn backward(
+    fn gradients(
         &self,
         q: &[f32],
         k: &[f32],
         v: &[f32],
         go: &[f32],
         (g, n, m, d, e): (usize, usize, usize, usize, usize),
-    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    ) -> [Vec<f32>; 3] {
         let mut dq = vec![0f32; g * n * d];
         let mut dk = vec![0f32; g * m * d];
         let mut dv = vec![0f32; g * m * e];
         if n == 0 || d == 0 {
-            return (dq, dk, dv);
+            return [dq, dk, dv];
         }
         let sizes = [n * d, m * d, m * e.max(1)];
         for_each_chunk([&mut dq, &mut dk, &mut dv], sizes, |gi, [dq, dk, dv]| {
@@ -266,22 +232,10 @@ impl Attention {
                 let p = &mut p[..rows * m];
                 let dp = &mut dp[..rows * m];
                 self.probabilities(p, qb, kg, gi, (rows, m, d));
-                matmul_into(
-                    dv,
-                    (m, e, rows),
-                    Mat::transposed(p, m),
-                    Mat::rows(gob, e),
-                    1.0,
-                    true,
-                );
-                matmul_into(
-                    dp,
-                    (rows, m, e),
-                    Mat::rows(gob, e),
-                    Mat::transposed(vg, e),
-                    1.0,
-                    false,
-                );
+                let (pt, gor) = (Mat::transposed(p, m), Mat::rows(gob, e));
+                matmul_into(dv, (m, e, rows), pt, gor, 1.0, true);
+                let vt = Mat::transposed(vg, e);
+                matmul_into(dp, (rows, m, e), gor, vt, 1.0, false);
                 for (ds, pr) in dp.chunks_mut(m).zip(p.chunks(m)) {
                     let dot: f32 = ds.iter().zip(pr).map(|(a, b)| a * b).sum();
                     ds.iter_mut()
@@ -289,25 +243,13 @@ impl Attention {
                         .for_each(|(s, &pv)| *s = pv * (*s - dot));
                 }
                 let dqb = &mut dq[r0 * d..(r0 + rows) * d];
-                matmul_into(
-                    dqb,
-                    (rows, d, m),
-                    Mat::rows(dp, m),
-                    Mat::rows(kg, d),
-                    self.scale,
-                    false,
-                );
-                matmul_into(
-                    dk,
-                    (m, d, rows),
-                    Mat::transposed(dp, m),
-                    Mat::rows(qb, d),
-                    self.scale,
-                    true,
-                );
+                let (ds, kr) = (Mat::rows(dp, m), Mat::rows(kg, d));
+                matmul_into(dqb, (rows, d, m), ds, kr, self.scale, false);
+                let (dst, qr) = (Mat::transposed(dp, m), Mat::rows(qb, d));
+                matmul_into(dk, (m, d, rows), dst, qr, self.scale, true);
             }
         });
-        (dq, dk, dv)
+        [dq, dk, dv]
     }
 }
 
@@ -344,7 +286,7 @@ pub fn attention(
             group,
         };
         q.contiguous()?
-            .apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+            .apply_op3(&k.contiguous()?, &v.contiguous()?, Ternary(op))
     } else {
         reference::attention(q, k, v, scale, key_bias)
     }

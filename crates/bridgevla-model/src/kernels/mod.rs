@@ -109,6 +109,55 @@ fn two_grads(
     ))
 }
 
+/// A fused op over three f32 tensors. [`Ternary`] makes it one of candle's `CustomOp3`s,
+/// so that the storage plumbing (and the trait's long signatures) is written once.
+trait TernaryOp {
+    fn name(&self) -> &'static str;
+    /// The output and its shape, from the inputs' contiguous data and their layouts.
+    fn fwd(&self, inputs: [(&[f32], &Layout); 3]) -> Forward;
+    /// The inputs' gradients, from the output's.
+    fn bwd(&self, inputs: [&Tensor; 3], grad: &Tensor) -> CResult<[Vec<f32>; 3]>;
+}
+
+/// A [`TernaryOp`] as a candle custom op.
+struct Ternary<T>(T);
+
+impl<T: TernaryOp + Send + Sync> CustomOp3 for Ternary<T> {
+    fn name(&self) -> &'static str {
+        self.0.name()
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Forward {
+        let name = self.0.name();
+        self.0.fwd([
+            (cpu_slice(s1, l1, name)?, l1),
+            (cpu_slice(s2, l2, name)?, l2),
+            (cpu_slice(s3, l3, name)?, l3),
+        ])
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [da, db, dc] = self.0.bwd([a, b, c], grad)?;
+        let shaped = |d, t: &Tensor| Tensor::from_vec(d, t.shape(), t.device()).map(Some);
+        Ok((shaped(da, a)?, shaped(db, b)?, shaped(dc, c)?))
+    }
+}
+
 /// Rows of `width` per parallel task.
 fn rows_per_task(width: usize) -> usize {
     (GRAIN / width.max(1)).max(1)

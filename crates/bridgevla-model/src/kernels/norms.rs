@@ -101,62 +101,30 @@ impl CustomOp2 for Norm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = with_data(x, Self::RMS, |xs| {
-            with_data(w, Self::RMS, |ws| {
-                with_data(grad, Self::RMS, |g| Ok(self.backward(xs, ws, g)))
-            })
+        let (dx, dw, _) = with_data3(x, w, grad, Self::RMS, |xs, ws, g| {
+            Ok(self.backward(xs, ws, g))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
-            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
-        ))
+        two_grads(x, dx, w, dw)
     }
 }
 
-impl CustomOp3 for Norm {
+impl TernaryOp for Norm {
     fn name(&self) -> &'static str {
         Self::LAYER
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Forward {
-        self.check(l1, l2)?;
-        self.check(l1, l3)?;
-        let x = cpu_slice(s1, l1, Self::LAYER)?;
-        let w = cpu_slice(s2, l2, Self::LAYER)?;
-        let b = cpu_slice(s3, l3, Self::LAYER)?;
-        Ok((
-            CpuStorage::F32(self.forward(x, w, Some(b))),
-            l1.shape().clone(),
-        ))
+    fn fwd(&self, [(x, lx), (w, lw), (b, lb)]: [(&[f32], &Layout); 3]) -> Forward {
+        self.check(lx, lw)?;
+        self.check(lx, lb)?;
+        let out = self.forward(x, w, Some(b));
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let name = Self::LAYER;
-        let (dx, dw, db) = with_data(x, name, |xs| {
-            with_data(w, name, |ws| {
-                with_data(grad, name, |g| Ok(self.backward(xs, ws, g)))
-            })
+    fn bwd(&self, [x, w, _]: [&Tensor; 3], grad: &Tensor) -> CResult<[Vec<f32>; 3]> {
+        let (dx, dw, db) = with_data3(x, w, grad, Self::LAYER, |xs, ws, g| {
+            Ok(self.backward(xs, ws, g))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
-            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
-            Some(Tensor::from_vec(db, b.shape(), b.device())?),
-        ))
+        Ok([dx, dw, db])
     }
 }
 
@@ -183,7 +151,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResu
             offset: 0.0,
         };
         x.contiguous()?
-            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, Ternary(op))
     } else {
         reference::layer_norm(x, weight, bias, eps)
     }

@@ -4,7 +4,7 @@
 
 use crate::gripper::side_on;
 use crate::motion::Action;
-use crate::scene::{BodyKind, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Joint, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 
@@ -56,7 +56,12 @@ impl Cabinet {
                 &drawer_parts(),
             );
             closed[k] = pose;
-            scene.slide(chest, drawers[k], Vec3::NEG_X, local, [0.0, TRAVEL], None);
+            let slide = Joint::Slide {
+                axis: Vec3::NEG_X,
+                limits: [0.0, TRAVEL],
+                spring: None,
+            };
+            scene.join(chest, drawers[k], local, slide);
         }
         Self { drawers, closed }
     }
@@ -146,18 +151,11 @@ fn shell_parts() -> Vec<Part> {
 /// stand-offs).
 fn drawer_parts() -> [Part; 8] {
     let t = TRAY_HALF;
+    let [left, right] = Part::side_walls(t, WALL, WOOD);
     [
         Part::cuboid(Vec3::new(t.x, t.y, WALL), Vec3::new(0.0, 0.0, -WALL), WOOD),
-        Part::cuboid(
-            Vec3::new(t.x, WALL, t.z),
-            Vec3::new(0.0, t.y + WALL, t.z),
-            WOOD,
-        ),
-        Part::cuboid(
-            Vec3::new(t.x, WALL, t.z),
-            Vec3::new(0.0, -t.y - WALL, t.z),
-            WOOD,
-        ),
+        left,
+        right,
         Part::cuboid(
             Vec3::new(WALL, t.y, t.z),
             Vec3::new(t.x + WALL, 0.0, t.z),

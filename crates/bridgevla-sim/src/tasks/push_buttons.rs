@@ -6,7 +6,7 @@ use super::{SuccessCheck, TaskInstance, Variation, colours_with, spread_position
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{self, BodyKind, Part, Scene, TABLE_TOP};
+use crate::scene::{self, BodyKind, Joint, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
@@ -108,14 +108,13 @@ impl Button {
                 scene::colours()[colour].rgb,
             )],
         );
-        scene.slide(
-            housing,
-            cap,
-            Vec3::Z,
-            Vec3::new(0.0, 0.0, rest - TABLE_TOP - HOUSING_HALF),
-            [-0.015, 0.0],
-            Some(60.0),
-        );
+        let anchor = Vec3::new(0.0, 0.0, rest - TABLE_TOP - HOUSING_HALF);
+        let spring = Joint::Slide {
+            axis: Vec3::Z,
+            limits: [-0.015, 0.0],
+            spring: Some(60.0),
+        };
+        scene.join(housing, cap, anchor, spring);
         Self { cap, rest, at }
     }
 

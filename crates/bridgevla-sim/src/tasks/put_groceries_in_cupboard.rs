@@ -55,6 +55,7 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
 /// sides, raised on a solid stand.
 fn cupboard_parts() -> [Part; 6] {
     let white = [0.85, 0.85, 0.8];
+    let [left, right] = Part::side_walls(INNER, WALL, white);
     [
         Part::cuboid(
             Vec3::new(INNER.x, INNER.y + WALL, WALL),
@@ -71,16 +72,8 @@ fn cupboard_parts() -> [Part; 6] {
             Vec3::new(INNER.x + WALL, 0.0, INNER.z),
             white,
         ),
-        Part::cuboid(
-            Vec3::new(INNER.x, WALL, INNER.z),
-            Vec3::new(0.0, INNER.y + WALL, INNER.z),
-            white,
-        ),
-        Part::cuboid(
-            Vec3::new(INNER.x, WALL, INNER.z),
-            Vec3::new(0.0, -INNER.y - WALL, INNER.z),
-            white,
-        ),
+        left,
+        right,
         Part::cuboid(
             Vec3::new(INNER.x, INNER.y, SHELF_HEIGHT / 2.0 - WALL),
             Vec3::new(0.0, 0.0, -SHELF_HEIGHT / 2.0 - WALL),

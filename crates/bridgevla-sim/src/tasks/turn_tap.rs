@@ -7,7 +7,7 @@ use super::{TaskInstance, Variation};
 use crate::Result;
 use crate::gripper::top_down;
 use crate::motion::Action;
-use crate::scene::{BodyKind, Part, Scene, TABLE_TOP};
+use crate::scene::{BodyKind, Joint, Part, Scene, TABLE_TOP};
 use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand::Rng;
@@ -83,7 +83,11 @@ fn build_turning(
             pose,
             &[Part::cuboid(BAR_HALF, Vec3::ZERO, colours[k])],
         );
-        scene.hinge(base, handle, Vec3::Z, local, [-2.5, 2.5]);
+        let hinge = Joint::Hinge {
+            axis: Vec3::Z,
+            limits: [-2.5, 2.5],
+        };
+        scene.join(base, handle, local, hinge);
         handles.push(handle);
     }
     let handle = handles[v.index];
