@@ -37,11 +37,15 @@ pub enum Factor {
     ObjectFriction,
     ObjectMass,
     Height,
+    ManipObjSize,
+    RecvObjSize,
 }
 
 impl Factor {
-    /// Every factor, in COLOSSEUM's order, then the real-robot paper's height.
-    pub const ALL: [Factor; 13] = [
+    /// Every factor, in COLOSSEUM's order, then the real-robot paper's height, then
+    /// COLOSSEUM's sizes (last, so that adding them left every other factor's samples
+    /// as they were).
+    pub const ALL: [Factor; 15] = [
         Self::ManipObjColor,
         Self::ManipObjTexture,
         Self::RecvObjColor,
@@ -55,6 +59,8 @@ impl Factor {
         Self::ObjectFriction,
         Self::ObjectMass,
         Self::Height,
+        Self::ManipObjSize,
+        Self::RecvObjSize,
     ];
 
     /// COLOSSEUM's name.
@@ -73,6 +79,8 @@ impl Factor {
             Self::ObjectFriction => "object_friction",
             Self::ObjectMass => "object_mass",
             Self::Height => "height",
+            Self::ManipObjSize => "manip_obj_size",
+            Self::RecvObjSize => "recv_obj_size",
         }
     }
 
@@ -104,6 +112,10 @@ impl Factor {
             Self::Height => {
                 "the table and everything on it 3-10 cm higher relative to the robot and its cameras (the real-robot paper's raised platform)"
             }
+            Self::ManipObjSize => {
+                "the manipulated objects' size, x0.75-1.25 each, about the middle of their base (not jointed ones)"
+            }
+            Self::RecvObjSize => "the receiving objects' size, as manip_obj_size",
         }
     }
 
@@ -212,30 +224,44 @@ fn recolourable(t: &Target, role: &[usize]) -> Vec<usize> {
     role.iter().filter(keep).copied().collect()
 }
 
-fn role_name(factor: Factor) -> &'static str {
+/// The objects of a role that a size factor may scale: those no joint holds and no
+/// expert's plan is built around.
+fn resizable(t: &Target, role: &[usize]) -> Vec<usize> {
+    let free = |i: &&usize| !t.scene.is_jointed(**i) && !t.roles.fixed_size.contains(i);
+    role.iter().filter(free).copied().collect()
+}
+
+/// The role an object factor applies to, by name, and its objects in `t`.
+fn role<'a>(factor: Factor, t: &Target<'a>) -> Option<(&'static str, &'a [usize])> {
+    use Factor::*;
     match factor {
-        Factor::ManipObjColor | Factor::ManipObjTexture => "manipulated",
-        _ => "receiving",
+        ManipObjColor | ManipObjTexture | ManipObjSize => {
+            Some(("manipulated", &t.roles.manipulated))
+        }
+        RecvObjColor | RecvObjTexture | RecvObjSize => Some(("receiving", &t.roles.receiving)),
+        _ => None,
     }
 }
 
 /// Why `factor` cannot apply to the episode `t`, or `None` when it can.
 pub fn not_applicable(factor: Factor, t: &Target) -> Option<String> {
-    let objects = match factor {
-        Factor::ManipObjColor | Factor::ManipObjTexture => &t.roles.manipulated,
-        Factor::RecvObjColor | Factor::RecvObjTexture => &t.roles.receiving,
-        _ => return None,
-    };
+    let (name, objects) = role(factor, t)?;
     if objects.is_empty() {
-        return Some(format!("the task has no {} object", role_name(factor)));
+        return Some(format!("the task has no {name} object"));
     }
-    let colour = matches!(factor, Factor::ManipObjColor | Factor::RecvObjColor);
-    (colour && recolourable(t, objects).is_empty()).then(|| {
-        format!(
-            "the instruction names the {} object's colour",
-            role_name(factor)
-        )
-    })
+    match factor {
+        Factor::ManipObjColor | Factor::RecvObjColor if recolourable(t, objects).is_empty() => {
+            Some(format!("the instruction names the {name} object's colour"))
+        }
+        Factor::ManipObjSize | Factor::RecvObjSize if resizable(t, objects).is_empty() => {
+            let why = match objects.iter().any(|&i| t.scene.is_jointed(i)) {
+                true => "moves on a joint",
+                false => "is what the expert's plan is built around",
+            };
+            Some(format!("the {name} object {why}"))
+        }
+        _ => None,
+    }
 }
 
 /// A colour far (> 0.3 in RGB) from every colour the instruction names.
@@ -274,22 +300,22 @@ pub fn apply(perturbation: &Perturbation, t: &mut Target, rng: &mut ChaCha8Rng) 
 fn apply_one(factor: Factor, t: &mut Target, rng: &mut ChaCha8Rng) -> Result<()> {
     match factor {
         Factor::ManipObjColor | Factor::RecvObjColor => {
-            let role = match factor {
-                Factor::ManipObjColor => &t.roles.manipulated,
-                _ => &t.roles.receiving,
-            };
-            for index in recolourable(t, role) {
+            let (_, objects) = role(factor, t).unwrap_or_default();
+            for index in recolourable(t, objects) {
                 let colour = unnamed_colour(rng, t.instruction);
                 t.scene.recolour(index, |_| colour);
             }
         }
         Factor::ManipObjTexture | Factor::RecvObjTexture => {
-            let role = match factor {
-                Factor::ManipObjTexture => &t.roles.manipulated,
-                _ => &t.roles.receiving,
-            };
-            for &index in role {
+            let (_, objects) = role(factor, t).unwrap_or_default();
+            for &index in objects {
                 t.scene.objects[index].texture = Some(Texture::random(rng));
+            }
+        }
+        Factor::ManipObjSize | Factor::RecvObjSize => {
+            let (_, objects) = role(factor, t).unwrap_or_default();
+            for index in resizable(t, objects) {
+                t.scene.scale(index, rng.random_range(0.75..=1.25))?;
             }
         }
         Factor::LightColor => light(t.rig, rng),
@@ -473,15 +499,12 @@ fn place_clear(t: &mut Target, index: usize, rng: &mut ChaCha8Rng) -> bool {
 mod tests {
     use super::*;
     use crate::env::Env;
+    use crate::tasks;
 
     const CAMERA: usize = 32;
 
     fn perturbed(task: &str, factor: Factor, seed: u64) -> Result<Env> {
         Env::perturbed(task, 0, seed, CAMERA, &Perturbation::Factors(vec![factor]))
-    }
-
-    fn poses(env: &Env, objects: std::ops::Range<usize>) -> Vec<Pose> {
-        objects.map(|i| env.scene.pose(i)).collect()
     }
 
     /// Under every factor that applies (and all of them at once) the scripted expert
@@ -533,17 +556,25 @@ mod tests {
                     continue;
                 }
             };
-            let moved = poses(&env, objects.clone())
-                .iter()
-                .zip(poses(&plain, objects.clone()))
-                .map(|(a, b)| (a.translation - b.translation).length())
+            // A size factor keeps each object standing where it stood: the middle of
+            // its base stays put.
+            let at = |env: &Env, i: usize| match factor {
+                Factor::ManipObjSize | Factor::RecvObjSize => {
+                    let (lo, hi) = env.scene.bounds(i);
+                    ((lo + hi) / 2.0).with_z(lo.z)
+                }
+                _ => env.scene.pose(i).translation,
+            };
+            let moved = (objects.clone())
+                .map(|i| (at(&env, i) - at(&plain, i)).length())
                 .fold(0f32, f32::max);
             // Extra bodies change the solver's order, so distractors may move things by
-            // a rounding error; nothing else may move them at all.
-            let allowed = if factor == Factor::DistractorObject {
-                1e-4
-            } else {
-                0.0
+            // a rounding error, as a resized object's base may; nothing else may move
+            // them at all.
+            let allowed = match factor {
+                Factor::DistractorObject => 1e-4,
+                Factor::ManipObjSize | Factor::RecvObjSize => 1e-6,
+                _ => 0.0,
             };
             assert!(
                 moved <= allowed,
@@ -593,6 +624,41 @@ mod tests {
             (rise - lift).abs() < 0.01,
             "the cloud rose {rise} m, the table {lift} m"
         );
+    }
+
+    /// The size factors scale the objects of their role (and only those) within
+    /// x0.75-1.25, and leave alone what moves on a joint or what the plan is built around.
+    #[test]
+    fn sizes_scale_the_objects_of_their_role() {
+        let task = "place_block_in_plate";
+        let plain = Env::new(task, 0, 3, CAMERA).unwrap();
+        let extent = |env: &Env, i: usize| {
+            let (lo, hi) = env.scene.bounds(i);
+            hi - lo
+        };
+        let roles = tasks::by_name(task)
+            .unwrap()
+            .roles(&plain.scene, 0)
+            .unwrap();
+        for (factor, role) in [
+            (Factor::ManipObjSize, &roles.manipulated),
+            (Factor::RecvObjSize, &roles.receiving),
+        ] {
+            let env = perturbed(task, factor, 3).unwrap();
+            for i in 2..plain.scene.objects.len() - 1 {
+                let ratio = extent(&env, i) / extent(&plain, i);
+                if role.contains(&i) {
+                    let s = ratio.x;
+                    assert!((0.75..=1.25).contains(&s), "{factor}: x{s}");
+                    assert!(ratio.abs_diff_eq(Vec3::splat(s), 1e-4), "{factor}: {ratio}");
+                } else {
+                    assert!(ratio.abs_diff_eq(Vec3::ONE, 1e-6), "{factor} resized {i}");
+                }
+            }
+        }
+        let err = |task, factor| perturbed(task, factor, 0).err().unwrap().to_string();
+        assert!(err("open_drawer", Factor::ManipObjSize).contains("joint"));
+        assert!(err("stack_blocks", Factor::RecvObjSize).contains("plan"));
     }
 
     #[test]

@@ -164,6 +164,27 @@ fn pack_user_data(id: u32, colour: Rgb) -> u128 {
     u128::from(id) | (u128::from(c) << 32)
 }
 
+/// `shape` scaled uniformly by `factor` about its origin; `None` for a kind of shape
+/// the scene never builds.
+fn scaled(shape: &SharedShape, factor: f32) -> Option<SharedShape> {
+    if let Some(c) = shape.as_cuboid() {
+        let h = c.half_extents * factor;
+        return Some(SharedShape::cuboid(h.x, h.y, h.z));
+    }
+    if let Some(c) = shape.as_cylinder() {
+        return Some(SharedShape::cylinder(
+            c.half_height * factor,
+            c.radius * factor,
+        ));
+    }
+    if let Some(b) = shape.as_ball() {
+        return Some(SharedShape::ball(b.radius * factor));
+    }
+    let hull = shape.as_convex_polyhedron()?;
+    let points: Vec<Vec3> = hull.points().iter().map(|p| *p * factor).collect();
+    SharedShape::convex_hull(&points)
+}
+
 pub(crate) fn to_rapier(p: &Pose) -> rapier3d::math::Pose {
     rapier3d::math::Pose::from_parts(p.translation, p.rotation)
 }
@@ -408,6 +429,36 @@ impl Scene {
             hi = hi.max(aabb.maxs);
         }
         (lo, hi)
+    }
+
+    /// Scales object `index` uniformly by `factor` about the centre of its bounding
+    /// box's base, so that it stands where it stood (its mass follows its volume).
+    pub fn scale(&mut self, index: usize, factor: f32) -> Result<()> {
+        let (lo, hi) = self.bounds(index);
+        let pivot = ((lo + hi) / 2.0).with_z(lo.z);
+        let object = &self.objects[index];
+        for &c in &object.colliders {
+            let collider = &mut self.world.colliders[c];
+            let shape = scaled(collider.shared_shape(), factor).ok_or_else(|| {
+                SimError::Task(format!("{}: a part of it cannot be scaled", object.name))
+            })?;
+            collider.set_shape(shape);
+            let local = collider.position_wrt_parent().copied();
+            let local = local.unwrap_or(rapier3d::math::Pose::IDENTITY);
+            collider.set_translation_wrt_parent(local.translation * factor);
+        }
+        let body = &mut self.world.bodies[object.body];
+        let mut pose = *body.position();
+        pose.translation = pivot + (pose.translation - pivot) * factor;
+        body.set_position(pose, true);
+        Ok(())
+    }
+
+    /// Whether object `index` is held by a joint (a drawer, a button, a tap handle).
+    pub fn is_jointed(&self, index: usize) -> bool {
+        let body = self.objects[index].body;
+        let joints = &self.world.impulse_joints;
+        joints.attached_joints(body).next().is_some()
     }
 
     /// Moves object `index` to `pose` (at rest).

@@ -63,6 +63,10 @@ pub struct TaskInfo {
     /// Those of them that the instruction names by colour ("the red button", the pegs
     /// of "the red spoke"): recolouring them would change the task.
     pub named_by_colour: Vec<String>,
+    /// Receiving objects whose size the expert's plan is built around: resizing them
+    /// would leave the plan behind.
+    #[serde(default)]
+    pub fixed_size: Vec<String>,
 }
 
 #[derive(Deserialize)]
@@ -88,6 +92,7 @@ pub struct Roles {
     pub manipulated: Vec<usize>,
     pub receiving: Vec<usize>,
     pub named_by_colour: Vec<usize>,
+    pub fixed_size: Vec<usize>,
 }
 
 /// Builds one episode of a variation: adds the task's objects to the scene (which holds
@@ -201,6 +206,7 @@ impl Task {
             manipulated: find(&self.info().manipulated)?,
             receiving: find(&self.info().receiving)?,
             named_by_colour: find(&self.info().named_by_colour)?,
+            fixed_size: find(&self.info().fixed_size)?,
         })
     }
 }

@@ -111,11 +111,12 @@ fn add_groceries(scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> u
     item
 }
 
-/// The expert: a side grasp of the item at `at` (half-extents `half`) 1 cm below its
-/// top (so that the palm clears the table), lifted to the shelf's height, through the
+/// The expert: a side grasp of the item at `at` (half-extents `half`) at its middle,
+/// or higher where the palm would not clear the table (so that it holds a resized item
+/// too), lifted to the shelf's height, through the
 /// cupboard's front (at `front_x`) onto the shelf, released, and back out.
 fn expert_actions(at: Vec3, half: Vec3, shelf: Vec3, front_x: f32) -> Vec<Action> {
-    let grasp = at.with_z((at.z + half.z - 0.02).max(TABLE_TOP + 0.045));
+    let grasp = at.with_z(at.z.max(TABLE_TOP + 0.045));
     let lift_z = shelf.z + (grasp.z - (at.z - half.z)) + 0.015;
     let inside = Vec3::new(shelf.x - 0.01, shelf.y, lift_z);
     let front = Vec3::new(front_x - 0.12, shelf.y, lift_z);
