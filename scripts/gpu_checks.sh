@@ -8,7 +8,8 @@
 # 2. the 3B preset, random bf16 weights: both passes, median and p99 of 100 calls;
 # 3. one 3B training step at batch 8 (vision tower and embeddings frozen, bf16 mixed
 #    precision): time and peak GPU memory;
-# 4. `bench --training --preset small` on the GPU and on this machine's CPU (a ratio).
+# 4. `bench --training --preset small` on the GPU and on this machine's CPU (a ratio);
+# 5. this machine's CPU kernels, native (AVX-512 where it has it) against BRIDGEVLA_KERNELS=avx2.
 # Run from the repository root (the fixture is read from the source tree).
 set -uo pipefail
 bundle=${1:-target/cuda-bundle}
@@ -77,6 +78,17 @@ step "4. small preset's training step: GPU, then this machine's CPU"
 "$bin" bench --training --preset small --device cpu --calls 3 --json "$out/training_small_cpu.json" ||
     failures=$((failures + 1))
 echo "CPU threads: $(nproc)"
+
+step "5. this machine's CPU kernel paths: 12 stage-1 steps native and held to AVX2"
+grep -o -m1 'avx512f' /proc/cpuinfo || echo "no AVX-512 here: both runs take the same path"
+for path in native avx2; do
+    BRIDGEVLA_KERNELS=$path "$bin" pretrain --steps 12 --batch 4 --save-every 12 \
+        --out "$scratch/kernels_$path" > /dev/null || failures=$((failures + 1))
+    cut -d, -f1-3 "$scratch/kernels_$path/metrics.jsonl" > "$out/kernels_$path.txt"
+done
+cmp -s "$out/kernels_native.txt" "$out/kernels_avx2.txt" &&
+    echo "the two paths' losses agree bit for bit" ||
+    { echo "the two paths' losses part:"; paste "$out/kernels_native.txt" "$out/kernels_avx2.txt" | head -12; }
 
 step "done: $failures step(s) failed"
 exit "$failures"

@@ -8,12 +8,13 @@
 //! the bins the rotation head predicts, and [`augment`] perturbs clouds and actions
 //! jointly for training. [`pose`] holds rigid transforms, [`ply`] reads and writes
 //! point-cloud files, [`example`] builds a small tabletop scene,
-//! [`limits`] bounds every size a user controls, and [`atomic`] replaces files and folders so that a kill never loses the last whole one.
+//! [`limits`] bounds every size a user controls, [`atomic`] replaces files and folders so that a kill never loses the last whole one, and [`cpu`] picks the instruction set of every stage's CPU kernels.
 
 pub mod atomic;
 pub mod augment;
 pub mod camera;
 pub mod cloud;
+pub mod cpu;
 mod error;
 pub mod example;
 pub mod heatmap;

@@ -18,6 +18,7 @@
 //! the cube are not drawn. Ties are broken by point index, so output is deterministic.
 
 use crate::cloud::{Cube, PointCloud};
+use crate::cpu::KernelPath;
 use crate::workspace::CubePoint;
 use glam::Vec3;
 
@@ -220,17 +221,16 @@ impl Renderer {
     pub fn render_view_into(&self, cloud: &PointCloud<Cube>, view: View, image: &mut ViewImage) {
         SCRATCH.with_borrow_mut(|scratch| {
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-                && std::arch::is_x86_feature_detected!("avx512dq")
-            {
-                // SAFETY: the CPU has the features the function is compiled for (just checked).
-                return unsafe { self.render_view_avx512(cloud, view, image, scratch) };
-            }
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: as above.
-                return unsafe { self.render_view_avx2(cloud, view, image, scratch) };
+            match KernelPath::current() {
+                // SAFETY: the CPU has the features each function is compiled for
+                // (`current` checked them).
+                KernelPath::Avx512 => {
+                    return unsafe { self.render_view_avx512(cloud, view, image, scratch) };
+                }
+                KernelPath::Avx2 => {
+                    return unsafe { self.render_view_avx2(cloud, view, image, scratch) };
+                }
+                KernelPath::Scalar => {}
             }
             self.render_view_portable(cloud, view, image, scratch)
         })

@@ -6,6 +6,8 @@
 //! inlines, so LLVM vectorises the loops around it: 8 or 16 lanes per instruction
 //! instead of one call per value.
 
+use bridgevla_geom::cpu::KernelPath;
+
 const LOG2_E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split in two so that `n * LN2_HI` is exact for the n that occur (Cody-Waite).
 const LN2_HI: f32 = 0.693_359_4;
@@ -43,23 +45,18 @@ pub fn exp(x: f32) -> f32 {
     if x < UNDERFLOW { 0.0 } else { y }
 }
 
-/// Runs `f` compiled for the widest instruction set this CPU has. `f` must be a closure
-/// whose work inlines into it (slice loops over [`exp`] and arithmetic), so that the
-/// chosen variant's instructions reach the loop.
+/// Runs `f` compiled for the instruction set of [`KernelPath::current`]. `f` must be a
+/// closure whose work inlines into it (slice loops over [`exp`] and arithmetic), so that
+/// the chosen variant's instructions reach the loop.
 #[inline(always)]
 pub fn dispatch<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
-    {
-        let avx2 = std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma");
-        if avx2 && std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features the function is compiled for (just checked).
-            return unsafe { with_avx512(f) };
-        }
-        if avx2 {
-            // SAFETY: as above.
-            return unsafe { with_avx2(f) };
-        }
+    match KernelPath::current() {
+        // SAFETY: the CPU has the features each function is compiled for (`current`
+        // checked them).
+        KernelPath::Avx512 => return unsafe { with_avx512(f) },
+        KernelPath::Avx2 => return unsafe { with_avx2(f) },
+        KernelPath::Scalar => {}
     }
     f()
 }

@@ -370,8 +370,9 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
         .map_or(format!("preset {} (random weights)", args.preset), |p| {
             p.display().to_string()
         });
+    let kernels = bridgevla_geom::cpu::KernelPath::current().name();
     println!(
-        "inference latency, {model}, observation -> action (both passes), {} calls: median {:.1} ms, p99 {:.1} ms",
+        "inference latency, {model}, observation -> action (both passes), {} calls, {kernels} kernels: median {:.1} ms, p99 {:.1} ms",
         times.len(),
         median * 1e3,
         p99 * 1e3
@@ -384,6 +385,7 @@ pub fn run_bench(args: &BenchArgs) -> Result<()> {
             "median_s": median,
             "p99_s": p99,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+            "kernels": kernels,
         });
         crate::write_json(path, &json)?;
     }

@@ -122,6 +122,12 @@ fn main() -> std::process::ExitCode {
     let sub = matches
         .subcommand()
         .map_or_else(clap::ArgMatches::default, |(_, m)| m.clone());
+    // The kernels' instruction set is read from the environment once, on first use; an
+    // unknown value would silently run the native path, so it stops here.
+    if let Err(e) = bridgevla_geom::cpu::KernelPath::from_env() {
+        eprintln!("error: {e}");
+        return std::process::ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
         Command::Preset(args) => model_cmds::run_preset(&args),

@@ -999,3 +999,19 @@ fn recipes_are_listed_and_a_folder_keeps_to_its_recipe() {
     );
     assert!(!dir.path().join("demos").exists());
 }
+
+#[test]
+fn an_unknown_kernel_path_is_refused_naming_it() {
+    let err = bridgevla()
+        .env("BRIDGEVLA_KERNELS", "avx3")
+        .args(["tasks"])
+        .fails();
+    assert!(
+        err.contains("BRIDGEVLA_KERNELS") && err.contains("avx3"),
+        "{err}"
+    );
+    bridgevla()
+        .env("BRIDGEVLA_KERNELS", "avx2")
+        .args(["tasks"])
+        .succeeds();
+}
