@@ -17,6 +17,7 @@
 
 use crate::keyframes::Motion;
 use crate::{DataError, Result};
+use bridgevla_geom::WithPath;
 use bridgevla_geom::camera::fuse;
 use bridgevla_geom::{Bounds, Camera, DepthImage, Intrinsics, PointCloud, Pose, RgbImage, World};
 use serde::{Deserialize, Serialize};
@@ -158,12 +159,15 @@ fn save_png(path: &Path, w: usize, h: usize, bytes: Vec<u8>) -> Result<()> {
             message: format!("{len} bytes are not a {w}x{h} RGB image"),
         }
     })?;
-    crate::picture::save_rgb(path, &img).map_err(|e| DataError::image(path, e))
+    Ok(crate::picture::save_rgb(path, &img)
+        .map_err(Box::new)
+        .with_path(path)?)
 }
 
 fn load_png(path: &Path, w: usize, h: usize) -> Result<Vec<[u8; 3]>> {
     let img = image::open(path)
-        .map_err(|e| DataError::image(path, e))?
+        .map_err(Box::new)
+        .with_path(path)?
         .to_rgb8();
     if img.dimensions() != (w as u32, h as u32) {
         return Err(DataError::Inconsistent {
@@ -202,7 +206,7 @@ fn write_camera_frame(dir: &Path, i: usize, name: &str, c: &CameraFrame) -> Resu
         .collect();
     for (kind, bytes) in [("rgb", rgb), ("depth", depth), ("mask", mask)] {
         let folder = dir.join(format!("{name}_{kind}"));
-        std::fs::create_dir_all(&folder).map_err(|e| DataError::io(&folder, e))?;
+        std::fs::create_dir_all(&folder).with_path(&folder)?;
         save_png(&folder.join(format!("{i}.png")), w, h, bytes)?;
     }
     Ok(())
@@ -285,8 +289,8 @@ pub fn write_episode_json(
         source: source.map(String::from),
     };
     let path = dir.join("episode.json");
-    let text = serde_json::to_string(&meta).map_err(|source| DataError::json(&path, source))?;
-    bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(|e| DataError::io(&path, e))
+    let text = serde_json::to_string(&meta).with_path(&path)?;
+    Ok(bridgevla_geom::atomic::write(&path, text.as_bytes()).with_path(&path)?)
 }
 
 /// Reads an episode folder written by [`write_episode`].
@@ -354,12 +358,10 @@ fn check_meta(meta: &EpisodeMeta) -> std::result::Result<(), String> {
 /// Checks that a PNG exists with the size `episode.json` gives, reading its header only.
 fn check_png(path: &Path, w: usize, h: usize) -> Result<()> {
     let reader = image::ImageReader::open(path)
-        .map_err(|e| DataError::io(path, e))?
+        .with_path(path)?
         .with_guessed_format()
-        .map_err(|e| DataError::io(path, e))?;
-    let (pw, ph) = reader
-        .into_dimensions()
-        .map_err(|e| DataError::image(path, e))?;
+        .with_path(path)?;
+    let (pw, ph) = reader.into_dimensions().map_err(Box::new).with_path(path)?;
     if (pw as usize, ph as usize) != (w, h) {
         return Err(DataError::Inconsistent {
             path: path.to_path_buf(),
@@ -398,7 +400,7 @@ impl LazyEpisode {
     /// Reads and checks `episode.json` in `dir`.
     pub fn open(dir: &Path) -> Result<Self> {
         let path = dir.join("episode.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+        let text = std::fs::read_to_string(&path).with_path(&path)?;
         let meta: EpisodeMeta =
             serde_json::from_str(&text).map_err(|e| DataError::Inconsistent {
                 path: path.clone(),

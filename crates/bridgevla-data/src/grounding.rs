@@ -19,6 +19,7 @@
 //! view (aspect kept, padded with black), boxes with it.
 
 use crate::{DataError, Result};
+use bridgevla_geom::WithPath;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -75,7 +76,7 @@ impl GroundingSet {
 pub fn read_grounding(path: &Path) -> Result<GroundingSet> {
     let files: Vec<PathBuf> = if path.is_dir() {
         let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| DataError::io(path, e))?
+            .with_path(path)?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|x| x == "json" || x == "jsonl"))
             .collect();
@@ -110,7 +111,7 @@ pub fn read_grounding(path: &Path) -> Result<GroundingSet> {
 }
 
 fn read_file(file: &Path, set: &mut GroundingSet) -> Result<()> {
-    let text = std::fs::read_to_string(file).map_err(|e| DataError::io(file, e))?;
+    let text = std::fs::read_to_string(file).with_path(file)?;
     let folder = file.parent().unwrap_or(Path::new("."));
     let images = ImageFinder::new(folder);
     if file.extension().is_some_and(|x| x == "jsonl") {
@@ -122,8 +123,7 @@ fn read_file(file: &Path, set: &mut GroundingSet) -> Result<()> {
         }
         return Ok(());
     }
-    let value: Value =
-        serde_json::from_str(&text).map_err(|source| DataError::json(file, source))?;
+    let value: Value = serde_json::from_str(&text).with_path(file)?;
     match &value {
         Value::Array(items) => items
             .iter()
@@ -431,7 +431,8 @@ impl Letterboxed {
 /// Reads a record's image and letterboxes it with its boxes.
 pub fn letterbox(record: &GroundingRecord, size: usize) -> Result<Letterboxed> {
     let img = image::open(&record.image)
-        .map_err(|source| DataError::image(&record.image, source))?
+        .map_err(Box::new)
+        .with_path(&record.image)?
         .to_rgb8();
     let (w, h) = img.dimensions();
     let scale = size as f32 / w.max(h) as f32;

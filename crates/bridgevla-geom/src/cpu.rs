@@ -31,11 +31,7 @@ impl KernelPath {
     /// The path for a [`KERNELS_ENV`] value on a CPU with (or without) AVX2+FMA and
     /// AVX-512; an unknown value is an error naming it.
     pub fn choose(env: Option<&str>, avx2: bool, avx512: bool) -> Result<Self, String> {
-        let widest = match (avx2, avx512) {
-            (true, true) => Self::Avx512,
-            (true, false) => Self::Avx2,
-            _ => Self::Scalar,
-        };
+        let widest = Self::widest(avx2, avx512);
         match env {
             None | Some("") | Some("native") => Ok(widest),
             Some("avx2") if widest == Self::Avx512 => Ok(Self::Avx2),
@@ -46,13 +42,21 @@ impl KernelPath {
         }
     }
 
+    /// The widest path of a CPU with (or without) AVX2+FMA and AVX-512.
+    fn widest(avx2: bool, avx512: bool) -> Self {
+        match (avx2, avx512) {
+            (true, true) => Self::Avx512,
+            (true, false) => Self::Avx2,
+            _ => Self::Scalar,
+        }
+    }
+
     /// This CPU's path under the environment (read once; an unknown value runs natively,
     /// and [`KernelPath::from_env`] reports it).
     pub fn current() -> Self {
         static PATH: OnceLock<KernelPath> = OnceLock::new();
         *PATH.get_or_init(|| {
-            let native = Self::choose(None, cpu_avx2(), cpu_avx512());
-            Self::from_env().or(native).unwrap_or(Self::Scalar)
+            Self::from_env().unwrap_or_else(|_| Self::widest(cpu_avx2(), cpu_avx512()))
         })
     }
 

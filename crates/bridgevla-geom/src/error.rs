@@ -71,3 +71,16 @@ impl<E> FileError<E> {
         }
     }
 }
+
+/// Names the file a fallible file operation was about: `std::fs::read(p).with_path(p)?`
+/// turns its error into a [`FileError`], which `?` turns into whichever crate error wraps
+/// one. (`.map_err(Box::new)` first keeps a large cause small.)
+pub trait WithPath<T, E> {
+    fn with_path(self, path: impl Into<PathBuf>) -> std::result::Result<T, FileError<E>>;
+}
+
+impl<T, E> WithPath<T, E> for std::result::Result<T, E> {
+    fn with_path(self, path: impl Into<PathBuf>) -> std::result::Result<T, FileError<E>> {
+        self.map_err(|source| FileError::new(path, source))
+    }
+}

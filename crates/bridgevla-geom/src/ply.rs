@@ -5,7 +5,7 @@
 //! elements (faces, ...) are read past and ignored. Points without colour are white.
 
 use crate::cloud::{PointCloud, World};
-use crate::{FileError, GeomError, Result};
+use crate::{GeomError, Result, WithPath};
 use std::io::Write;
 use std::path::Path;
 
@@ -93,7 +93,7 @@ enum Format {
 /// Reads a PLY file into a world-frame cloud.
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PointCloud<World>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| FileError::new(path, source))?;
+    let bytes = std::fs::read(path).with_path(path)?;
     parse_ply(&bytes, path)
 }
 
@@ -350,7 +350,6 @@ fn read_binary(
 /// Writes a binary little-endian PLY with float `x y z` and uchar `red green blue`.
 pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud<World>) -> Result<()> {
     let path = path.as_ref();
-    let io = |source| GeomError::from(FileError::new(path, source));
     let mut out = Vec::with_capacity(200 + cloud.len() * 15);
     write!(
         out,
@@ -359,14 +358,14 @@ pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud<World>) -> Result<()
          property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
         cloud.len()
     )
-    .map_err(io)?;
+    .with_path(path)?;
     for (p, c) in cloud.points().iter().zip(cloud.colors()) {
         for v in p.to_array() {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(c);
     }
-    crate::atomic::write(path, &out).map_err(io)
+    Ok(crate::atomic::write(path, &out).with_path(path)?)
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@ use crate::heads::{HeatmapHead, Mlp, RotationHead, view_features};
 use crate::weights::LoadedParams;
 use crate::{ModelError, PaliGemma, PaliGemmaConfig, Result, Weights};
 use bridgevla_geom::PixelCoord;
+use bridgevla_geom::WithPath;
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
 
@@ -190,10 +191,9 @@ impl BridgeVla {
 
     /// Writes `config.json` and `model.safetensors` into `dir`.
     pub fn save(&self, params: &LoadedParams, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        std::fs::create_dir_all(dir).with_path(dir)?;
         let cfg = dir.join("config.json");
-        bridgevla_geom::atomic::write(&cfg, self.config.to_json().as_bytes())
-            .map_err(|e| ModelError::io(&cfg, e))?;
+        bridgevla_geom::atomic::write(&cfg, self.config.to_json().as_bytes()).with_path(&cfg)?;
         params.save(&dir.join("model.safetensors"))
     }
 

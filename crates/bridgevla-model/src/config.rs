@@ -5,6 +5,7 @@
 //! `"bridgevla"`, which transformers ignores.
 
 use crate::{ModelError, Result};
+use bridgevla_geom::WithPath;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -572,7 +573,7 @@ impl PaliGemmaConfig {
 
     /// Reads `config.json` from a file.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let text = std::fs::read_to_string(path).with_path(path)?;
         Self::from_json(&text).map_err(|e| match e {
             ModelError::Config(m) => ModelError::Config(format!("{}: {m}", path.display())),
             other => other,

@@ -1,5 +1,5 @@
 use bridgevla_geom::FileError;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Everything that can go wrong in the model crate; each variant names the offending value.
 #[derive(Debug, thiserror::Error)]
@@ -37,17 +37,3 @@ pub enum ModelError {
 #[derive(Debug, thiserror::Error)]
 #[error(transparent)]
 pub struct TokenizerError(pub tokenizers::Error);
-
-impl ModelError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        FileError::new(path, source).into()
-    }
-
-    pub(crate) fn tensor_file(path: &Path, source: candle_core::Error) -> Self {
-        FileError::new(path, Box::new(source)).into()
-    }
-
-    pub(crate) fn tokenizer_file(path: &Path, source: tokenizers::Error) -> Self {
-        FileError::new(path, TokenizerError(source)).into()
-    }
-}

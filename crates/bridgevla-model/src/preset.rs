@@ -1,8 +1,10 @@
 //! Named model sizes. `paligemma-3b-pt-224` is the paper's backbone (for GPUs); `small`
 //! trains on two CPU cores; `tiny` exists for tests. Same code path, different config.
 
+use crate::TokenizerError;
 use crate::tokenizer::{BYTE_BOS, BYTE_EOS, BYTE_IMAGE, BYTE_PAD, instruction_vocab_size};
 use crate::{BridgeVlaConfig, ModelError, PaliGemmaConfig, Result, TextConfig, VisionConfig};
+use bridgevla_geom::WithPath;
 
 /// The names `preset` accepts.
 pub const PRESETS: &[&str] = &["paligemma-3b-pt-224", "small", "tiny"];
@@ -112,10 +114,10 @@ pub fn preset(name: &str) -> Result<PaliGemmaConfig> {
 /// `tokenizer.json` into `dir`. Returns the files written.
 pub fn write_preset(name: &str, dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
     let config = preset(name)?;
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    std::fs::create_dir_all(dir).with_path(dir)?;
     let config_path = dir.join("config.json");
     bridgevla_geom::atomic::write(&config_path, config.to_json().as_bytes())
-        .map_err(|e| ModelError::io(&config_path, e))?;
+        .with_path(&config_path)?;
     let mut written = vec![config_path];
     if config.image_token_index == BYTE_IMAGE {
         written.push(write_instruction_tokenizer(dir)?);
@@ -128,7 +130,8 @@ fn write_instruction_tokenizer(dir: &std::path::Path) -> Result<std::path::PathB
     let path = dir.join("tokenizer.json");
     crate::tokenizer::instruction_tokenizer()?
         .save(&path, true)
-        .map_err(|source| ModelError::tokenizer_file(&path, source))?;
+        .map_err(TokenizerError)
+        .with_path(&path)?;
     Ok(path)
 }
 
@@ -146,13 +149,13 @@ pub fn write_random_checkpoint(
     max_shard_bytes: usize,
 ) -> Result<Vec<std::path::PathBuf>> {
     let config = preset(name)?;
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    std::fs::create_dir_all(dir).with_path(dir)?;
     let (_, params) = crate::BridgeVla::random(&config, seed, &candle_core::Device::Cpu, false)?;
     let mut written = params.save_sharded(dir, dtype, max_shard_bytes)?;
     drop(params);
     let config_path = dir.join("config.json");
     bridgevla_geom::atomic::write(&config_path, config.to_json().as_bytes())
-        .map_err(|e| ModelError::io(&config_path, e))?;
+        .with_path(&config_path)?;
     written.extend([config_path, write_instruction_tokenizer(dir)?]);
     Ok(written)
 }

@@ -7,6 +7,7 @@
 //! is mapped onto it on load.
 
 use crate::{ModelError, Result};
+use bridgevla_geom::WithPath;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -350,8 +351,9 @@ impl LoadedParams {
     pub fn save(&self, path: &Path) -> Result<()> {
         let map: BTreeMap<String, Tensor> = self.all.iter().cloned().collect();
         let map: HashMap<String, Tensor> = map.into_iter().collect();
-        candle_core::safetensors::save(&map, path)
-            .map_err(|source| ModelError::tensor_file(path, source))
+        Ok(candle_core::safetensors::save(&map, path)
+            .map_err(Box::new)
+            .with_path(path)?)
     }
 }
 
@@ -454,17 +456,17 @@ impl LoadedParams {
             }
             let path = dir.join(&name);
             let partial = dir.join(format!(".{name}.partial"));
-            let file_err = |source| ModelError::tensor_file(&path, source);
-            candle_core::safetensors::save(&map, &partial).map_err(file_err)?;
-            std::fs::rename(&partial, &path).map_err(|e| ModelError::io(&path, e))?;
+            candle_core::safetensors::save(&map, &partial)
+                .map_err(Box::new)
+                .with_path(&path)?;
+            std::fs::rename(&partial, &path).with_path(&path)?;
             written.push(path);
         }
         let index =
             serde_json::json!({"metadata": {"total_size": total}, "weight_map": weight_map});
         let path = dir.join("model.safetensors.index.json");
         let text = serde_json::to_string_pretty(&index).unwrap_or_default();
-        bridgevla_geom::atomic::write(&path, text.as_bytes())
-            .map_err(|e| ModelError::io(&path, e))?;
+        bridgevla_geom::atomic::write(&path, text.as_bytes()).with_path(&path)?;
         written.push(path);
         Ok(written)
     }

@@ -22,8 +22,4 @@ impl RlbenchError {
             message: message.into(),
         }
     }
-
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        FileError::new(path, source).into()
-    }
 }

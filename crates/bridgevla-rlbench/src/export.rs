@@ -14,6 +14,7 @@ use crate::pickle::{Dtype, NdArray, PyValue};
 use crate::pickler::to_bytes;
 use crate::{Result, RlbenchError};
 use bridgevla_data::{Episode, Frame, LazyEpisode};
+use bridgevla_geom::WithPath;
 use bridgevla_geom::{Camera, atomic};
 use std::path::Path;
 
@@ -167,7 +168,7 @@ pub fn export_episode(dir: &Path) -> Result<()> {
         (layout::VARIATION_DESCRIPTIONS, instructions),
     ] {
         let path = dir.join(name);
-        atomic::write(&path, &to_bytes(&value)).map_err(|e| RlbenchError::io(&path, e))?;
+        atomic::write(&path, &to_bytes(&value)).with_path(&path)?;
     }
     Ok(())
 }

@@ -12,6 +12,7 @@ use crate::layout::{self, SourceEpisode};
 use crate::pickle::{self, PyValue};
 use crate::{Result, RlbenchError};
 use bridgevla_data::{Episode, Frame, LazyEpisode};
+use bridgevla_geom::WithPath;
 use bridgevla_geom::{Camera, Pose, atomic};
 use std::path::{Path, PathBuf};
 
@@ -81,7 +82,7 @@ pub fn import_rlbench(
     let sources = layout::find_episodes(src, options.tasks.as_deref())?;
     // Provenance names the dataset itself: another dataset with the same layout is
     // another source.
-    let root = std::fs::canonicalize(src).map_err(|e| RlbenchError::io(src, e))?;
+    let root = std::fs::canonicalize(src).with_path(src)?;
     let mut report = ImportReport::default();
     let mut task = String::new();
     let mut index = 0;
@@ -132,7 +133,7 @@ pub fn import_rlbench(
 
 /// Whether `out_dir` already holds this source's episode; an error if it holds another's.
 fn existing(out_dir: &Path, origin: &str) -> Result<bool> {
-    if !atomic::recover_dir(out_dir).map_err(|e| RlbenchError::io(out_dir, e))? {
+    if !atomic::recover_dir(out_dir).with_path(out_dir)? {
         return Ok(false);
     }
     match LazyEpisode::open(out_dir) {
@@ -151,16 +152,14 @@ fn existing(out_dir: &Path, origin: &str) -> Result<bool> {
 
 /// A pickle file's bytes, refusing one larger than [`MAX_PICKLE_BYTES`].
 fn pickle_bytes(path: &Path) -> Result<Vec<u8>> {
-    let size = std::fs::metadata(path)
-        .map_err(|e| RlbenchError::io(path, e))?
-        .len();
+    let size = std::fs::metadata(path).with_path(path)?.len();
     if size > MAX_PICKLE_BYTES {
         return Err(RlbenchError::invalid(
             path,
             format!("{size} bytes, more than the {MAX_PICKLE_BYTES} read"),
         ));
     }
-    std::fs::read(path).map_err(|e| RlbenchError::io(path, e))
+    Ok(std::fs::read(path).with_path(path)?)
 }
 
 fn read_pickle(path: &Path, classes: &[&str]) -> Result<PyValue> {
@@ -247,9 +246,9 @@ fn camera_names(
 /// The size of a PNG, from its header, which must say 8-bit RGB.
 fn png_size(path: &Path) -> Result<(usize, usize)> {
     let reader = image::ImageReader::open(path)
-        .map_err(|e| RlbenchError::io(path, e))?
+        .with_path(path)?
         .with_guessed_format()
-        .map_err(|e| RlbenchError::io(path, e))?;
+        .with_path(path)?;
     use image::ImageDecoder;
     let decoder = reader
         .into_decoder()
@@ -274,7 +273,7 @@ fn check_camera_images(dir: &Path, camera: &str, frames: usize) -> Result<(usize
     for kind in ["rgb", "depth", "mask"] {
         let folder = dir.join(format!("{camera}_{kind}"));
         let count = std::fs::read_dir(&folder)
-            .map_err(|e| RlbenchError::io(&folder, e))?
+            .with_path(&folder)?
             .filter_map(|e| e.ok())
             .filter(|e| e.path().extension().is_some_and(|x| x == "png"))
             .count();
@@ -352,11 +351,10 @@ fn copy_images(from: &Path, to: &Path, names: &[String], frames: usize) -> Resul
                 from.join(format!("{name}_{kind}")),
                 to.join(format!("{name}_{kind}")),
             );
-            std::fs::create_dir_all(&dst).map_err(|e| RlbenchError::io(&dst, e))?;
+            std::fs::create_dir_all(&dst).with_path(&dst)?;
             for i in 0..frames {
                 let file = format!("{i}.png");
-                std::fs::copy(src.join(&file), dst.join(&file))
-                    .map_err(|e| RlbenchError::io(src.join(&file), e))?;
+                std::fs::copy(src.join(&file), dst.join(&file)).with_path(src.join(&file))?;
             }
         }
     }

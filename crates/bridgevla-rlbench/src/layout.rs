@@ -10,6 +10,7 @@
 //! Each episode folder holds `low_dim_obs.pkl` and `<camera>_{rgb,depth,mask}/<i>.png`.
 
 use crate::{Result, RlbenchError};
+use bridgevla_geom::WithPath;
 use std::path::{Path, PathBuf};
 
 pub const LOW_DIM_PICKLE: &str = "low_dim_obs.pkl";
@@ -53,8 +54,8 @@ fn numbered(name: &str, prefix: &str) -> Option<usize> {
 /// The sub-folders of `dir` named `prefix<N>`, by `N`.
 fn numbered_dirs(dir: &Path, prefix: &str) -> Result<Vec<(usize, PathBuf)>> {
     let mut found = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(|e| RlbenchError::io(dir, e))? {
-        let entry = entry.map_err(|e| RlbenchError::io(dir, e))?;
+    for entry in std::fs::read_dir(dir).with_path(dir)? {
+        let entry = entry.with_path(dir)?;
         let name = entry.file_name();
         if let Some(n) = name.to_str().and_then(|n| numbered(n, prefix))
             && entry.path().is_dir()
@@ -110,8 +111,8 @@ pub fn find_episodes(root: &Path, tasks: Option<&[String]>) -> Result<Vec<Source
         Some(tasks) => tasks.to_vec(),
         None => {
             let mut names = Vec::new();
-            for entry in std::fs::read_dir(root).map_err(|e| RlbenchError::io(root, e))? {
-                let entry = entry.map_err(|e| RlbenchError::io(root, e))?;
+            for entry in std::fs::read_dir(root).with_path(root)? {
+                let entry = entry.with_path(root)?;
                 if entry.path().is_dir()
                     && let Some(name) = entry.file_name().to_str()
                 {

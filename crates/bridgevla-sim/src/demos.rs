@@ -4,7 +4,7 @@ use crate::env::record_expert;
 use crate::tasks::Task;
 use crate::{Result, SimError};
 use bridgevla_data::{Episode, write_episode};
-use bridgevla_geom::FileError;
+use bridgevla_geom::WithPath;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -117,12 +117,11 @@ impl GenSettings {
     /// Records these settings in `out`, or checks them against those recorded there.
     pub fn claim(&self, out: &Path) -> Result<()> {
         let path = out.join("gen.json");
-        let io = |source| SimError::from(FileError::new(&path, source));
         if !path.is_file() {
             let text = serde_json::to_string_pretty(self).unwrap_or_default();
-            return bridgevla_geom::atomic::write(&path, text.as_bytes()).map_err(io);
+            return Ok(bridgevla_geom::atomic::write(&path, text.as_bytes()).with_path(&path)?);
         }
-        let text = std::fs::read_to_string(&path).map_err(io)?;
+        let text = std::fs::read_to_string(&path).with_path(&path)?;
         let stored: GenSettings = serde_json::from_str(&text)
             .map_err(|e| SimError::Config(format!("{} is not a gen.json: {e}", path.display())))?;
         for (flag, was, now) in [
@@ -160,7 +159,7 @@ pub fn generate(
     progress: &(dyn Fn(&str, &EpisodeOutcome) + Sync),
 ) -> Result<GenReport> {
     check_sizes(episodes, settings.image_size)?;
-    std::fs::create_dir_all(out).map_err(|source| FileError::new(out, source))?;
+    std::fs::create_dir_all(out).with_path(out)?;
     settings.claim(out)?;
     // Episodes are numbered, not listed: nothing is built per episode before it runs.
     let outcomes: Vec<(usize, EpisodeOutcome, f64)> = (0..tasks.len() * episodes)

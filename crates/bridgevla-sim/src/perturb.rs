@@ -298,22 +298,21 @@ pub fn apply(perturbation: &Perturbation, t: &mut Target, rng: &mut ChaCha8Rng) 
 }
 
 fn apply_one(factor: Factor, t: &mut Target, rng: &mut ChaCha8Rng) -> Result<()> {
+    // The objects of the role an object factor applies to (none for the others).
+    let objects = role(factor, t).map_or(&[][..], |(_, objects)| objects);
     match factor {
         Factor::ManipObjColor | Factor::RecvObjColor => {
-            let (_, objects) = role(factor, t).unwrap_or_default();
             for index in recolourable(t, objects) {
                 let colour = unnamed_colour(rng, t.instruction);
                 t.scene.recolour(index, |_| colour);
             }
         }
         Factor::ManipObjTexture | Factor::RecvObjTexture => {
-            let (_, objects) = role(factor, t).unwrap_or_default();
             for &index in objects {
                 t.scene.objects[index].texture = Some(Texture::random(rng));
             }
         }
         Factor::ManipObjSize | Factor::RecvObjSize => {
-            let (_, objects) = role(factor, t).unwrap_or_default();
             for index in resizable(t, objects) {
                 t.scene.scale(index, rng.random_range(0.75..=1.25))?;
             }

@@ -48,19 +48,11 @@ pub enum TrainError {
 }
 
 impl TrainError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        FileError::new(path, source).into()
-    }
-
     pub(crate) fn json(path: &Path, source: serde_json::Error) -> Self {
         Self::Json {
             path: path.to_path_buf(),
             source,
         }
-    }
-
-    pub(crate) fn image(path: &Path, source: image::ImageError) -> Self {
-        FileError::new(path, Box::new(source)).into()
     }
 
     pub(crate) fn plot(
@@ -72,25 +64,21 @@ impl TrainError {
             source: Box::new(source),
         }
     }
-
-    pub(crate) fn tensors(path: &Path, source: candle_core::Error) -> Self {
-        FileError::new(path, Box::new(source)).into()
-    }
-
-    pub(crate) fn tokenizer(path: &Path, source: tokenizers::Error) -> Self {
-        FileError::new(path, TokenizerError(source)).into()
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bridgevla_geom::WithPath;
     use std::error::Error;
 
     #[test]
     fn file_errors_name_the_file_and_keep_their_source() {
         let path = Path::new("/nonexistent/config.json");
-        let e = TrainError::io(path, std::fs::read_to_string(path).unwrap_err());
+        let e: TrainError = std::fs::read_to_string(path)
+            .with_path(path)
+            .unwrap_err()
+            .into();
         assert!(e.to_string().contains("/nonexistent/config.json"), "{e}");
         let io = e.source().and_then(|s| s.downcast_ref::<std::io::Error>());
         assert_eq!(io.map(|s| s.kind()), Some(std::io::ErrorKind::NotFound));
@@ -101,7 +89,9 @@ mod tests {
                 .is_some()
         );
         // Boxed, to keep the error small.
-        let e = TrainError::image(path, image::open(path).unwrap_err());
+        let e: TrainError = (image::open(path).map_err(Box::new).with_path(path))
+            .unwrap_err()
+            .into();
         let boxed = e
             .source()
             .and_then(|s| s.downcast_ref::<Box<image::ImageError>>());

@@ -7,6 +7,7 @@ use crate::inputs::{Batch, GroundingBatch};
 use crate::optim::{AdamW, learning_rate};
 use crate::run::{CheckpointState, StepMetrics, checkpoint_dir, resolve_checkpoint};
 use crate::{Result, TrainError};
+use bridgevla_geom::WithPath;
 use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
 use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::weights::LoadedParams;
@@ -111,7 +112,7 @@ fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
 pub(crate) fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = checkpoint_dir(run);
     let state_path = dir.join("state.json");
-    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let text = std::fs::read_to_string(&state_path).with_path(&state_path)?;
     let saved: CheckpointState =
         serde_json::from_str(&text).map_err(|e| TrainError::json(&state_path, e))?;
     let (model, params) = BridgeVla::from_dir_as(&dir, device, true, cfg.seed, cfg.dtype.dtype())?;

@@ -3,6 +3,7 @@
 //! schedule and gradient clipping.
 
 use crate::{Result, TrainError};
+use bridgevla_geom::WithPath;
 use bridgevla_model::host::{GRAIN, chunk, cpu_slice, cpu_slice_mut, for_each_chunk, with_data};
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Tensor, Var, bail};
@@ -248,7 +249,9 @@ impl AdamW {
             map.insert(format!("m.{name}"), m);
             map.insert(format!("v.{name}"), v);
         }
-        candle_core::safetensors::save(&map, path).map_err(|e| TrainError::tensors(path, e))
+        Ok(candle_core::safetensors::save(&map, path)
+            .map_err(Box::new)
+            .with_path(path)?)
     }
 
     /// Restores moments written by [`AdamW::save`] for the same parameters.
@@ -259,7 +262,8 @@ impl AdamW {
             .map(|(_, var)| var.device().clone())
             .unwrap_or(candle_core::Device::Cpu);
         let map = candle_core::safetensors::load(path, &device)
-            .map_err(|e| TrainError::tensors(path, e))?;
+            .map_err(Box::new)
+            .with_path(path)?;
         for ((name, var), moments) in self.params.iter().zip(&mut self.moments) {
             let get = |prefix: &str| {
                 let key = format!("{prefix}.{name}");

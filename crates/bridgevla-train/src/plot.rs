@@ -3,6 +3,7 @@
 //! ticks, a legend naming each line), and the evaluation's views with heatmaps.
 
 use crate::{Result, TrainError};
+use bridgevla_geom::WithPath;
 use bridgevla_geom::{Heatmap, PixelCoord, ViewImage};
 use image::{Rgb, RgbImage};
 use plotters::coord::Shift;
@@ -45,7 +46,9 @@ fn draw_on(img: &mut RgbImage, path: &Path, draw: impl FnOnce(&Area) -> Drawn) -
 }
 
 fn save(path: &Path, img: &RgbImage) -> Result<()> {
-    bridgevla_data::picture::save_rgb(path, img).map_err(|e| TrainError::image(path, e))
+    Ok(bridgevla_data::picture::save_rgb(path, img)
+        .map_err(Box::new)
+        .with_path(path)?)
 }
 
 /// A short label: `1500` -> `1.5k`, `0.02` -> `0.02`, `3e-05` for tiny values.

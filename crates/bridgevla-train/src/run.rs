@@ -15,7 +15,9 @@
 
 use crate::learner::Learner;
 use crate::{Result, TrainError};
+use bridgevla_geom::WithPath;
 use bridgevla_geom::atomic;
+use bridgevla_model::TokenizerError;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -93,12 +95,13 @@ pub(crate) fn save_checkpoint_with_hook(
             .tokenizer
             .tokenizer()
             .save(&tok, false)
-            .map_err(|source| TrainError::tokenizer(&tok, source))?;
+            .map_err(TokenizerError)
+            .with_path(&tok)?;
         state.opt.save(&tmp.join("optimizer.safetensors"))?;
         let s = tmp.join("state.json");
         let json = serde_json::to_string(&CheckpointState { step: state.step })
             .map_err(|e| TrainError::json(&s, e))?;
-        std::fs::write(&s, json).map_err(|e| TrainError::io(&s, e))
+        Ok(std::fs::write(&s, json).with_path(&s)?)
     };
     atomic::replace_dir_with_hook(&checkpoint_dir(run), fill, hook)
 }
@@ -211,6 +214,6 @@ pub(crate) fn append_line(path: &Path, line: &str) -> Result<()> {
         .create(true)
         .append(true)
         .open(path)
-        .map_err(|e| TrainError::io(path, e))?;
-    writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
+        .with_path(path)?;
+    Ok(writeln!(f, "{line}").with_path(path)?)
 }

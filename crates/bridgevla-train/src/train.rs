@@ -16,6 +16,7 @@ use crate::samples::Dataset;
 use crate::validate::{GROUNDING_SERIES, grounding_accuracy};
 use crate::{Result, TrainError};
 use bridgevla_geom::Bounds;
+use bridgevla_geom::WithPath;
 use bridgevla_model::TrainedOn;
 use candle_core::Device;
 use std::collections::BTreeMap;
@@ -47,7 +48,7 @@ pub fn train(
         Some(path) => Some((path, bridgevla_data::grounding::read_grounding(path)?)),
         None => None,
     };
-    std::fs::create_dir_all(run).map_err(|e| TrainError::io(run, e))?;
+    std::fs::create_dir_all(run).with_path(run)?;
     let mut state = open_learner(run, cfg, resume, device)?;
     let cfg_path = run.join("config.json");
     let json = serde_json::to_string_pretty(cfg).map_err(|e| TrainError::json(&cfg_path, e))?;
@@ -197,7 +198,7 @@ fn stored_config(run: &Path) -> Result<Option<TrainConfig>> {
     if !path.is_file() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+    let text = std::fs::read_to_string(&path).with_path(&path)?;
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| TrainError::json(&path, e))?;
     if value.get("save_every").is_none() {
@@ -210,7 +211,7 @@ fn stored_config(run: &Path) -> Result<Option<TrainConfig>> {
 
 /// A new run goes into a new or empty folder: never over files that are not a run's.
 fn refuse_foreign_files(run: &Path) -> Result<()> {
-    let entries = std::fs::read_dir(run).map_err(|e| TrainError::io(run, e))?;
+    let entries = std::fs::read_dir(run).with_path(run)?;
     let mut names: Vec<String> = entries
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
