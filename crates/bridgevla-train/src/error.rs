@@ -35,6 +35,13 @@ pub enum TrainError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// An episode's recording (`eval --record`) could not be written.
+    #[error("cannot write the recording {path}: {source}")]
+    Record {
+        path: PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error(transparent)]
     Tensors(#[from] FileError<Box<candle_core::Error>>),
     #[error(transparent)]

@@ -3,6 +3,7 @@
 //! the per-seed success rates. Episodes run in parallel.
 
 use crate::plot::PassPanels;
+use crate::record::{EpisodeId, EpisodeLog, Recorder, StepSeen};
 use crate::{Result, TrainError};
 use bridgevla_geom::{PointCloud, World, WorldPoint, Zoom, limits};
 use bridgevla_policy::{Policy, Prediction, RobotState};
@@ -15,6 +16,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::Arc;
 
 /// Something outside this process that acts on observations: a policy server, say.
 pub trait Actor: Sync {
@@ -164,23 +166,26 @@ pub struct FirstPrediction {
 }
 
 /// Which episodes an evaluation runs: per task, `episodes` for each of `seeds` seeds,
-/// with cameras of `camera_size` px, under `perturbation`.
+/// with cameras of `camera_size` px, under `perturbation`; each episode told to
+/// `recorder` when there is one.
 #[derive(Debug, Clone)]
 pub struct Protocol {
     pub episodes: usize,
     pub seeds: usize,
     pub camera_size: usize,
     pub perturbation: Perturbation,
+    pub recorder: Option<Arc<dyn Recorder>>,
 }
 
 impl Protocol {
-    /// Unperturbed episodes.
+    /// Unperturbed episodes, not recorded.
     pub fn new(episodes: usize, seeds: usize, camera_size: usize) -> Self {
         Self {
             episodes,
             seeds,
             camera_size,
             perturbation: Perturbation::None,
+            recorder: None,
         }
     }
 }
@@ -193,7 +198,8 @@ pub struct EpisodeOutcome {
     pub steps: Vec<StepRecord>,
 }
 
-/// One episode; `first_prediction` receives the model's first prediction (for pictures).
+/// One episode; `first_prediction` receives the model's first prediction (for pictures)
+/// and `log` every step.
 pub fn run_episode(
     agent: &Agent,
     task: &Task,
@@ -201,6 +207,7 @@ pub fn run_episode(
     sim_seed: u64,
     protocol: &Protocol,
     first_prediction: Option<&mut Option<FirstPrediction>>,
+    mut log: Option<&mut dyn EpisodeLog>,
 ) -> Result<EpisodeOutcome> {
     let (size, perturbation) = (protocol.camera_size, &protocol.perturbation);
     let mut env = Env::perturbed(task.name(), variation, sim_seed, size, perturbation)?;
@@ -210,26 +217,20 @@ pub fn run_episode(
     let mut keep = first_prediction;
     let mut steps = Vec::new();
     for k in 0..MAX_ACTIONS {
-        let state = |o: &bridgevla_sim::env::Observation| RobotState::at(o.gripper_open, k);
+        // The scripted agents need no cameras, unless the episode is recorded.
+        let mut observation = log.is_some().then(|| env.observe());
+        let state = RobotState::at(env.gripper.open, k);
+        let mut prediction = None;
         let action = match agent {
             Agent::Model(policy) => {
-                let observation = env.observe();
-                let prediction =
-                    policy.act(&observation.cameras, &instruction, state(&observation))?;
-                let action = prediction.action;
-                if let Some(slot) = keep.take() {
-                    *slot = Some(FirstPrediction {
-                        instruction: instruction.clone(),
-                        prediction,
-                        target: expert.first().map(|a| WorldPoint(a.pose.translation)),
-                    });
-                }
-                action
+                let o = observation.get_or_insert_with(|| env.observe());
+                let p = policy.act(&o.cameras, &instruction, state)?;
+                prediction.insert(p).action
             }
             Agent::Remote(actor) => {
-                let observation = env.observe();
-                let cloud = bridgevla_data::fused_cloud(&observation.cameras)?;
-                actor.act(cloud, &instruction, state(&observation))?
+                let o = observation.get_or_insert_with(|| env.observe());
+                let cloud = bridgevla_data::fused_cloud(&o.cameras)?;
+                actor.act(cloud, &instruction, state)?
             }
             Agent::Expert => match expert.get(k) {
                 Some(a) => *a,
@@ -239,7 +240,26 @@ pub fn run_episode(
             Agent::Random => bridgevla_sim::motion::random_action(&mut rng),
         };
         steps.push(StepRecord::new(&action, expert.get(k)));
-        if env.step(&action).done {
+        let outcome = env.step(&action);
+        if let (Some(log), Some(o)) = (log.as_deref_mut(), &observation) {
+            log.step(&StepSeen {
+                index: k,
+                instruction: &instruction,
+                cameras: &o.cameras,
+                prediction: prediction.as_ref(),
+                action: &action,
+                expert: expert.get(k),
+                failure: outcome.failure.as_deref(),
+            })?;
+        }
+        if let (Some(slot), Some(prediction)) = (keep.take(), prediction) {
+            *slot = Some(FirstPrediction {
+                instruction: instruction.clone(),
+                prediction,
+                target: expert.first().map(|a| WorldPoint(a.pose.translation)),
+            });
+        }
+        if outcome.done {
             break;
         }
     }
@@ -310,7 +330,22 @@ pub fn evaluate(
             let mut first = None;
             let want_picture = pictures.is_some() && s == 0 && e == 0;
             let slot = if want_picture { Some(&mut first) } else { None };
-            let outcome = run_episode(agent, task, variation, eval_seed(s, e), protocol, slot)?;
+            let mut log = match &protocol.recorder {
+                Some(recorder) => Some(recorder.open(&EpisodeId {
+                    task: task.name(),
+                    setting: &protocol.perturbation.name(),
+                    seed: s,
+                    episode: e,
+                    variation,
+                })?),
+                None => None,
+            };
+            let sim_seed = eval_seed(s, e);
+            let open = log.as_mut().map(|l| &mut **l as &mut dyn EpisodeLog);
+            let outcome = run_episode(agent, task, variation, sim_seed, protocol, slot, open)?;
+            if let Some(log) = log {
+                log.finish(outcome.success)?;
+            }
             if let (Some(dir), Some(first), Agent::Model(policy)) = (pictures, first, agent) {
                 let path = dir.join(format!("{}.png", task.name()));
                 picture(&path, task.name(), policy, &first)?;

@@ -14,6 +14,7 @@
 //! - [`validate`]: per-keyframe errors on held-out demos, without the simulator.
 //! - [`suite`]: the generalisation suites (COLOSSEUM's factors, GemBench's levels).
 //! - [`recipe`]: the measured recipes as named, versioned presets.
+//! - [`record`]: what an episode's recorder (`eval --record`) is told.
 
 pub mod config;
 mod error;
@@ -24,6 +25,7 @@ mod loader;
 pub mod optim;
 pub mod plot;
 pub mod recipe;
+pub mod record;
 pub mod run;
 pub mod samples;
 pub mod suite;

@@ -6,7 +6,7 @@ use crate::sim_cmds::parse_tasks;
 use crate::train_cmds::{bar, load_policy, run_evaluation, run_training};
 use anyhow::{Context, Result, bail};
 use bridgevla_sim::{demos, task_by_name};
-use bridgevla_train::eval::{Agent, EvalReport};
+use bridgevla_train::eval::{Agent, EvalReport, Protocol};
 use bridgevla_train::recipe::{Layout, Recipe, Stage1, recipe, recipes};
 use bridgevla_train::train::{TrainConfig, checkpoint_dir};
 use candle_core::Device;
@@ -154,14 +154,8 @@ pub fn run_steps(
     );
     let policy = load_policy(&checkpoint_dir(&layout.finetune), device, precision.dtype())?;
     let agent = Agent::Model(&policy);
-    let report = run_evaluation(
-        &agent,
-        &tasks,
-        plan.episodes,
-        plan.seeds,
-        128,
-        Some(&layout.eval),
-    )?;
+    let protocol = Protocol::new(plan.episodes, plan.seeds, 128);
+    let report = run_evaluation(&agent, &tasks, &protocol, Some(&layout.eval))?;
     write_summary(recipe, seed, &out, &report)?;
     Ok(report)
 }

@@ -386,6 +386,30 @@ pub struct EvalArgs {
     /// --factors` lists them).
     #[arg(long, requires = "suite", value_name = "F,F,...")]
     factors: Option<String>,
+    /// Write one rerun recording per episode, `DIR/<setting>/<task>/seed<S>_episode<E>.rrd`:
+    /// the cameras, the fused cloud, both passes' views and heatmaps, the predicted and
+    /// the expert's keyframes and the success check, per action. Open one with the rerun
+    /// viewer (`pip install rerun-sdk`, `rerun FILE.rrd`). Needs a binary built with
+    /// `--features record`.
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+}
+
+/// The recorder of `eval --record DIR`.
+#[cfg(feature = "record")]
+fn recorder(dir: &Path) -> Result<std::sync::Arc<dyn bridgevla_train::record::Recorder>> {
+    Ok(std::sync::Arc::new(bridgevla_record::RerunRecorder::new(
+        dir,
+    )))
+}
+
+#[cfg(not(feature = "record"))]
+fn recorder(dir: &Path) -> Result<std::sync::Arc<dyn bridgevla_train::record::Recorder>> {
+    bail!(
+        "--record {}: this bridgevla was built without rerun recordings; rebuild it with \
+         `cargo build --release -p bridgevla --features record`",
+        dir.display()
+    )
 }
 
 fn print_report(report: &EvalReport) {
@@ -439,20 +463,17 @@ fn episodes_path(json: &Path) -> PathBuf {
 pub(crate) fn run_evaluation(
     agent: &Agent,
     tasks: &[&'static bridgevla_sim::Task],
-    episodes: usize,
-    seeds: usize,
-    image_size: usize,
+    protocol: &Protocol,
     json: Option<&Path>,
 ) -> Result<EvalReport> {
     let pictures = json.and_then(Path::parent).map(|p| p.join("eval_pictures"));
     if let Some(dir) = &pictures {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let total = (tasks.len() * episodes * seeds) as u64;
+    let total = (tasks.len() * protocol.episodes * protocol.seeds) as u64;
     let pb = bar("{spinner} evaluating [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
     pb.set_length(total);
-    let protocol = Protocol::new(episodes, seeds, image_size);
-    let report = evaluate(agent, tasks, &protocol, pictures.as_deref(), &|| pb.inc(1))?;
+    let report = evaluate(agent, tasks, protocol, pictures.as_deref(), &|| pb.inc(1))?;
     pb.finish_and_clear();
     print_report(&report);
     if let Some(path) = json {
@@ -516,31 +537,43 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         (Some(size), _) | (None, Some(size)) => size,
         (None, None) => 128,
     };
-    let protocol = Protocol::new(args.episodes, args.seeds, image_size);
+    let mut protocol = Protocol::new(args.episodes, args.seeds, image_size);
+    if let Some(dir) = &args.record {
+        protocol.recorder = Some(recorder(dir)?);
+    }
+    let outcome = run_suite_or_tasks(args, &agent, &tasks, &protocol);
+    if let (Some(dir), Ok(())) = (&args.record, &outcome) {
+        println!(
+            "one recording per episode -> {} (open one with `rerun FILE.rrd`)",
+            dir.display()
+        );
+    }
+    outcome
+}
+
+fn run_suite_or_tasks(
+    args: &EvalArgs,
+    agent: &Agent,
+    tasks: &[&'static bridgevla_sim::Task],
+    protocol: &Protocol,
+) -> Result<()> {
     if args.suite.as_deref() == Some("gembench") {
         if args.factors.is_some() {
             bail!("--factors belongs to --suite colosseum; gembench's levels are unperturbed");
         }
-        return crate::suite_cmd::run_gembench(&agent, &tasks, &protocol, args.json.as_deref());
+        return crate::suite_cmd::run_gembench(agent, tasks, protocol, args.json.as_deref());
     }
     if args.suite.is_some() {
         let factors = crate::suite_cmd::parse_factors(args.factors.as_deref())?;
         return crate::suite_cmd::run_colosseum(
-            &agent,
-            &tasks,
+            agent,
+            tasks,
             &factors,
-            &protocol,
+            protocol,
             args.json.as_deref(),
         );
     }
-    run_evaluation(
-        &agent,
-        &tasks,
-        args.episodes,
-        args.seeds,
-        image_size,
-        args.json.as_deref(),
-    )?;
+    run_evaluation(agent, tasks, protocol, args.json.as_deref())?;
     Ok(())
 }
 

@@ -1015,3 +1015,24 @@ fn an_unknown_kernel_path_is_refused_naming_it() {
         .args(["tasks"])
         .succeeds();
 }
+
+/// `eval --record DIR`: a rerun file per episode when built with the `record` feature,
+/// otherwise an error that says how to build it.
+#[test]
+fn eval_records_each_episode_or_says_how_to_build_it() {
+    let tmp = temp_dir("record");
+    let dir = tmp.path();
+    let mut cmd = bridgevla();
+    cmd.args(["eval", "--policy", "expert", "--tasks", "open_drawer"])
+        .args(["--episodes", "1", "--seeds", "1"])
+        .args(["--image-size", "16", "--record"])
+        .arg(dir.join("rec"));
+    if cfg!(feature = "record") {
+        cmd.succeeds();
+        let file = dir.join("rec/none/open_drawer/seed0_episode000.rrd");
+        assert!(file.is_file(), "{}", file.display());
+    } else {
+        let err = cmd.fails();
+        assert!(err.contains("--features record"), "{err}");
+    }
+}

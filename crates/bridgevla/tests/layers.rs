@@ -38,6 +38,18 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-policy",
         ],
     ),
+    // Evaluation episodes as rerun files: after the evaluation protocol it records.
+    (
+        "bridgevla-record",
+        &[
+            "bridgevla-geom",
+            "bridgevla-data",
+            "bridgevla-model",
+            "bridgevla-sim",
+            "bridgevla-policy",
+            "bridgevla-train",
+        ],
+    ),
     (
         "bridgevla",
         &[
@@ -49,6 +61,7 @@ const LAYERS: &[(&str, &[&str])] = &[
             "bridgevla-train",
             "bridgevla-serve",
             "bridgevla-rlbench",
+            "bridgevla-record",
         ],
     ),
     // The fuzzer of the readers of user files sits beside the program, over every stage.
@@ -80,9 +93,13 @@ const ENGINES: &[(&str, &[&str])] = &[
             "bridgevla-fuzz",
             // For candle's pickle machine only.
             "bridgevla-rlbench",
+            // Its tests record a tiny model's episodes.
+            "bridgevla-record",
         ],
     ),
     ("candle-nn", &["bridgevla-model", "bridgevla-train"]),
+    ("re_sdk", &["bridgevla-record"]),
+    ("re_sdk_types", &["bridgevla-record"]),
 ];
 
 /// Workspace crates that must never reach the simulator, even through another crate:
