@@ -20,6 +20,7 @@ mod views;
 use bridgevla_data::{Action, CameraFrame};
 use bridgevla_geom::{Pose, WithPath};
 use bridgevla_train::TrainError;
+use bridgevla_train::eval::ExpertStep;
 use bridgevla_train::record::{EpisodeId, EpisodeLog, Recorder, StepSeen};
 use re_sdk::{AsComponents, RecordingStream, RecordingStreamBuilder};
 use re_sdk_types::archetypes as rr;
@@ -164,12 +165,11 @@ impl RrdLog {
         self.put(&format!("{entity}/point"), &point)
     }
 
-    fn errors(&self, action: &Action, expert: &Action) -> Result<()> {
-        let [a, b] = [action.pose.rotation, expert.pose.rotation].map(|q| q.as_dquat());
-        let degrees = bridgevla_geom::rotation::angle_between(a, b).to_degrees();
-        let metres = action.pose.translation.distance(expert.pose.translation);
-        self.put("errors/position_m", &rr::Scalars::new([f64::from(metres)]))?;
-        self.put("errors/rotation_deg", &rr::Scalars::new([degrees]))
+    fn errors(&self, beside: &ExpertStep) -> Result<()> {
+        let metres = rr::Scalars::new([beside.position_error_m]);
+        self.put("errors/position_m", &metres)?;
+        let degrees = rr::Scalars::new([beside.rotation_error_deg]);
+        self.put("errors/rotation_deg", &degrees)
     }
 }
 
@@ -194,7 +194,9 @@ impl EpisodeLog for RrdLog {
         self.keyframe("world/action", &format!("action {n}"), step.action)?;
         if let Some(expert) = step.expert {
             self.keyframe("world/expert", &format!("expert {n}"), expert)?;
-            self.errors(step.action, expert)?;
+        }
+        if let Some(beside) = step.beside_expert {
+            self.errors(beside)?;
         }
         if let Some(prediction) = step.prediction {
             let coarse = rr::Points3D::new([prediction.coarse.0.to_array()])

@@ -39,24 +39,26 @@ fn entities(path: &Path) -> BTreeMap<String, (usize, bool)> {
     found
 }
 
-fn recorded(agent: &Agent, task: &str, protocol: Protocol, dir: &Path) -> EvalReport {
+/// `agent` on `task` under `protocol`, each episode recorded under `dir`.
+fn recorded(
+    agent: &Agent,
+    task: &str,
+    protocol: Protocol,
+    dir: &Path,
+) -> bridgevla_train::Result<EvalReport> {
     let protocol = Protocol {
         recorder: Some(Arc::new(RerunRecorder::new(dir))),
         ..protocol
     };
     let tasks = [task_by_name(task).unwrap()];
-    evaluate(agent, &tasks, &protocol, None, &|| {}).unwrap()
+    evaluate(agent, &tasks, &protocol, None, &|| {})
 }
 
 #[test]
 fn each_expert_episode_is_one_file_with_a_row_per_action() {
     let dir = tempfile::tempdir().unwrap();
-    let report = recorded(
-        &Agent::Expert,
-        "open_drawer",
-        Protocol::new(2, 1, 16),
-        dir.path(),
-    );
+    let protocol = Protocol::new(2, 1, 16);
+    let report = recorded(&Agent::Expert, "open_drawer", protocol, dir.path()).unwrap();
     for record in &report.episodes {
         let file = format!("none/open_drawer/seed0_episode{:03}.rrd", record.episode);
         let found = entities(&dir.path().join(file));
@@ -95,7 +97,7 @@ fn a_model_episode_shows_both_passes_under_its_setting() {
         perturbation: Perturbation::Factors(vec![Factor::TableColor]),
         ..Protocol::new(1, 1, 16)
     };
-    let report = recorded(&Agent::Model(&policy), "push_buttons", protocol, dir.path());
+    let report = recorded(&Agent::Model(&policy), "push_buttons", protocol, dir.path()).unwrap();
     let steps = report.episodes[0].steps.len();
     let found = entities(
         &dir.path()
@@ -121,11 +123,7 @@ fn a_folder_that_cannot_be_made_is_an_error_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let blocker = dir.path().join("a_file");
     std::fs::write(&blocker, b"not a folder").unwrap();
-    let protocol = Protocol {
-        recorder: Some(Arc::new(RerunRecorder::new(&blocker))),
-        ..Protocol::new(1, 1, 16)
-    };
-    let tasks = [task_by_name("open_drawer").unwrap()];
-    let error = evaluate(&Agent::Noop, &tasks, &protocol, None, &|| {}).unwrap_err();
+    let protocol = Protocol::new(1, 1, 16);
+    let error = recorded(&Agent::Noop, "open_drawer", protocol, &blocker).unwrap_err();
     assert!(error.to_string().contains("a_file"), "{error}");
 }

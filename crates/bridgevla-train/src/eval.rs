@@ -239,7 +239,7 @@ pub fn run_episode(
             Agent::Noop => Action::new(env.gripper_pose(), env.gripper.open, false),
             Agent::Random => bridgevla_sim::motion::random_action(&mut rng),
         };
-        steps.push(StepRecord::new(&action, expert.get(k)));
+        let record = StepRecord::new(&action, expert.get(k));
         let outcome = env.step(&action);
         if let (Some(log), Some(o)) = (log.as_deref_mut(), &observation) {
             log.step(&StepSeen {
@@ -249,9 +249,11 @@ pub fn run_episode(
                 prediction: prediction.as_ref(),
                 action: &action,
                 expert: expert.get(k),
+                beside_expert: record.expert.as_ref(),
                 failure: outcome.failure.as_deref(),
             })?;
         }
+        steps.push(record);
         if let (Some(slot), Some(prediction)) = (keep.take(), prediction) {
             *slot = Some(FirstPrediction {
                 instruction: instruction.clone(),

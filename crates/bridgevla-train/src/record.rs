@@ -3,6 +3,7 @@
 //! evaluation knows nothing of a file format; `bridgevla-record` writes rerun files.
 
 use crate::Result;
+use crate::eval::ExpertStep;
 use bridgevla_data::CameraFrame;
 use bridgevla_policy::Prediction;
 use bridgevla_sim::Action;
@@ -30,6 +31,8 @@ pub struct StepSeen<'a> {
     pub action: &'a Action,
     /// The expert's keyframe of this index, planned at reset, if its plan is that long.
     pub expert: Option<&'a Action>,
+    /// How far the action is from that keyframe (what `eval_episodes.jsonl` records).
+    pub beside_expert: Option<&'a ExpertStep>,
     /// Why the episode failed at this step (a motion failure), if it did.
     pub failure: Option<&'a str>,
 }
