@@ -40,6 +40,16 @@ fn entities(path: &Path) -> BTreeMap<String, (usize, bool)> {
 }
 
 /// `agent` on `task` under `protocol`, each episode recorded under `dir`.
+/// `entity` has `steps` rows, all on the actions' timeline.
+fn assert_one_row_per_action(found: &BTreeMap<String, (usize, bool)>, entity: &str, steps: usize) {
+    assert_eq!(
+        found.get(entity),
+        Some(&(steps, true)),
+        "{entity}: {found:?}"
+    );
+}
+
+/// `agent` on `task` under `protocol`, each episode recorded under `dir`.
 fn recorded(
     agent: &Agent,
     task: &str,
@@ -67,11 +77,7 @@ fn each_expert_episode_is_one_file_with_a_row_per_action() {
         for camera in CAMERA_NAMES {
             for part in ["", "/image", "/image/rgb", "/image/depth"] {
                 let entity = format!("world/cameras/{camera}{part}");
-                assert_eq!(
-                    found.get(&entity),
-                    Some(&(steps, true)),
-                    "{entity}: {found:?}"
-                );
+                assert_one_row_per_action(&found, &entity, steps);
             }
         }
         assert_eq!(found["world/cloud"], (steps, true));
@@ -107,11 +113,7 @@ fn a_model_episode_shows_both_passes_under_its_setting() {
         for view in ["top", "front", "right"] {
             for layer in ["rgb", "heatmap"] {
                 let entity = format!("views/{pass}/{view}/{layer}");
-                assert_eq!(
-                    found.get(&entity),
-                    Some(&(steps, true)),
-                    "{entity}: {found:?}"
-                );
+                assert_one_row_per_action(&found, &entity, steps);
             }
         }
     }
