@@ -2,7 +2,7 @@
 //! rotary position embeddings, multi-query attention (bidirectional over the prefix),
 //! GeGLU MLP, final norm. Names as transformers' `GemmaModel` under `language_model.model`.
 
-use crate::kernels::attention;
+use crate::kernels::{AttentionInputs, attention};
 use crate::nn::{Linear, RmsNorm};
 use crate::{Result, TextConfig, Weights};
 use candle_core::{D, DType, Device, Tensor};
@@ -134,7 +134,8 @@ impl Gemma {
             // Query heads sharing a key/value head are adjacent: fold them into the
             // sequence axis, one attention per key/value head.
             let q = q.reshape((b, hkv, group * s, hd))?;
-            let a = attention(&q, &k.contiguous()?, &v, scale, key_bias)?
+            let k = k.contiguous()?;
+            let a = attention(AttentionInputs::new(&q, &k, &v, scale).with_key_bias(key_bias))?
                 .reshape((b, hq, s, hd))?
                 .transpose(1, 2)?
                 .reshape((b, s, hq * hd))?;

@@ -121,7 +121,7 @@ mod tests {
         };
         let x = Tensor::randn(0f32, 1.0, (2, 5, 4), &dev).unwrap();
         let h = rms.forward(&lin.forward(&x).unwrap()).unwrap();
-        let a = kernels::attention(&h, &h, &h, 0.5, None).unwrap();
+        let a = kernels::attention(kernels::AttentionInputs::new(&h, &h, &h, 0.5)).unwrap();
         let loss = a.sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
         for v in [&w, &g] {

@@ -1,7 +1,7 @@
 //! The SigLIP vision tower: patch embedding, learned position embeddings, pre-LN
 //! transformer encoder, final LayerNorm. Names as transformers' `SiglipVisionModel`.
 
-use crate::kernels::attention;
+use crate::kernels::{AttentionInputs, attention};
 use crate::nn::{LayerNorm, Linear};
 use crate::{Result, VisionConfig, Weights};
 use candle_core::{DType, Tensor};
@@ -122,7 +122,7 @@ impl SiglipVision {
             let q = split(layer.q_proj.forward(&h)?)?;
             let k = split(layer.k_proj.forward(&h)?)?;
             let v = split(layer.v_proj.forward(&h)?)?;
-            let a = attention(&q, &k, &v, scale, None)?
+            let a = attention(AttentionInputs::new(&q, &k, &v, scale))?
                 .transpose(1, 2)?
                 .reshape((b, n, c.hidden_size))?;
             x = (x + layer.out_proj.forward(&a)?)?;

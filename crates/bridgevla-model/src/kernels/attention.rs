@@ -253,17 +253,42 @@ impl Attention {
     }
 }
 
+/// One attention call's operands: `q [.., n, d]`, `k [.., m, d]`, `v [.., m, e]`, the
+/// score scale and an optional per-key bias (see [`attention`]).
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionInputs<'a> {
+    pub q: &'a Tensor,
+    pub k: &'a Tensor,
+    pub v: &'a Tensor,
+    pub scale: f64,
+    pub key_bias: Option<&'a Tensor>,
+}
+
+impl<'a> AttentionInputs<'a> {
+    /// Attention of `q` over `k`/`v` with scores scaled by `scale` and no key bias.
+    pub fn new(q: &'a Tensor, k: &'a Tensor, v: &'a Tensor, scale: f64) -> Self {
+        Self {
+            q,
+            k,
+            v,
+            scale,
+            key_bias: None,
+        }
+    }
+
+    /// The same call with `key_bias [B, m]` added to the scores.
+    pub fn with_key_bias(self, key_bias: Option<&'a Tensor>) -> Self {
+        Self { key_bias, ..self }
+    }
+}
+
 /// Bidirectional scaled dot-product attention: `q [.., n, d]`, `k [.., m, d]`,
 /// `v [.., m, e]` -> `[.., n, e]`. `key_bias [B, m]` or `[B, 1, 1, m]` (e.g. a large negative value on
 /// padding keys) is added to the scores of every query of the `G / B` consecutive
 /// leading entries that belong to sample `b`.
-pub fn attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    key_bias: Option<&Tensor>,
-) -> CResult<Tensor> {
+pub fn attention(inputs: AttentionInputs) -> CResult<Tensor> {
+    let AttentionInputs { q, k, v, .. } = inputs;
+    let key_bias = inputs.key_bias;
     if fused(q) && fused(k) && fused(v) && key_bias.is_none_or(fused) {
         let (g, _, m, _, _) = attention_dims(q.dims(), k.dims(), v.dims())?;
         let (bias, group) = match key_bias {
@@ -281,31 +306,32 @@ pub fn attention(
             None => (None, 1),
         };
         let op = Attention {
-            scale: scale as f32,
+            scale: inputs.scale as f32,
             bias,
             group,
         };
         q.contiguous()?
             .apply_op3(&k.contiguous()?, &v.contiguous()?, Ternary(op))
     } else {
-        reference::attention(q, k, v, scale, key_bias)
+        reference::attention(inputs)
     }
 }
 
 /// The same functions as compositions of candle ops (which have backward passes): the
 /// fallback off the CPU or outside f32, and what the tests compare the kernels with.
 pub mod reference {
-    use super::CResult;
+    use super::{AttentionInputs, CResult};
     use candle_core::{D, Tensor};
 
-    /// `key_bias [B, m]` as in [`super::attention`].
-    pub fn attention(
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        scale: f64,
-        key_bias: Option<&Tensor>,
-    ) -> CResult<Tensor> {
+    /// The composition [`super::attention`] computes, `key_bias [B, m]` included.
+    pub fn attention(inputs: AttentionInputs) -> CResult<Tensor> {
+        let AttentionInputs {
+            q,
+            k,
+            v,
+            scale,
+            key_bias,
+        } = inputs;
         let scores = (q.matmul(&k.t()?)? * scale)?;
         let scores = match key_bias {
             Some(bias) => {
@@ -347,8 +373,8 @@ mod tests {
             compare(
                 &[&q, &k, &v],
                 seed as u64,
-                |t| attention(&t[0], &t[1], &t[2], scale, None),
-                |t| reference::attention(&t[0], &t[1], &t[2], scale, None),
+                |t| attention(AttentionInputs::new(&t[0], &t[1], &t[2], scale)),
+                |t| reference::attention(AttentionInputs::new(&t[0], &t[1], &t[2], scale)),
             );
             // A key bias per sample (the first leading dimension), padding the last key.
             let b = lead[0];
@@ -363,8 +389,16 @@ mod tests {
             compare(
                 &[&q, &k, &v],
                 seed as u64 + 10,
-                |t| attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
-                |t| reference::attention(&t[0], &t[1], &t[2], scale, Some(&bias)),
+                |t| {
+                    attention(
+                        AttentionInputs::new(&t[0], &t[1], &t[2], scale).with_key_bias(Some(&bias)),
+                    )
+                },
+                |t| {
+                    reference::attention(
+                        AttentionInputs::new(&t[0], &t[1], &t[2], scale).with_key_bias(Some(&bias)),
+                    )
+                },
             );
         }
     }
@@ -381,9 +415,13 @@ mod tests {
         };
         let (q, k, v) = (t(&[2, 5, 4], 0.7), t(&[2, 6, 4], 1.3), t(&[2, 6, 3], 0.4));
         let bias = t(&[2, 1, 6], 2.1);
-        let f32_out = attention(&q, &k, &v, 0.5, Some(&bias)).unwrap();
+        let f32_out =
+            attention(AttentionInputs::new(&q, &k, &v, 0.5).with_key_bias(Some(&bias))).unwrap();
         let f64 = |x: &Tensor| x.to_dtype(DType::F64).unwrap();
-        let f64_out = attention(&f64(&q), &f64(&k), &f64(&v), 0.5, Some(&bias)).unwrap();
+        let (q64, k64, v64) = (f64(&q), f64(&k), f64(&v));
+        let f64_out =
+            attention(AttentionInputs::new(&q64, &k64, &v64, 0.5).with_key_bias(Some(&bias)))
+                .unwrap();
         assert_eq!(f64_out.dtype(), DType::F64);
         assert!(rel_err(&f64_out.to_dtype(DType::F32).unwrap(), &f32_out) <= 1e-5);
     }

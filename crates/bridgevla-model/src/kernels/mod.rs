@@ -28,7 +28,7 @@ mod norms;
 mod upsampling;
 
 pub use activations::{geglu, gelu_tanh};
-pub use attention::attention;
+pub use attention::{AttentionInputs, attention};
 pub use bias::add_bias;
 pub use losses::soft_cross_entropy;
 pub use norms::{layer_norm, rms_norm};
@@ -317,8 +317,8 @@ mod tests {
             compare(
                 &[&q, &kk, &v],
                 seed,
-                |t| attention(&t[0], &t[1], &t[2], scale, bias.as_ref()),
-                |t| reference::attention(&t[0], &t[1], &t[2], scale, bias.as_ref()),
+                |t| attention(AttentionInputs::new(&t[0], &t[1], &t[2], scale).with_key_bias(bias.as_ref())),
+                |t| reference::attention(AttentionInputs::new(&t[0], &t[1], &t[2], scale).with_key_bias(bias.as_ref())),
             );
 
             let (l, nb) = ([&lead[..], &[s, k]].concat(), [&lead[..], &[k]].concat());
@@ -341,7 +341,9 @@ mod tests {
         let dev = Device::Cpu;
         let q = Tensor::zeros((2, 3, 4), DType::F32, &dev).unwrap();
         let k = Tensor::zeros((2, 5, 3), DType::F32, &dev).unwrap();
-        let e = attention(&q, &k, &k, 1.0, None).unwrap_err().to_string();
+        let e = attention(AttentionInputs::new(&q, &k, &k, 1.0))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("do not fit"), "{e}");
         let w = Tensor::zeros(3, DType::F32, &dev).unwrap();
         let e = rms_norm(&q, &w, 1e-6).unwrap_err().to_string();
