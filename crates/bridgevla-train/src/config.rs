@@ -4,7 +4,7 @@
 use crate::{Result, TrainError};
 use bridgevla_model::{Precision, TranslationHead};
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// What a run learns.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
@@ -26,9 +26,14 @@ pub const GROUNDING_CAMERA_SIZE: usize = 128;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
 pub struct TrainConfig {
+    /// The demos' episode root (`bridgevla gen`'s `--out`).
     pub data: PathBuf,
+    /// Further episode roots read after `data`, each with the same tasks: plain and
+    /// perturbed recordings of the same tasks, say.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub more_data: Vec<PathBuf>,
     pub tasks: Vec<String>,
-    /// Demos per task to use (all when `None`).
+    /// Demos per task and root to use (all when `None`).
     pub demos: Option<usize>,
     pub preset: String,
     pub steps: usize,
@@ -87,6 +92,7 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             data: PathBuf::new(),
+            more_data: Vec::new(),
             tasks: Vec::new(),
             demos: None,
             preset: "small".into(),
@@ -228,6 +234,7 @@ impl TrainConfig {
         // Destructured without `..`: a new field must be sorted here, learned or free.
         let TrainConfig {
             data,
+            more_data,
             tasks,
             demos,
             preset,
@@ -256,6 +263,7 @@ impl TrainConfig {
         let s = stored;
         let found = [
             differs("--data", data, &s.data),
+            differs("--data (the further roots)", more_data, &s.more_data),
             differs("--tasks", tasks, &s.tasks),
             differs("--demos", demos, &s.demos),
             differs("--preset", preset, &s.preset),
@@ -290,6 +298,13 @@ impl TrainConfig {
             ))),
             None => Ok(()),
         }
+    }
+
+    /// The demos' episode roots: `data`, then `more_data`.
+    pub fn demo_roots(&self) -> Vec<&Path> {
+        std::iter::once(self.data.as_path())
+            .chain(self.more_data.iter().map(PathBuf::as_path))
+            .collect()
     }
 
     /// Steps the learning-rate schedule spans.
@@ -374,7 +389,10 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 10] = [
+        let changes: [(&str, Change); 11] = [
+            ("--data (the further roots)", |c| {
+                c.more_data.push("/perturbed".into())
+            }),
             ("--data (grounding records)", |c| {
                 c.grounding_data = Some("/r.jsonl".into())
             }),

@@ -67,60 +67,79 @@ impl Dataset {
     /// Opens up to `max_episodes` episodes (all when `None`) of each task under `root`
     /// (`<root>/<task>/all_variations/episodes/episode<N>`).
     pub fn open(root: &Path, tasks: &[String], max_episodes: Option<usize>) -> Result<Self> {
-        let mut episodes = Vec::new();
-        let mut episode_keyframes = Vec::new();
-        let mut pairs = Vec::new();
-        let mut by_task = Vec::new();
+        Self::open_roots(&[root], tasks, max_episodes)
+    }
+
+    /// [`Dataset::open`] on several episode roots: up to `max_episodes` of each task
+    /// from each root (every root must hold every task), the roots' episodes of a task
+    /// sampled as one.
+    pub fn open_roots(
+        roots: &[&Path],
+        tasks: &[String],
+        max_episodes: Option<usize>,
+    ) -> Result<Self> {
+        let mut data = Self {
+            tasks: tasks.to_vec(),
+            episodes: Vec::new(),
+            keyframes: Vec::new(),
+            pairs: Vec::new(),
+            by_task: Vec::new(),
+            cache: Mutex::default(),
+        };
         for task in tasks {
             let mut mine = Vec::new();
-            let mut index = 0;
-            let mut found = 0;
-            loop {
-                if max_episodes.is_some_and(|m| found >= m) {
+            for root in roots {
+                let before = mine.len();
+                data.add_episodes(root, task, max_episodes, &mut mine)?;
+                if mine.len() == before {
+                    return Err(TrainError::Invalid(format!(
+                        "no episodes of task {task:?} under {} (expected {}); record some with `bridgevla gen`",
+                        root.display(),
+                        Episode::dir(root, task, 0).display()
+                    )));
+                }
+            }
+            data.by_task.push(mine);
+        }
+        Ok(data)
+    }
+
+    /// Adds up to `max_episodes` episodes of `task` under `root` and their training
+    /// pairs, pushing the pairs' indices onto `task_pairs`.
+    fn add_episodes(
+        &mut self,
+        root: &Path,
+        task: &str,
+        max_episodes: Option<usize>,
+        task_pairs: &mut Vec<usize>,
+    ) -> Result<()> {
+        let (mut index, mut found) = (0, 0);
+        while max_episodes.is_none_or(|m| found < m) {
+            let dir = Episode::dir(root, task, index);
+            index += 1;
+            if !dir.exists() {
+                // Gaps are episodes the expert failed; stop after a long run of them.
+                if index > found + 51 {
                     break;
                 }
-                let dir = Episode::dir(root, task, index);
-                if !dir.exists() {
-                    // Gaps are episodes the expert failed; stop after a long run of them.
-                    if index > found + 50 {
-                        break;
-                    }
-                    index += 1;
-                    continue;
-                }
-                let lazy = LazyEpisode::open(&dir)?;
-                let keys = keyframes(&lazy.episode.motion());
-                let e = episodes.len();
-                for (observation, keyframe) in training_pairs(&keys, lazy.len(), 10) {
-                    mine.push(pairs.len());
-                    pairs.push(Pair {
-                        episode: e,
-                        observation,
-                        keyframe,
-                    });
-                }
-                episodes.push(lazy);
-                episode_keyframes.push(keys);
-                found += 1;
-                index += 1;
+                continue;
             }
-            if mine.is_empty() {
-                return Err(TrainError::Invalid(format!(
-                    "no episodes of task {task:?} under {} (expected {}); record some with `bridgevla gen`",
-                    root.display(),
-                    Episode::dir(root, task, 0).display()
-                )));
+            let lazy = LazyEpisode::open(&dir)?;
+            let keys = keyframes(&lazy.episode.motion());
+            let episode = self.episodes.len();
+            for (observation, keyframe) in training_pairs(&keys, lazy.len(), 10) {
+                task_pairs.push(self.pairs.len());
+                self.pairs.push(Pair {
+                    episode,
+                    observation,
+                    keyframe,
+                });
             }
-            by_task.push(mine);
+            self.episodes.push(lazy);
+            self.keyframes.push(keys);
+            found += 1;
         }
-        Ok(Self {
-            tasks: tasks.to_vec(),
-            episodes,
-            keyframes: episode_keyframes,
-            pairs,
-            by_task,
-            cache: Mutex::default(),
-        })
+        Ok(())
     }
 
     /// Checks every image of every episode ([`LazyEpisode::verify`]), in parallel, and

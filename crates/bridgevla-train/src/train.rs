@@ -32,6 +32,8 @@ pub trait Progress {
     fn checkpoint(&mut self, step: usize);
     /// Called after each evaluation during training (`eval_every`).
     fn evaluated(&mut self, _point: &SuccessPoint) {}
+    /// Called once the demos are read: the demos of each task and the training pairs.
+    fn demos(&mut self, _per_task: &[(String, usize)], _pairs: usize) {}
 }
 
 /// Trains (or, when `RUN/checkpoint` exists and `resume`, continues) the run in `run`.
@@ -58,8 +60,13 @@ pub fn train(
     }
     let demos = match cfg.stage {
         Stage::Actions => {
-            let demos = Dataset::open(&cfg.data, &cfg.tasks, cfg.demos)?;
+            let demos = Dataset::open_roots(&cfg.demo_roots(), &cfg.tasks, cfg.demos)?;
             demos.verify()?;
+            let counts = demos.episodes_per_task();
+            progress.demos(
+                &cfg.tasks.iter().cloned().zip(counts).collect::<Vec<_>>(),
+                demos.pairs(),
+            );
             Some(demos)
         }
         Stage::Grounding => None,

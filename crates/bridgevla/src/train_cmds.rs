@@ -87,15 +87,16 @@ impl ScheduleArgs {
 pub struct TrainArgs {
     #[command(flatten)]
     device: DeviceArgs,
-    /// Episode root written by `bridgevla gen`.
-    #[arg(long, required_unless_present = "resume")]
-    data: Option<PathBuf>,
-    /// Tasks to train on: comma-separated names or `all` (every task folder under --data).
+    /// Episode root written by `bridgevla gen`; repeat it to train on several roots of
+    /// the same tasks (plain and perturbed recordings, say), --demos from each.
+    #[arg(long, required_unless_present = "resume", value_name = "DIR")]
+    data: Vec<PathBuf>,
+    /// Tasks to train on: comma-separated names or `all` (every task folder under the first --data).
     #[arg(long, default_value = "all")]
     tasks: String,
     #[command(flatten)]
     schedule: ScheduleArgs,
-    /// Demos per task to use (default: all on disk).
+    /// Demos per task (and per --data root) to use (default: all on disk).
     #[arg(long)]
     demos: Option<usize>,
     /// Evaluate on the training tasks at every checkpoint that is a multiple of this
@@ -158,6 +159,13 @@ impl Progress for Bar {
             eprintln!("checkpoint at step {step}");
         }
     }
+    fn demos(&mut self, per_task: &[(String, usize)], pairs: usize) {
+        let tasks: Vec<String> = per_task.iter().map(|(t, n)| format!("{t} {n}")).collect();
+        self.say(format!(
+            "demos: {} ({pairs} training pairs)",
+            tasks.join(", ")
+        ));
+    }
     fn evaluated(&mut self, point: &SuccessPoint) {
         let tasks: Vec<String> = point
             .tasks
@@ -170,6 +178,13 @@ impl Progress for Bar {
             100.0 * point.mean,
             tasks.join(", ")
         );
+        self.say(line);
+    }
+}
+
+impl Bar {
+    /// A line above the bar, or on stderr where the bar is hidden (not a terminal).
+    fn say(&self, line: String) {
         if self.0.is_hidden() {
             eprintln!("{line}");
         } else {
@@ -273,15 +288,22 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
             args.schedule.override_given(cfg, matches, evaluation);
         });
     }
-    let (Some(data), Some(out)) = (&args.data, &args.out) else {
+    let (Some((data, more_data)), Some(out)) = (args.data.split_first(), &args.out) else {
         bail!("--data and --out are required for a new run");
     };
     let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
+    for root in more_data {
+        crate::data_cmds::dataset_tasks(&tasks.join(","), root)?;
+    }
     // Absolute, so that `--resume` works from any directory.
     let absolute = |p: &Path| {
         std::path::absolute(p).with_context(|| format!("cannot resolve {}", p.display()))
     };
     let mut cfg = TrainConfig::new(absolute(data)?, tasks, &args.schedule.preset);
+    cfg.more_data = more_data
+        .iter()
+        .map(|p| absolute(p))
+        .collect::<Result<_>>()?;
     args.schedule.apply(&mut cfg);
     cfg.demos = args.demos;
     cfg.eval_every = args.eval_every;

@@ -422,6 +422,51 @@ fn bench_training_writes_the_peer_schema() {
 }
 
 #[test]
+fn train_reads_several_demo_roots_each_holding_the_tasks() {
+    let tmp = temp_dir("roots");
+    let dir = tmp.path();
+    let (plain, perturbed, other) = (dir.join("plain"), dir.join("perturbed"), dir.join("other"));
+    gen_one_demo(&plain, "32").succeeds();
+    gen_one_demo(&perturbed, "32")
+        .args(["--factors", "table_color"])
+        .succeeds();
+    let run = dir.join("run");
+    let out = train_tiny(&plain, &run)
+        .arg("--data")
+        .arg(&perturbed)
+        .succeeds();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("demos: push_buttons 2 "), "{log}");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    let more = config["more_data"][0].as_str().unwrap_or_default();
+    assert!(more.ends_with("perturbed"), "{config}");
+
+    // Every root must hold every task trained on.
+    bridgevla()
+        .args([
+            "gen",
+            "--tasks",
+            "close_jar",
+            "--episodes",
+            "1",
+            "--image-size",
+            "32",
+            "--out",
+        ])
+        .arg(&other)
+        .succeeds();
+    let err = train_tiny(&plain, &dir.join("run2"))
+        .arg("--data")
+        .arg(&other)
+        .fails();
+    assert!(
+        err.contains("push_buttons") && err.contains("other") && err.contains("close_jar"),
+        "{err}"
+    );
+}
+
+#[test]
 fn mistakes_fail_cleanly_and_destroy_nothing() {
     let tmp = temp_dir("mistakes");
     let dir = tmp.path();
