@@ -584,10 +584,13 @@ impl PaliGemmaConfig {
     /// [`MAX_LAYERS`] or [`MAX_VOCAB`] (a config is read before any weight: its sizes
     /// decide what is allocated).
     pub fn validate(&self) -> Result<()> {
-        let v = &self.vision;
-        let t = &self.text;
-        let bad = |m: String| Err(ModelError::Config(m));
-        let b = &self.bridgevla;
+        self.check_limits()?;
+        self.check_relations()
+    }
+
+    /// Every size is 1 to its limit.
+    fn check_limits(&self) -> Result<()> {
+        let (v, t, b) = (&self.vision, &self.text, &self.bridgevla);
         let sizes = [
             ("vision_config.hidden_size", v.hidden_size, MAX_WIDTH),
             (
@@ -632,9 +635,18 @@ impl PaliGemmaConfig {
         ];
         for (name, value, limit) in sizes {
             if value == 0 || value > limit {
-                return bad(format!("{name} is {value}; it must be 1 to {limit}"));
+                return Err(ModelError::Config(format!(
+                    "{name} is {value}; it must be 1 to {limit}"
+                )));
             }
         }
+        Ok(())
+    }
+
+    /// The sizes fit together (patches tile the image, heads divide the width, ...).
+    fn check_relations(&self) -> Result<()> {
+        let (v, t) = (&self.vision, &self.text);
+        let bad = |m: String| Err(ModelError::Config(m));
         if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return bad(format!(
                 "vision image_size {} is not a multiple of patch_size {}",

@@ -635,52 +635,66 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         args.precision.dtype(),
     )?;
     if let Some(scenes) = args.grounding_scenes {
-        let r = grounding_accuracy(&policy, scenes, GROUNDING_CAMERA_SIZE)?;
-        println!(
-            "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object \
-             ({:.1}% of the {} whose colour alone names it), mean error {:.1} mm",
-            r.scenes,
-            100.0 * r.hits,
-            100.0 * r.right_object,
-            100.0 * r.right_object_unique_colour,
-            r.unique_colour_scenes,
-            r.error_mm
-        );
-        println!(
-            "  weakest colours (right / asked; the wrong guesses' colours): {}",
-            r.weakest_colours(4).join("; ")
-        );
-        if let Some(path) = &args.json {
-            crate::write_json(path, &r)?;
-        }
-        return Ok(());
+        validate_on_scenes(&policy, scenes, args.json.as_deref())
+    } else if let Some(path) = &args.grounding {
+        validate_on_records(&policy, path, args.json.as_deref())
+    } else if let Some(data) = &args.data {
+        validate_on_demos(&policy, data, args)
+    } else {
+        bail!("pass --data DIR (held-out demos), --grounding FILE or --grounding-scenes N")
     }
-    if let Some(path) = &args.grounding {
-        let set = bridgevla_data::grounding::read_grounding(path)?;
-        let r = bridgevla_train::validate::record_accuracy(&policy, &set)?;
-        println!(
-            "grounding on {} held-out records of {}: {:.1}% with the heatmap peak inside a box",
-            r.records,
-            path.display(),
-            100.0 * r.inside
-        );
-        if !r.skipped.is_empty() {
-            println!("  skipped: {}", set.summary());
-        }
-        if let Some(json) = &args.json {
-            crate::write_json(json, &r)?;
-        }
-        return Ok(());
+}
+
+/// Stage 1's grounding on `scenes` generated held-out scenes.
+fn validate_on_scenes(policy: &Policy, scenes: usize, json: Option<&Path>) -> Result<()> {
+    let r = grounding_accuracy(policy, scenes, GROUNDING_CAMERA_SIZE)?;
+    println!(
+        "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object \
+         ({:.1}% of the {} whose colour alone names it), mean error {:.1} mm",
+        r.scenes,
+        100.0 * r.hits,
+        100.0 * r.right_object,
+        100.0 * r.right_object_unique_colour,
+        r.unique_colour_scenes,
+        r.error_mm
+    );
+    println!(
+        "  weakest colours (right / asked; the wrong guesses' colours): {}",
+        r.weakest_colours(4).join("; ")
+    );
+    if let Some(path) = json {
+        crate::write_json(path, &r)?;
     }
-    let Some(data) = &args.data else {
-        bail!("pass --data DIR (held-out demos), --grounding FILE or --grounding-scenes N");
-    };
+    Ok(())
+}
+
+/// The grounding on held-out 2D records (RoboPoint, COCO or JSONL).
+fn validate_on_records(policy: &Policy, path: &Path, json: Option<&Path>) -> Result<()> {
+    let set = bridgevla_data::grounding::read_grounding(path)?;
+    let r = bridgevla_train::validate::record_accuracy(policy, &set)?;
+    println!(
+        "grounding on {} held-out records of {}: {:.1}% with the heatmap peak inside a box",
+        r.records,
+        path.display(),
+        100.0 * r.inside
+    );
+    if !r.skipped.is_empty() {
+        println!("  skipped: {}", set.summary());
+    }
+    if let Some(json) = json {
+        crate::write_json(json, &r)?;
+    }
+    Ok(())
+}
+
+/// Every keyframe of held-out demos, per task and keyframe.
+fn validate_on_demos(policy: &Policy, data: &Path, args: &ValidateArgs) -> Result<()> {
     let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
     let data = Dataset::open(data, &tasks, args.episodes)?;
     let pb = bar("{spinner} validating [{bar:30}] {pos}/{len} keyframes ETA {eta}")?;
     let observations = (0..data.episodes.len()).map(|e| data.first_chain(e).len());
     pb.set_length(observations.sum::<usize>() as u64);
-    let report = validate(&policy, &data, &|| pb.inc(1))?;
+    let report = validate(policy, &data, &|| pb.inc(1))?;
     pb.finish_and_clear();
     println!(
         "{:<30} {:>3} {:>4} {:>10} {:>9} {:>6} {:>11} {:>8} {:>8} {:>9}",
