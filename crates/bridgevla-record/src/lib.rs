@@ -4,7 +4,8 @@
 //! tick per keyframe action):
 //!
 //! - `world/cameras/<name>`: each camera's pose, intrinsics, RGB and depth (metres);
-//! - `world/cloud`: the fused cloud the policy acted on (base frame);
+//! - `world/cloud`: the cameras' fused cloud before the action (base frame, the whole
+//!   scene: a policy acts on the part inside its workspace bounds);
 //! - `world/action`, `world/expert`: the keyframe pose taken and the expert's of the same
 //!   index (axes and a labelled point), `world/coarse`: pass 1's point;
 //! - `views/pass<1|2>/<top|front|right>`: the rendered view with the predicted heatmap
