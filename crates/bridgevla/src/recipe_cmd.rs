@@ -76,8 +76,10 @@ fn claim(out: &Path, made: &Made) -> Result<()> {
     if path.exists() {
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let earlier: Made = serde_json::from_str(&text)
+        let mut earlier: Made = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a recipe record", path.display()))?;
+        // The description is prose, not part of what the folder was made by.
+        earlier.recipe.about.clone_from(&made.recipe.about);
         if earlier != *made {
             bail!(
                 "{} holds recipe {} v{} at seed {}, not {} v{} at seed {}: use another --out",
@@ -294,6 +296,24 @@ mod tests {
         let flags = std::iter::once("quickstart").chain(flags.iter().copied());
         quickstart_recipe(&Quickstart::try_parse_from(flags).expect("flags parse").args)
             .expect("a recipe")
+    }
+
+    /// A folder is the same recipe's when only the description changed, not otherwise.
+    #[test]
+    fn a_folder_is_claimed_by_recipe_version_and_seed_not_by_its_description() {
+        let dir = tempfile::tempdir().unwrap();
+        let made = |about: &str, version: u32| Made {
+            recipe: Recipe {
+                about: about.into(),
+                version,
+                ..recipe("twelve-task").unwrap()
+            },
+            seed: 0,
+        };
+        claim(dir.path(), &made("first words", 2)).unwrap();
+        claim(dir.path(), &made("other words", 2)).unwrap();
+        let err = claim(dir.path(), &made("first words", 3)).unwrap_err();
+        assert!(err.to_string().contains("not twelve-task v3"), "{err}");
     }
 
     /// The flags reach the stage they name, and only that one; the rest is the recipe's.
