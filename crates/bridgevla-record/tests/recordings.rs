@@ -39,7 +39,6 @@ fn entities(path: &Path) -> BTreeMap<String, (usize, bool)> {
     found
 }
 
-/// `agent` on `task` under `protocol`, each episode recorded under `dir`.
 /// `entity` has `steps` rows, all on the actions' timeline.
 fn assert_one_row_per_action(found: &BTreeMap<String, (usize, bool)>, entity: &str, steps: usize) {
     assert_eq!(

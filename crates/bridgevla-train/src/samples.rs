@@ -113,13 +113,15 @@ impl Dataset {
         max_episodes: Option<usize>,
         task_pairs: &mut Vec<usize>,
     ) -> Result<()> {
-        let (mut index, mut found) = (0, 0);
-        while max_episodes.is_none_or(|m| found < m) {
+        let mut found = 0;
+        for index in 0.. {
+            if max_episodes.is_some_and(|m| found >= m) {
+                break;
+            }
             let dir = Episode::dir(root, task, index);
-            index += 1;
             if !dir.exists() {
                 // Gaps are episodes the expert failed; stop after a long run of them.
-                if index > found + 51 {
+                if index > found + 50 {
                     break;
                 }
                 continue;

@@ -292,6 +292,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
         bail!("--data and --out are required for a new run");
     };
     let tasks = crate::data_cmds::dataset_tasks(&args.tasks, data)?;
+    // Every further root must hold the same tasks (checked before a run folder is made).
     for root in more_data {
         crate::data_cmds::dataset_tasks(&tasks.join(","), root)?;
     }

@@ -287,8 +287,7 @@ impl<'a> AttentionInputs<'a> {
 /// padding keys) is added to the scores of every query of the `G / B` consecutive
 /// leading entries that belong to sample `b`.
 pub fn attention(inputs: AttentionInputs) -> CResult<Tensor> {
-    let AttentionInputs { q, k, v, .. } = inputs;
-    let key_bias = inputs.key_bias;
+    let (q, k, v, key_bias) = (inputs.q, inputs.k, inputs.v, inputs.key_bias);
     if fused(q) && fused(k) && fused(v) && key_bias.is_none_or(fused) {
         let (g, _, m, _, _) = attention_dims(q.dims(), k.dims(), v.dims())?;
         let (bias, group) = match key_bias {
@@ -325,13 +324,8 @@ pub mod reference {
 
     /// The composition [`super::attention`] computes, `key_bias [B, m]` included.
     pub fn attention(inputs: AttentionInputs) -> CResult<Tensor> {
-        let AttentionInputs {
-            q,
-            k,
-            v,
-            scale,
-            key_bias,
-        } = inputs;
+        let (q, k, v, scale) = (inputs.q, inputs.k, inputs.v, inputs.scale);
+        let key_bias = inputs.key_bias;
         let scores = (q.matmul(&k.t()?)? * scale)?;
         let scores = match key_bias {
             Some(bias) => {
