@@ -3,6 +3,7 @@
 
 use crate::{Result, TrainError};
 use bridgevla_model::{Precision, TranslationHead};
+use bridgevla_sim::grounding::GroundingObjects;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -82,6 +83,10 @@ pub struct TrainConfig {
     /// The share of grounding steps made of those records (the rest: generated scenes);
     /// `None` with `grounding_data` is all of them.
     pub grounding_mix: Option<f64>,
+    /// The objects of the generated grounding scenes (stage 1 and the grounding steps
+    /// of stage 2): primitives, or those and the benchmark's own objects by the nouns
+    /// its instructions use.
+    pub grounding_objects: GroundingObjects,
     /// The type of the backbone's frozen parts (bf16: mixed precision, the trained
     /// parts keep f32 master weights and optimiser state).
     pub dtype: Precision,
@@ -116,6 +121,7 @@ impl Default for TrainConfig {
             step_prompt: None,
             grounding_data: None,
             grounding_mix: None,
+            grounding_objects: GroundingObjects::Primitives,
             dtype: Precision::F32,
         }
     }
@@ -258,6 +264,7 @@ impl TrainConfig {
             step_prompt,
             grounding_data,
             grounding_mix,
+            grounding_objects,
             dtype,
         } = self;
         let s = stored;
@@ -290,6 +297,11 @@ impl TrainConfig {
                 &s.grounding_data,
             ),
             differs("--grounding-mix", grounding_mix, &s.grounding_mix),
+            differs(
+                "--grounding-objects",
+                grounding_objects,
+                &s.grounding_objects,
+            ),
             differs("--dtype", dtype, &s.dtype),
         ];
         match found.into_iter().flatten().next() {
@@ -389,7 +401,7 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 11] = [
+        let changes: [(&str, Change); 12] = [
             ("--data (the further roots)", |c| {
                 c.more_data.push("/perturbed".into())
             }),
@@ -397,6 +409,9 @@ mod tests {
                 c.grounding_data = Some("/r.jsonl".into())
             }),
             ("--grounding-mix", |c| c.grounding_mix = Some(0.5)),
+            ("--grounding-objects", |c| {
+                c.grounding_objects = GroundingObjects::Benchmark
+            }),
             ("--seed", |c| c.seed = 1),
             ("--batch", |c| c.batch = 4),
             ("--tasks", |c| c.tasks.push("turn_tap".into())),

@@ -60,7 +60,7 @@ fn grounding_items(
     while items.len() < cfg.batch {
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, scene_index));
         scene_index += 1;
-        let scene = grounding_scene(rng.random(), GROUNDING_CAMERA_SIZE)?;
+        let scene = grounding_scene(rng.random(), GROUNDING_CAMERA_SIZE, cfg.grounding_objects)?;
         let cloud = fused_cloud(&scene.cameras)?;
         let mut objects: Vec<_> = scene.objects.iter().collect();
         objects.shuffle(&mut rng);

@@ -5,6 +5,7 @@
 use crate::config::TrainConfig;
 use crate::{Result, TrainError};
 use bridgevla_model::Precision;
+use bridgevla_sim::grounding::GroundingObjects;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -35,6 +36,10 @@ pub struct Stage1 {
     pub steps: usize,
     /// Peak learning rate.
     pub lr: f64,
+    /// The objects of the generated scenes, here and in fine-tuning's grounding steps
+    /// (absent: primitives).
+    #[serde(default)]
+    pub objects: GroundingObjects,
 }
 
 /// Stage 2: fine-tuning on the demos at batch 8.
@@ -135,6 +140,8 @@ impl Recipe {
         grounding.dtype = dtype;
         grounding.lr = stage1.lr;
         grounding.save_every = 200;
+        grounding.grounding_objects = stage1.objects;
+        cfg.grounding_objects = stage1.objects;
         cfg.init = Some(layout.stage1);
         cfg.grounding_every = self.finetune.grounding_every;
         (Some(grounding), cfg)

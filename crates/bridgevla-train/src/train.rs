@@ -330,7 +330,12 @@ fn evaluate_now(
             }
         }
         Stage::Grounding => {
-            let r = grounding_accuracy(&policy, cfg.eval_episodes, GROUNDING_CAMERA_SIZE)?;
+            let r = grounding_accuracy(
+                &policy,
+                cfg.eval_episodes,
+                GROUNDING_CAMERA_SIZE,
+                cfg.grounding_objects,
+            )?;
             let [hits, object] = GROUNDING_SERIES.map(String::from);
             SuccessPoint {
                 step: state.step,

@@ -14,7 +14,7 @@ use crate::samples::{Dataset, Pair};
 use crate::{Result, TrainError};
 use bridgevla_data::fused_cloud;
 use bridgevla_policy::Policy;
-use bridgevla_sim::grounding::grounding_scene;
+use bridgevla_sim::grounding::{GroundingObjects, grounding_scene};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -239,11 +239,13 @@ struct Question {
     unique_colour: Option<(&'static str, &'static str)>,
 }
 
-/// Asks about one object (in turn) in each of `scenes` held-out labelled scenes.
+/// Asks about one object (in turn) in each of `scenes` held-out labelled scenes of
+/// `objects`.
 pub fn grounding_accuracy(
     policy: &Policy,
     scenes: usize,
     camera_size: usize,
+    objects: GroundingObjects,
 ) -> Result<GroundingReport> {
     if scenes == 0 {
         return Err(TrainError::Invalid(
@@ -253,7 +255,7 @@ pub fn grounding_accuracy(
     let scored = (0..scenes)
         .into_par_iter()
         .map(|i| {
-            let scene = grounding_scene(held_out_scene_seed(i), camera_size)?;
+            let scene = grounding_scene(held_out_scene_seed(i), camera_size, objects)?;
             let asked = i % scene.objects.len();
             let centre = scene.objects[asked].centre;
             let colour = scene.objects[asked].colour;
@@ -272,7 +274,8 @@ pub fn grounding_accuracy(
                         .total_cmp(&found.distance(b.1.centre))
                 })
                 .map_or(asked, |(k, _)| k);
-            let of = |k: usize| scene.objects[k].colour.unwrap_or("gripper");
+            // A grocery item, named without a colour, is told by its noun.
+            let of = |k: usize| scene.objects[k].colour.unwrap_or(scene.objects[k].noun);
             Ok(Question {
                 error_m: found.distance(centre),
                 right: nearest == asked,

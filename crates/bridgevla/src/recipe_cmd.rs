@@ -263,10 +263,13 @@ fn quickstart_recipe(args: &QuickstartArgs) -> Result<Recipe> {
         .pretrain_steps
         .or(recipe_stage1.as_ref().map(|s| s.steps));
     if let Some(steps) = steps.filter(|&s| s > 0) {
-        // The recipe's rate, or the stage-1 default where the recipe has no stage 1.
-        let lr = recipe_stage1.map_or(TrainConfig::grounding("small").lr, |s| s.lr);
+        // The recipe's rate and objects, or stage 1's defaults where it has no stage 1.
+        let defaults = TrainConfig::grounding("small");
+        let (lr, objects) = recipe_stage1.map_or((defaults.lr, defaults.grounding_objects), |s| {
+            (s.lr, s.objects)
+        });
         let lr = args.pretrain_lr.unwrap_or(lr);
-        r.stage1 = Some(Stage1 { steps, lr });
+        r.stage1 = Some(Stage1 { steps, lr, objects });
     }
     if r.stage1.is_none() {
         r.finetune.grounding_every = None;

@@ -4,6 +4,7 @@ use crate::device::DeviceArgs;
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
+use bridgevla_sim::grounding::GroundingObjects;
 use bridgevla_train::Policy;
 use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
@@ -63,6 +64,16 @@ pub struct ScheduleArgs {
     /// Threads preparing batches (rendering the views) beside the training step.
     #[arg(long, default_value_t = defaults().workers)]
     workers: usize,
+    /// The objects of the generated grounding scenes: `primitives` (blocks, cylinders,
+    /// balls, squares, plates, targets in the benchmark's colours) or `benchmark`
+    /// (those, and cubes, jars, buttons, pegs and the grocery items by name).
+    #[arg(long, value_name = "OBJECTS", value_parser = parse_grounding_objects,
+          default_value = defaults().grounding_objects.name())]
+    grounding_objects: GroundingObjects,
+}
+
+fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjects, String> {
+    GroundingObjects::from_name(name).map_err(|e| e.to_string())
 }
 
 impl ScheduleArgs {
@@ -80,6 +91,7 @@ impl ScheduleArgs {
         cfg.seed = self.seed;
         cfg.save_every = self.save_every;
         cfg.workers = self.workers;
+        cfg.grounding_objects = self.grounding_objects;
     }
 }
 
@@ -132,7 +144,7 @@ pub struct TrainArgs {
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
-        "seed",
+        "seed", "grounding_objects",
     ])]
     resume: Option<PathBuf>,
 }
@@ -344,7 +356,7 @@ pub struct PretrainArgs {
     /// Continue the interrupted run in this folder from its last checkpoint, under the
     /// config it was started with; only --steps, --save-every, --workers, --eval-every
     /// and --eval-scenes may be given with it.
-    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "data", "grounding_mix", "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed"])]
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["out", "data", "grounding_mix", "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip", "seed", "grounding_objects"])]
     resume: Option<PathBuf>,
 }
 
@@ -615,6 +627,10 @@ pub struct ValidateArgs {
     /// Instead of demos: measure stage-1 grounding on this many held-out labelled scenes.
     #[arg(long, conflicts_with = "data")]
     grounding_scenes: Option<usize>,
+    /// The objects of those scenes (as `pretrain --grounding-objects`).
+    #[arg(long, value_name = "OBJECTS", value_parser = parse_grounding_objects,
+          default_value = defaults().grounding_objects.name(), requires = "grounding_scenes")]
+    grounding_objects: GroundingObjects,
     /// Instead of demos: the share of these held-out 2D grounding records (RoboPoint,
     /// COCO or JSONL, as `pretrain --data` reads) whose heatmap peak is inside a box.
     #[arg(long, value_name = "FILE_OR_DIR", conflicts_with_all = ["data", "grounding_scenes"])]
@@ -636,7 +652,11 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
         args.precision.dtype(),
     )?;
     if let Some(scenes) = args.grounding_scenes {
-        validate_on_scenes(&policy, scenes, args.json.as_deref())
+        validate_on_scenes(
+            &policy,
+            (scenes, args.grounding_objects),
+            args.json.as_deref(),
+        )
     } else if let Some(path) = &args.grounding {
         validate_on_records(&policy, path, args.json.as_deref())
     } else if let Some(data) = &args.data {
@@ -647,8 +667,12 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
 }
 
 /// Stage 1's grounding on `scenes` generated held-out scenes.
-fn validate_on_scenes(policy: &Policy, scenes: usize, json: Option<&Path>) -> Result<()> {
-    let r = grounding_accuracy(policy, scenes, GROUNDING_CAMERA_SIZE)?;
+fn validate_on_scenes(
+    policy: &Policy,
+    (scenes, objects): (usize, GroundingObjects),
+    json: Option<&Path>,
+) -> Result<()> {
+    let r = grounding_accuracy(policy, scenes, GROUNDING_CAMERA_SIZE, objects)?;
     println!(
         "grounding on {} held-out scenes: {:.1}% within 3 cm, {:.1}% nearest to the named object \
          ({:.1}% of the {} whose colour alone names it), mean error {:.1} mm",

@@ -8,9 +8,14 @@ use bridgevla_geom::Pose;
 use glam::Vec3;
 use rand_chacha::ChaCha8Rng;
 
-const JAR_HALF: f32 = 0.05;
+pub(crate) const JAR_HALF: f32 = 0.05;
 const RADIUS: f32 = 0.03;
 const LID_HALF: f32 = 0.012;
+
+/// A jar of colour `rgb`, centred on its object's origin.
+pub(crate) fn jar_part(rgb: [f32; 3]) -> Part {
+    Part::cylinder(JAR_HALF, RADIUS, Vec3::ZERO, rgb)
+}
 
 /// Builds one episode of the task's variation `v`.
 pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
@@ -22,12 +27,7 @@ pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<T
             &format!("{}_jar", scene::colours()[colour].name),
             BodyKind::Dynamic,
             Pose::from_translation(at.with_z(TABLE_TOP + JAR_HALF)),
-            &[Part::cylinder(
-                JAR_HALF,
-                RADIUS,
-                Vec3::ZERO,
-                scene::colours()[colour].rgb,
-            )],
+            &[jar_part(scene::colours()[colour].rgb)],
         ));
     }
     let lid = scene.add_object(

@@ -11,7 +11,7 @@ use bridgevla_geom::Pose;
 use glam::{Quat, Vec3};
 use rand_chacha::ChaCha8Rng;
 
-const PEG_HALF: Vec3 = Vec3::new(0.02, 0.02, 0.04);
+pub(crate) const PEG_HALF: Vec3 = Vec3::new(0.02, 0.02, 0.04);
 const HOLE: f32 = 0.03;
 const BAR: f32 = 0.01;
 const RING_HALF_HEIGHT: f32 = 0.008;

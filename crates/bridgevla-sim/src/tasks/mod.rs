@@ -4,13 +4,13 @@
 
 mod cabinet;
 mod close_drawer;
-mod close_jar;
-mod insert_onto_square_peg;
+pub(crate) mod close_jar;
+pub(crate) mod insert_onto_square_peg;
 mod meat_off_grill;
 mod open_drawer;
 mod place_block_in_plate;
-mod push_buttons;
-mod put_groceries_in_cupboard;
+pub(crate) mod push_buttons;
+pub(crate) mod put_groceries_in_cupboard;
 mod put_item_in_drawer;
 mod reach_and_drag;
 mod slide_block_to_color_target;

@@ -16,6 +16,24 @@ const HOUSING_HALF: f32 = 0.02;
 const CAP_HALF: f32 = 0.01;
 const CAP_RADIUS: f32 = 0.022;
 const PRESSED: f32 = 0.008;
+/// Height of a resting cap's centre above the table.
+pub(crate) const CAP_REST: f32 = 2.0 * HOUSING_HALF + CAP_HALF + 0.001;
+
+/// A button's grey housing, centred at `centre` (its object's frame).
+pub(crate) fn housing_part(centre: Vec3) -> Part {
+    Part::cuboid(Vec3::new(0.04, 0.04, HOUSING_HALF), centre, [0.3, 0.3, 0.3])
+}
+
+/// A whole button of colour `rgb` in one object's frame, centred on its cap.
+pub(crate) fn button_parts(rgb: [f32; 3]) -> [Part; 2] {
+    let housing_centre = Vec3::new(0.0, 0.0, HOUSING_HALF - CAP_REST);
+    [housing_part(housing_centre), cap_part(Vec3::ZERO, rgb)]
+}
+
+/// A button's cap of colour `rgb`, centred at `centre` (its object's frame).
+pub(crate) fn cap_part(centre: Vec3, rgb: [f32; 3]) -> Part {
+    Part::cylinder(CAP_HALF, CAP_RADIUS, centre, rgb)
+}
 
 /// Builds one episode of the task's variation `v`: the named button and two others.
 pub fn build(scene: &mut Scene, v: &Variation, rng: &mut ChaCha8Rng) -> Result<TaskInstance> {
@@ -90,23 +108,14 @@ impl Button {
             &format!("{}_button_housing", scene::colours()[colour].name),
             BodyKind::Fixed,
             Pose::from_translation(at.with_z(TABLE_TOP + HOUSING_HALF)),
-            &[Part::cuboid(
-                Vec3::new(0.04, 0.04, HOUSING_HALF),
-                Vec3::ZERO,
-                [0.3, 0.3, 0.3],
-            )],
+            &[housing_part(Vec3::ZERO)],
         );
-        let rest = TABLE_TOP + 2.0 * HOUSING_HALF + CAP_HALF + 0.001;
+        let rest = TABLE_TOP + CAP_REST;
         let cap = scene.add_object(
             &format!("{}_button", scene::colours()[colour].name),
             BodyKind::Dynamic,
             Pose::from_translation(at.with_z(rest)),
-            &[Part::cylinder(
-                CAP_HALF,
-                CAP_RADIUS,
-                Vec3::ZERO,
-                scene::colours()[colour].rgb,
-            )],
+            &[cap_part(Vec3::ZERO, scene::colours()[colour].rgb)],
         );
         let anchor = Vec3::new(0.0, 0.0, rest - TABLE_TOP - HOUSING_HALF);
         let spring = Joint::Slide {

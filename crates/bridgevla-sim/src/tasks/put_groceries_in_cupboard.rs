@@ -13,7 +13,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
 /// Name, colour, half extents (the fingers close across y, which is at most 3.2 cm).
-const GROCERIES: [(&str, [f32; 3], Vec3); 5] = [
+pub(crate) const GROCERIES: [(&str, [f32; 3], Vec3); 5] = [
     ("soup", [0.8, 0.1, 0.1], Vec3::new(0.025, 0.025, 0.045)),
     ("spam", [0.2, 0.3, 0.8], Vec3::new(0.035, 0.022, 0.04)),
     ("sugar", [0.95, 0.95, 0.9], Vec3::new(0.02, 0.03, 0.05)),
@@ -82,6 +82,17 @@ fn cupboard_parts() -> [Part; 6] {
     ]
 }
 
+/// Grocery `g` of [`GROCERIES`], centred on its object's origin: the cans (soup,
+/// coffee) are cylinders, the rest boxes.
+pub(crate) fn grocery_part(g: usize) -> Part {
+    let (name, colour, half) = GROCERIES[g];
+    if name == "soup" || name == "coffee" {
+        Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
+    } else {
+        Part::cuboid(half, Vec3::ZERO, colour)
+    }
+}
+
 /// The named item and two others, standing in a row on the table in front of the
 /// cupboard, 20 cm apart so that the palm passes between them; the named one's index.
 fn add_groceries(scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> usize {
@@ -92,18 +103,18 @@ fn add_groceries(scene: &mut Scene, variation: usize, rng: &mut ChaCha8Rng) -> u
     let y0 = rng.random_range(-0.1..0.1);
     let mut item = 0;
     for (slot, &g) in names.iter().enumerate() {
-        let (name, colour, half) = GROCERIES[g];
+        let (name, _, half) = GROCERIES[g];
         let at = Vec3::new(
             rng.random_range(0.0..0.2),
             y0 + (slot as f32 - 1.0) * 0.2,
             TABLE_TOP + half.z,
         );
-        let part = if name == "soup" || name == "coffee" {
-            Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
-        } else {
-            Part::cuboid(half, Vec3::ZERO, colour)
-        };
-        let index = scene.add_object(name, BodyKind::Dynamic, Pose::from_translation(at), &[part]);
+        let index = scene.add_object(
+            name,
+            BodyKind::Dynamic,
+            Pose::from_translation(at),
+            &[grocery_part(g)],
+        );
         if g == variation {
             item = index;
         }
