@@ -283,7 +283,7 @@ pub fn heat_table(
 }
 
 /// A contact sheet: rows of equally sized pictures under `title`, each row named on
-/// its left.
+/// its left (a name may have several lines).
 pub fn labelled_rows(path: &Path, title: &str, rows: &[(String, Vec<RgbImage>)]) -> Result<()> {
     const NAMES: u32 = 170;
     let (w, h) = rows
@@ -303,8 +303,12 @@ pub fn labelled_rows(path: &Path, title: &str, rows: &[(String, Vec<RgbImage>)])
     draw_on(&mut img, path, |root| {
         root.draw_text(title, &font(18, LIGHT), (8, 8))?;
         for (r, (name, _)) in rows.iter().enumerate() {
-            let y = 34 + (r as u32 * (h + GAP) + h / 2) as i32 - 8;
-            root.draw_text(name, &font(15, LIGHT), (8, y))?;
+            // A name of several lines is centred on its row as a block.
+            let lines: Vec<&str> = name.lines().collect();
+            let top = 34 + (r as u32 * (h + GAP) + h / 2) as i32 - 8 * lines.len() as i32;
+            for (k, line) in lines.iter().enumerate() {
+                root.draw_text(line, &font(15, LIGHT), (8, top + 16 * k as i32))?;
+            }
         }
         Ok(())
     })?;

@@ -1,9 +1,13 @@
 //! `bridgevla show --task T [--factors F,...]`: a task's cameras at reset, unperturbed
-//! and under each perturbation factor, so that a person sees what each one does.
+//! and under each perturbation factor, so that a person sees what each one does; and
+//! `show --grounding N`: stage 1's generated scenes with the phrases that name their
+//! objects.
 
 use anyhow::{Context, Result};
 use bridgevla_sim::Env;
+use bridgevla_sim::grounding::{GroundingObjects, grounding_scene};
 use bridgevla_sim::perturb::Perturbation;
+use bridgevla_train::train::GROUNDING_CAMERA_SIZE;
 use std::path::Path;
 
 #[derive(Debug, clap::Args)]
@@ -75,6 +79,38 @@ pub fn show_reset(task: &str, args: &ResetArgs, out: &Path) -> Result<()> {
     let title = format!(
         "{task} (seed {}): \"{instruction}\"; cameras {}",
         args.seed,
+        bridgevla_sim::CAMERA_NAMES.join(", ")
+    );
+    bridgevla_train::plot::labelled_rows(out, &title, &rows)?;
+    println!("{} rows -> {}", rows.len(), out.display());
+    Ok(())
+}
+
+/// The first `scenes` grounding scenes of `objects` (seeds 0, 1, ...), a row each at the
+/// training's camera size, labelled with their phrases (the gripper's left out).
+pub fn show_grounding(scenes: usize, objects: GroundingObjects, out: &Path) -> Result<()> {
+    bridgevla_data::picture::format_of(out)
+        .with_context(|| format!("cannot write a picture to {}", out.display()))?;
+    anyhow::ensure!(scenes > 0, "--grounding needs at least one scene");
+    let mut rows = Vec::with_capacity(scenes);
+    for seed in 0..scenes as u64 {
+        let scene = grounding_scene(seed, GROUNDING_CAMERA_SIZE, objects)?;
+        let phrases: Vec<&str> = scene
+            .objects
+            .iter()
+            .filter(|o| o.noun != "gripper")
+            .map(|o| o.phrase.as_str())
+            .collect();
+        let pictures = scene.cameras.iter().map(|c| picture(&c.rgb));
+        rows.push((phrases.join("\n"), pictures.collect::<Result<Vec<_>>>()?));
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    let title = format!(
+        "grounding scenes ({} objects); cameras {}",
+        objects.name(),
         bridgevla_sim::CAMERA_NAMES.join(", ")
     );
     bridgevla_train::plot::labelled_rows(out, &title, &rows)?;

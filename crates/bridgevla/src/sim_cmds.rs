@@ -194,7 +194,7 @@ pub fn run_gen(args: &GenArgs) -> Result<()> {
 }
 
 #[derive(Debug, clap::Args)]
-#[group(id = "source", required = true, args = ["episode", "task"])]
+#[group(id = "source", required = true, args = ["episode", "task", "grounding"])]
 pub struct ShowArgs {
     /// An episode folder (`.../episodes/episode<N>`): one row per keyframe (the first
     /// frame on top), one column per camera.
@@ -206,16 +206,27 @@ pub struct ShowArgs {
     task: Option<String>,
     #[command(flatten)]
     reset: crate::show_cmd::ResetArgs,
+    /// Stage 1's generated grounding scenes instead: the first N, a row each, labelled
+    /// with the phrases that name their objects.
+    #[arg(long, value_name = "N", conflicts_with_all = ["episode", "task"])]
+    grounding: Option<usize>,
+    /// With --grounding: the scenes' objects (as `pretrain --grounding-objects`).
+    #[arg(long, value_name = "OBJECTS", requires = "grounding", default_value = "primitives",
+          value_parser = crate::train_cmds::parse_grounding_objects)]
+    grounding_objects: bridgevla_sim::grounding::GroundingObjects,
     /// Output PNG.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run_show(args: &ShowArgs) -> Result<()> {
-    match (&args.episode, &args.task) {
-        (Some(episode), _) => show_episode(episode, &args.out),
-        (None, Some(task)) => crate::show_cmd::show_reset(task, &args.reset, &args.out),
-        (None, None) => bail!("pass --episode DIR or --task NAME"),
+    match (&args.episode, &args.task, args.grounding) {
+        (Some(episode), _, _) => show_episode(episode, &args.out),
+        (None, Some(task), _) => crate::show_cmd::show_reset(task, &args.reset, &args.out),
+        (None, None, Some(scenes)) => {
+            crate::show_cmd::show_grounding(scenes, args.grounding_objects, &args.out)
+        }
+        (None, None, None) => bail!("pass --episode DIR, --task NAME or --grounding N"),
     }
 }
 

@@ -72,7 +72,7 @@ pub struct ScheduleArgs {
     grounding_objects: GroundingObjects,
 }
 
-fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjects, String> {
+pub fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjects, String> {
     GroundingObjects::from_name(name).map_err(|e| e.to_string())
 }
 

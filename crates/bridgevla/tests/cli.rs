@@ -936,6 +936,36 @@ fn perturbations_are_listed_shown_recorded_and_evaluated() {
         "{err}"
     );
 
+    let scenes = dir.join("scenes.png");
+    bridgevla()
+        .args([
+            "show",
+            "--grounding",
+            "2",
+            "--grounding-objects",
+            "benchmark",
+            "--out",
+        ])
+        .arg(&scenes)
+        .succeeds();
+    let rows = image::open(&scenes).unwrap().to_rgb8().height();
+    assert!(rows > 2 * 128, "two scenes at the training's camera size");
+    let err = bridgevla()
+        .args([
+            "show",
+            "--grounding",
+            "2",
+            "--grounding-objects",
+            "ycb",
+            "--out",
+        ])
+        .arg(&scenes)
+        .fails();
+    assert!(
+        err.contains("\"ycb\"") && err.contains("benchmark"),
+        "{err}"
+    );
+
     let data = dir.join("data");
     let record = |factors: &str| {
         let mut cmd = bridgevla();
