@@ -960,7 +960,7 @@ fn perturbations_are_listed_shown_recorded_and_evaluated() {
             "--out",
         ])
         .arg(&scenes)
-        .fails();
+        .fails_with(2);
     assert!(
         err.contains("\"ycb\"") && err.contains("benchmark"),
         "{err}"
