@@ -10,7 +10,7 @@ use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use crate::tasks::close_jar::{JAR_HALF, jar_part};
 use crate::tasks::insert_onto_square_peg::PEG_HALF;
 use crate::tasks::push_buttons::{CAP_REST, button_parts};
-use crate::tasks::put_groceries_in_cupboard::{GROCERIES, grocery_part};
+use crate::tasks::put_groceries_in_cupboard::{GROCERIES, grocery_part, is_can};
 use crate::tasks::spread_positions;
 use crate::{Result, SimError};
 use bridgevla_data::CameraFrame;
@@ -52,8 +52,10 @@ impl GroundingObjects {
             .into_iter()
             .find(|o| o.name() == name)
             .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|o| o.name()).collect();
                 SimError::Config(format!(
-                    "unknown grounding objects {name:?}; the choices are primitives, benchmark"
+                    "unknown grounding objects {name:?}; the choices are {}",
+                    names.join(", ")
                 ))
             })
     }
@@ -95,8 +97,17 @@ const BENCHMARK_NOUNS: [&str; 16] = [
     "block", "cylinder", "ball", "square", "plate", "target", "cube", "jar", "button", "peg",
     "spoke", "soup", "spam", "sugar", "coffee", "mustard",
 ];
-/// The grocery items of put_groceries_in_cupboard, named without a colour (each has its own).
-const GROCERY_NOUNS: [&str; 5] = ["soup", "spam", "sugar", "coffee", "mustard"];
+/// The grocery items of put_groceries_in_cupboard (the names of its [`GROCERIES`]),
+/// named without a colour (each has its own).
+const GROCERY_NOUNS: [&str; GROCERIES.len()] = {
+    let mut names = [""; GROCERIES.len()];
+    let mut g = 0;
+    while g < names.len() {
+        names[g] = GROCERIES[g].0;
+        g += 1;
+    }
+    names
+};
 
 /// The grocery a noun names (its index in the task's table), if it names one.
 fn grocery(noun: &str) -> Option<usize> {
@@ -113,9 +124,11 @@ fn shape_of(noun: &str) -> &str {
         "cube" => "block",
         "spoke" => "peg",
         "jar" => "cylinder",
-        "soup" | "coffee" => "cylinder",
-        n if grocery(n).is_some() => "block",
-        n => n,
+        n => match grocery(n) {
+            Some(g) if is_can(g) => "cylinder",
+            Some(_) => "block",
+            None => n,
+        },
     }
 }
 
@@ -151,10 +164,10 @@ fn shape(noun: &str, colour: [f32; 3], rng: &mut ChaCha8Rng) -> (Vec<Part>, f32)
     match noun {
         "jar" => return (vec![jar_part(colour)], JAR_HALF),
         "button" => return (button_parts(colour).to_vec(), CAP_REST),
-        "peg" | "spoke" => return (vec![Part::cuboid(PEG_HALF, Vec3::ZERO, colour)], PEG_HALF.z),
         _ => {}
     }
     match shape_of(noun) {
+        "peg" => (vec![Part::cuboid(PEG_HALF, Vec3::ZERO, colour)], PEG_HALF.z),
         "block" => {
             let h = rng.random_range(0.018..0.03);
             (vec![Part::cuboid(Vec3::splat(h), Vec3::ZERO, colour)], h)
@@ -296,7 +309,7 @@ pub fn grounding_scene(
             pose.rotation,
             pose.transform_point(Vec3::new(0.0, 0.0, FINGER_Z)),
         );
-        let object = add_named(&mut scene, &mut rng, label, &parts, at, "held_");
+        let object = add_named(&mut scene, &mut rng, label, &parts, at, BodyKind::Dynamic);
         // One physics step brings the new body into the scene queries, so that
         // closing finds it between the fingers and stops the fingers on it.
         scene.step(1);
@@ -341,26 +354,22 @@ fn table_objects(
         let (parts, height) = shape(label.1, colours()[label.0].rgb, rng);
         let yaw = rng.random_range(0.0..std::f32::consts::TAU);
         let pose = Pose::new(Quat::from_rotation_z(yaw), at.with_z(TABLE_TOP + height));
-        named.push(add_named(scene, rng, label, &parts, pose, ""));
+        named.push(add_named(scene, rng, label, &parts, pose, BodyKind::Fixed));
     }
     Ok((named, used))
 }
 
-/// Adds the object of `label` made of `parts` at `pose` (fixed on the table, or, with
-/// `prefix` "held_", free to be gripped) and names it.
+/// Adds the object of `label` made of `parts` at `pose`, fixed on the table or
+/// dynamic in the gripper, and names it.
 fn add_named(
     scene: &mut Scene,
     rng: &mut ChaCha8Rng,
     (colour, noun): (usize, &'static str),
     parts: &[Part],
     pose: Pose,
-    prefix: &str,
+    body: BodyKind,
 ) -> GroundedObject {
-    let body = if prefix.is_empty() {
-        BodyKind::Fixed
-    } else {
-        BodyKind::Dynamic
-    };
+    let prefix = if body == BodyKind::Fixed { "" } else { "held_" };
     let name = format!("{prefix}{}_{noun}", colours()[colour].name.as_str());
     scene.add_object(&name, body, pose, parts);
     GroundedObject {
@@ -482,6 +491,8 @@ mod tests {
         for noun in BENCHMARK_NOUNS {
             assert!(seen.contains(&noun), "no {noun} in 300 scenes");
         }
+        assert!(BENCHMARK_NOUNS.starts_with(&PRIMITIVES));
+        assert!(BENCHMARK_NOUNS.ends_with(&GROCERY_NOUNS));
         let s = grounding_scene(3, 64, GroundingObjects::Benchmark).unwrap();
         let cloud = fused_cloud(&s.cameras).unwrap();
         for o in &s.objects {

@@ -67,10 +67,6 @@ pub fn show_reset(task: &str, args: &ResetArgs, out: &Path) -> Result<()> {
         };
         rows.push((setting.name(), cameras(&env)?));
     }
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("cannot create {}", parent.display()))?;
-    }
     let instruction = bridgevla_sim::task_by_name(task)?
         .instructions(args.variation)
         .into_iter()
@@ -81,7 +77,16 @@ pub fn show_reset(task: &str, args: &ResetArgs, out: &Path) -> Result<()> {
         args.seed,
         bridgevla_sim::CAMERA_NAMES.join(", ")
     );
-    bridgevla_train::plot::labelled_rows(out, &title, &rows)?;
+    write_sheet(out, &title, &rows)
+}
+
+/// Writes the contact sheet of `rows` under `title` to `out`, its folder made first.
+fn write_sheet(out: &Path, title: &str, rows: &[(String, Vec<image::RgbImage>)]) -> Result<()> {
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    bridgevla_train::plot::labelled_rows(out, title, rows)?;
     println!("{} rows -> {}", rows.len(), out.display());
     Ok(())
 }
@@ -104,16 +109,10 @@ pub fn show_grounding(scenes: usize, objects: GroundingObjects, out: &Path) -> R
         let pictures = scene.cameras.iter().map(|c| picture(&c.rgb));
         rows.push((phrases.join("\n"), pictures.collect::<Result<Vec<_>>>()?));
     }
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("cannot create {}", parent.display()))?;
-    }
     let title = format!(
         "grounding scenes ({} objects); cameras {}",
         objects.name(),
         bridgevla_sim::CAMERA_NAMES.join(", ")
     );
-    bridgevla_train::plot::labelled_rows(out, &title, &rows)?;
-    println!("{} rows -> {}", rows.len(), out.display());
-    Ok(())
+    write_sheet(out, &title, &rows)
 }

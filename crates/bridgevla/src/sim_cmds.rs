@@ -211,7 +211,8 @@ pub struct ShowArgs {
     #[arg(long, value_name = "N", conflicts_with_all = ["episode", "task"])]
     grounding: Option<usize>,
     /// With --grounding: the scenes' objects (as `pretrain --grounding-objects`).
-    #[arg(long, value_name = "OBJECTS", requires = "grounding", default_value = "primitives",
+    #[arg(long, value_name = "OBJECTS", requires = "grounding",
+          default_value = crate::train_cmds::default_grounding_objects(),
           value_parser = crate::train_cmds::parse_grounding_objects)]
     grounding_objects: bridgevla_sim::grounding::GroundingObjects,
     /// Output PNG.

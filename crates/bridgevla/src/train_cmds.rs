@@ -68,8 +68,13 @@ pub struct ScheduleArgs {
     /// balls, squares, plates, targets in the benchmark's colours) or `benchmark`
     /// (those, and cubes, jars, buttons, pegs and the grocery items by name).
     #[arg(long, value_name = "OBJECTS", value_parser = parse_grounding_objects,
-          default_value = defaults().grounding_objects.name())]
+          default_value = default_grounding_objects())]
     grounding_objects: GroundingObjects,
+}
+
+/// The default of every `--grounding-objects` (the training config's).
+pub fn default_grounding_objects() -> &'static str {
+    defaults().grounding_objects.name()
 }
 
 pub fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjects, String> {
@@ -629,7 +634,7 @@ pub struct ValidateArgs {
     grounding_scenes: Option<usize>,
     /// The objects of those scenes (as `pretrain --grounding-objects`).
     #[arg(long, value_name = "OBJECTS", value_parser = parse_grounding_objects,
-          default_value = defaults().grounding_objects.name(), requires = "grounding_scenes")]
+          default_value = default_grounding_objects(), requires = "grounding_scenes")]
     grounding_objects: GroundingObjects,
     /// Instead of demos: the share of these held-out 2D grounding records (RoboPoint,
     /// COCO or JSONL, as `pretrain --data` reads) whose heatmap peak is inside a box.
@@ -654,7 +659,8 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
     if let Some(scenes) = args.grounding_scenes {
         validate_on_scenes(
             &policy,
-            (scenes, args.grounding_objects),
+            scenes,
+            args.grounding_objects,
             args.json.as_deref(),
         )
     } else if let Some(path) = &args.grounding {
@@ -669,7 +675,8 @@ pub fn run_validate(args: &ValidateArgs) -> Result<()> {
 /// Stage 1's grounding on `scenes` generated held-out scenes.
 fn validate_on_scenes(
     policy: &Policy,
-    (scenes, objects): (usize, GroundingObjects),
+    scenes: usize,
+    objects: GroundingObjects,
     json: Option<&Path>,
 ) -> Result<()> {
     let r = grounding_accuracy(policy, scenes, GROUNDING_CAMERA_SIZE, objects)?;

@@ -82,11 +82,16 @@ fn cupboard_parts() -> [Part; 6] {
     ]
 }
 
-/// Grocery `g` of [`GROCERIES`], centred on its object's origin: the cans (soup,
-/// coffee) are cylinders, the rest boxes.
+/// Whether grocery `g` of [`GROCERIES`] is a can (soup, coffee: a cylinder) rather
+/// than a box.
+pub(crate) fn is_can(g: usize) -> bool {
+    matches!(GROCERIES[g].0, "soup" | "coffee")
+}
+
+/// Grocery `g` of [`GROCERIES`], centred on its object's origin.
 pub(crate) fn grocery_part(g: usize) -> Part {
-    let (name, colour, half) = GROCERIES[g];
-    if name == "soup" || name == "coffee" {
+    let (_, colour, half) = GROCERIES[g];
+    if is_can(g) {
         Part::cylinder(half.z, half.x, Vec3::ZERO, colour)
     } else {
         Part::cuboid(half, Vec3::ZERO, colour)
