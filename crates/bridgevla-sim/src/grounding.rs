@@ -5,6 +5,7 @@
 //! its expert or its success.
 
 use crate::camera::CameraRig;
+use crate::error::by_name;
 use crate::gripper::{FINGER_Z, Gripper, top_down};
 use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use crate::tasks::close_jar::{JAR_HALF, jar_part};
@@ -48,16 +49,11 @@ impl GroundingObjects {
 
     /// The one named `name`; the error lists the names.
     pub fn from_name(name: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|o| o.name() == name)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Self::ALL.iter().map(|o| o.name()).collect();
-                SimError::Config(format!(
-                    "unknown grounding objects {name:?}; the choices are {}",
-                    names.join(", ")
-                ))
-            })
+        by_name(&Self::ALL, Self::name, name).map_err(|names| {
+            SimError::Config(format!(
+                "unknown grounding objects {name:?}; the choices are {names}"
+            ))
+        })
     }
 
     /// The nouns a scene's table objects are drawn from.

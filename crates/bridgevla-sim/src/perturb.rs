@@ -10,6 +10,7 @@
 //! instruction names) says why ([`not_applicable`]) instead of silently passing.
 
 use crate::camera::CameraRig;
+use crate::error::by_name;
 use crate::motion::Action;
 use crate::scene::{Rgb, Scene, TABLE_TOP, colours};
 use crate::tasks::Roles;
@@ -134,16 +135,11 @@ impl std::fmt::Display for Factor {
 impl std::str::FromStr for Factor {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|f| f.name() == s)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Self::ALL.iter().map(|f| f.name()).collect();
-                SimError::Config(format!(
-                    "unknown perturbation factor {s:?}; the factors are {} (or all)",
-                    names.join(", ")
-                ))
-            })
+        by_name(&Self::ALL, Self::name, s).map_err(|names| {
+            SimError::Config(format!(
+                "unknown perturbation factor {s:?}; the factors are {names} (or all)"
+            ))
+        })
     }
 }
 
