@@ -312,6 +312,9 @@ fn run_serve_bench(args: &BenchArgs) -> Result<()> {
             r.failed,
             r.busy
         );
+        if let (Some(cores), Some(cpu)) = (r.cores_busy, r.cpu_ms_per_request) {
+            println!("              {cores:.2} cores busy, {cpu:.1} CPU-ms per request");
+        }
         runs.push(r);
     }
     let peak = crate::bench_serve::peak_rss_mib();
