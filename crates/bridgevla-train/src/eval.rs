@@ -102,26 +102,74 @@ pub struct ExpertStep {
 /// How far a step may be from the expert's before it counts as departing from the plan.
 pub const DEPARTURE_M: f64 = 0.03;
 pub const DEPARTURE_DEG: f64 = 15.0;
+/// A departure this far from the expert's position went elsewhere (in the benchmark's
+/// scenes most often to another object), not merely wide of the mark.
+pub const FAR_M: f64 = 0.10;
+
+/// How a step left the expert's plan, its largest miss first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Miss {
+    /// More than [`FAR_M`] from the expert's position.
+    Far,
+    /// Between [`DEPARTURE_M`] and [`FAR_M`] from it.
+    Near,
+    /// In place, but more than [`DEPARTURE_DEG`] from the expert's orientation.
+    Turn,
+    /// In place and turned right, with the other gripper state.
+    Gripper,
+}
+
+impl Miss {
+    pub fn name(self) -> &'static str {
+        match self {
+            Miss::Far => "far",
+            Miss::Near => "near",
+            Miss::Turn => "turn",
+            Miss::Gripper => "gripper",
+        }
+    }
+
+    /// How `step` misses its expert keyframe (`None`: it does not, or has none).
+    fn of(step: &StepRecord) -> Option<Self> {
+        let e = step.expert.as_ref()?;
+        if e.position_error_m > FAR_M {
+            Some(Miss::Far)
+        } else if e.position_error_m > DEPARTURE_M {
+            Some(Miss::Near)
+        } else if e.rotation_error_deg > DEPARTURE_DEG {
+            Some(Miss::Turn)
+        } else {
+            (step.action[7] != e.action[7]).then_some(Miss::Gripper)
+        }
+    }
+}
+
+/// Where and how an episode first left the expert's plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Departure {
+    /// The step's index (0: the first action).
+    pub step: usize,
+    pub miss: Miss,
+}
 
 impl EpisodeRecord {
     /// The first step more than [`DEPARTURE_M`] or [`DEPARTURE_DEG`] from the expert's
     /// keyframe of its index, or with the other gripper state (`None`: none did, or the
     /// episode ran past the expert's plan first).
-    pub fn departure(&self) -> Option<usize> {
-        self.steps.iter().position(|s| {
-            s.expert.as_ref().is_some_and(|e| {
-                e.position_error_m > DEPARTURE_M
-                    || e.rotation_error_deg > DEPARTURE_DEG
-                    || s.action[7] != e.action[7]
-            })
-        })
+    pub fn departure(&self) -> Option<Departure> {
+        self.steps
+            .iter()
+            .enumerate()
+            .find_map(|(step, s)| Miss::of(s).map(|miss| Departure { step, miss }))
     }
 }
 
-/// Per task, the failed episodes counted by the step at which they first left the
-/// expert's plan (`None`: they never did), steps in order.
-pub fn departures(episodes: &[EpisodeRecord]) -> BTreeMap<&str, BTreeMap<Option<usize>, usize>> {
-    let mut by_task: BTreeMap<&str, BTreeMap<Option<usize>, usize>> = BTreeMap::new();
+/// Per task, the failed episodes counted by where and how they first left the expert's
+/// plan (`None`: they never did), steps in order.
+pub fn departures(
+    episodes: &[EpisodeRecord],
+) -> BTreeMap<&str, BTreeMap<Option<Departure>, usize>> {
+    let mut by_task: BTreeMap<&str, BTreeMap<Option<Departure>, usize>> = BTreeMap::new();
     for record in episodes.iter().filter(|r| !r.success) {
         let counts = by_task.entry(record.task.as_str()).or_default();
         *counts.entry(record.departure()).or_default() += 1;
@@ -421,7 +469,8 @@ mod tests {
         }
         for record in episodes_of(&Agent::Noop) {
             assert!(!record.success);
-            assert_eq!(record.departure(), Some(0));
+            let departure = record.departure().map(|d| d.step);
+            assert_eq!(departure, Some(0));
             assert_eq!(record.steps.len(), MAX_ACTIONS);
             let first = record.steps[0].expert.as_ref().map(|e| e.position_error_m);
             assert!(first.is_some_and(|d| d > DEPARTURE_M));
@@ -429,7 +478,59 @@ mod tests {
         // Counted per task by that step, the successes left out.
         let noop = episodes_of(&Agent::Noop);
         let counts = departures(&noop);
-        assert_eq!(counts["open_drawer"], BTreeMap::from([(Some(0), 4)]));
+        let at_once = Departure {
+            step: 0,
+            miss: Miss::Far,
+        };
+        assert_eq!(counts["open_drawer"], BTreeMap::from([(Some(at_once), 4)]));
         assert!(departures(&expert).is_empty());
+    }
+
+    #[test]
+    fn a_miss_is_named_by_its_largest_error() {
+        let open = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0];
+        let closed = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+        let step = |m: f64, deg: f64, action| StepRecord {
+            action,
+            expert: Some(ExpertStep {
+                action: open,
+                position_error_m: m,
+                rotation_error_deg: deg,
+            }),
+        };
+        let cases = [
+            (step(0.2, 90.0, closed), Some(Miss::Far)),
+            (step(0.05, 90.0, closed), Some(Miss::Near)),
+            (step(0.01, 20.0, closed), Some(Miss::Turn)),
+            (step(0.01, 5.0, closed), Some(Miss::Gripper)),
+            (step(0.01, 5.0, open), None),
+        ];
+        for (s, miss) in &cases {
+            assert_eq!(Miss::of(s), *miss, "{s:?}");
+        }
+        let past_the_plan = StepRecord {
+            action: closed,
+            expert: None,
+        };
+        assert_eq!(Miss::of(&past_the_plan), None);
+        // The first step that misses is the departure.
+        let record = EpisodeRecord {
+            task: "t".into(),
+            seed: 0,
+            episode: 0,
+            variation: 0,
+            instruction: String::new(),
+            success: false,
+            steps: vec![
+                step(0.0, 0.0, open),
+                step(0.01, 20.0, open),
+                step(0.2, 0.0, open),
+            ],
+        };
+        let turn = Departure {
+            step: 1,
+            miss: Miss::Turn,
+        };
+        assert_eq!(record.departure(), Some(turn));
     }
 }

@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::grounding::GroundingObjects;
 use bridgevla_train::Policy;
-use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
+use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
 use bridgevla_train::train::{
@@ -15,6 +15,7 @@ use bridgevla_train::train::{
 use bridgevla_train::validate::{grounding_accuracy, validate};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The defaults of every training flag: [`TrainConfig::default`], the one place they live.
@@ -470,28 +471,49 @@ fn print_report(report: &EvalReport) {
 }
 
 /// Per task, the failed episodes counted by the step at which they first left the
-/// expert's plan: where a policy goes wrong, not only how often.
+/// expert's plan, and how: where a policy goes wrong, not only how often.
 fn print_departures(report: &EvalReport) {
+    use bridgevla_train::eval::{DEPARTURE_DEG, DEPARTURE_M, FAR_M};
     let by_task = bridgevla_train::eval::departures(&report.episodes);
     if by_task.is_empty() {
         return;
     }
     println!(
-        "failed episodes by the first action off the expert's (> {} cm, > {} deg or the other gripper state):",
-        100.0 * bridgevla_train::eval::DEPARTURE_M,
-        bridgevla_train::eval::DEPARTURE_DEG
+        "failed episodes by the first action off the expert's (far: > {} cm, near: > {} cm, \
+         turn: > {DEPARTURE_DEG} deg, gripper: the other state):",
+        100.0 * FAR_M,
+        100.0 * DEPARTURE_M,
     );
-    for (task, steps) in by_task {
-        // Steps in order, the episodes that never left the plan last.
-        let (never, left): (Vec<_>, Vec<_>) = steps.iter().partition(|(k, _)| k.is_none());
-        let counts: Vec<String> = (left.iter().chain(&never))
-            .map(|(k, n)| match k {
-                Some(k) => format!("step {}: {n}", k + 1),
-                None => format!("never: {n}"),
-            })
-            .collect();
-        println!("  {task:<28} {}", counts.join(", "));
+    for (task, counts) in by_task {
+        println!("  {task:<28} {}", departure_line(&counts));
     }
+}
+
+/// "step 1: 5 (far 3, turn 2), never: 1": the steps in order, the episodes that never
+/// left the plan last.
+fn departure_line(counts: &BTreeMap<Option<Departure>, usize>) -> String {
+    let mut steps: BTreeMap<usize, Vec<String>> = BTreeMap::new();
+    let mut totals: BTreeMap<usize, usize> = BTreeMap::new();
+    let mut never = 0;
+    for (departure, n) in counts {
+        match departure {
+            Some(d) => {
+                *totals.entry(d.step).or_default() += n;
+                steps
+                    .entry(d.step)
+                    .or_default()
+                    .push(format!("{} {n}", d.miss.name()));
+            }
+            None => never += n,
+        }
+    }
+    let mut parts: Vec<String> = (steps.iter())
+        .map(|(k, kinds)| format!("step {}: {} ({})", k + 1, totals[k], kinds.join(", ")))
+        .collect();
+    if never > 0 {
+        parts.push(format!("never: {never}"));
+    }
+    parts.join(", ")
 }
 
 /// `DIR/eval.json` -> `DIR/eval_episodes.jsonl`.
@@ -762,4 +784,25 @@ fn validate_on_demos(policy: &Policy, data: &Path, args: &ValidateArgs) -> Resul
         println!("results -> {}", path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bridgevla_train::eval::Miss;
+
+    #[test]
+    fn a_departure_line_counts_each_step_then_its_kinds() {
+        let at = |step, miss| Some(Departure { step, miss });
+        let counts = BTreeMap::from([
+            (at(0, Miss::Far), 3),
+            (at(0, Miss::Turn), 2),
+            (at(2, Miss::Gripper), 1),
+            (None, 4),
+        ]);
+        assert_eq!(
+            departure_line(&counts),
+            "step 1: 5 (far 3, turn 2), step 3: 1 (gripper 1), never: 4"
+        );
+    }
 }
