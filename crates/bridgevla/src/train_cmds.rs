@@ -492,25 +492,17 @@ fn print_departures(report: &EvalReport) {
 /// "step 1: 5 (far 3, turn 2), never: 1": the steps in order, the episodes that never
 /// left the plan last.
 fn departure_line(counts: &BTreeMap<Option<Departure>, usize>) -> String {
-    let mut steps: BTreeMap<usize, Vec<String>> = BTreeMap::new();
-    let mut totals: BTreeMap<usize, usize> = BTreeMap::new();
-    let mut never = 0;
-    for (departure, n) in counts {
-        match departure {
-            Some(d) => {
-                *totals.entry(d.step).or_default() += n;
-                steps
-                    .entry(d.step)
-                    .or_default()
-                    .push(format!("{} {n}", d.miss.name()));
-            }
-            None => never += n,
-        }
+    // Ordered by step, then kind: each step's total and its kinds in one entry.
+    let mut steps: BTreeMap<usize, (usize, Vec<String>)> = BTreeMap::new();
+    for (d, n) in counts.iter().filter_map(|(d, n)| d.map(|d| (d, n))) {
+        let (total, kinds) = steps.entry(d.step).or_default();
+        *total += n;
+        kinds.push(format!("{} {n}", d.miss.name()));
     }
     let mut parts: Vec<String> = (steps.iter())
-        .map(|(k, kinds)| format!("step {}: {} ({})", k + 1, totals[k], kinds.join(", ")))
+        .map(|(k, (total, kinds))| format!("step {}: {total} ({})", k + 1, kinds.join(", ")))
         .collect();
-    if never > 0 {
+    if let Some(never) = counts.get(&None) {
         parts.push(format!("never: {never}"));
     }
     parts.join(", ")
