@@ -19,6 +19,46 @@ pub enum Stage {
     Actions,
 }
 
+/// How a fine-tuning step draws its demo samples, once a task is drawn (tasks are
+/// drawn uniformly either way).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyframeSampling {
+    /// Every pair of the reference's overlapping chains equally likely
+    /// ([`bridgevla_data::training_pairs`]): a keyframe is drawn as often as frames
+    /// before it start chains, so an episode's first action is the rarest (about a
+    /// tenth of a five-keyframe task's samples).
+    #[default]
+    Chains,
+    /// Each keyframe of each episode equally likely, then one of the pairs that end at
+    /// it (weighted as the chains weight them): the first action as often as the last.
+    Keyframes,
+}
+
+impl KeyframeSampling {
+    pub const ALL: [Self; 2] = [Self::Chains, Self::Keyframes];
+
+    /// The name `--keyframe-sampling` and config files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Chains => "chains",
+            Self::Keyframes => "keyframes",
+        }
+    }
+
+    /// The one named `name`; the error lists the names.
+    pub fn from_name(name: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .ok_or_else(|| {
+                TrainError::Invalid(format!(
+                    "unknown keyframe sampling {name:?}; the choices are chains, keyframes"
+                ))
+            })
+    }
+}
+
 /// Camera size of the generated grounding scenes (the benchmark's).
 pub const GROUNDING_CAMERA_SIZE: usize = 128;
 
@@ -77,6 +117,8 @@ pub struct TrainConfig {
     /// Whether prompts carry the step ([`bridgevla_model::BridgeVlaConfig::step_prompt`]);
     /// `None` keeps the preset's (or the `init` checkpoint's) choice.
     pub step_prompt: Option<bool>,
+    /// How stage 2 draws a task's demo samples.
+    pub keyframe_sampling: KeyframeSampling,
     /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
     /// for the grounding steps, beside or instead of the generated 3D scenes.
     pub grounding_data: Option<PathBuf>,
@@ -119,6 +161,7 @@ impl Default for TrainConfig {
             grounding_every: None,
             gripper_state_prompt: None,
             step_prompt: None,
+            keyframe_sampling: KeyframeSampling::Chains,
             grounding_data: None,
             grounding_mix: None,
             grounding_objects: GroundingObjects::Primitives,
@@ -262,6 +305,7 @@ impl TrainConfig {
             grounding_every,
             gripper_state_prompt,
             step_prompt,
+            keyframe_sampling,
             grounding_data,
             grounding_mix,
             grounding_objects,
@@ -291,6 +335,11 @@ impl TrainConfig {
                 &s.gripper_state_prompt,
             ),
             differs("--step-prompt", step_prompt, &s.step_prompt),
+            differs(
+                "--keyframe-sampling",
+                keyframe_sampling,
+                &s.keyframe_sampling,
+            ),
             differs(
                 "--data (grounding records)",
                 grounding_data,
@@ -401,7 +450,10 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 12] = [
+        let changes: [(&str, Change); 13] = [
+            ("--keyframe-sampling", |c| {
+                c.keyframe_sampling = KeyframeSampling::Keyframes
+            }),
             ("--data (the further roots)", |c| {
                 c.more_data.push("/perturbed".into())
             }),

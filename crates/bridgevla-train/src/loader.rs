@@ -27,19 +27,19 @@ fn mix(seed: u64, step: usize, item: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The inputs of item `item` of step `step`: a task drawn uniformly, then a pair of it.
+/// The inputs of item `item` of step `step`: a task drawn uniformly, then a pair of it
+/// (as `cfg.keyframe_sampling` says).
 fn make_item(
     data: &Dataset,
     prep: &Preparer,
-    seed: u64,
+    cfg: &TrainConfig,
     step: usize,
     item: usize,
 ) -> Result<Inputs> {
-    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, step, item));
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, item));
     let task = rng.random_range(0..data.by_task.len());
-    let pairs = &data.by_task[task];
-    let pair = pairs[rng.random_range(0..pairs.len())];
-    let sample = data.sample(pair, rng.random_range(0..16), &prep.bounds)?;
+    let pair = data.draw(task, cfg.keyframe_sampling, &mut rng);
+    let sample = data.sample_pair(pair, rng.random_range(0..16), &prep.bounds)?;
     Inputs::training(prep, &sample, rng.random())
 }
 
@@ -121,7 +121,7 @@ fn make_batch(sources: Sources, prep: &Preparer, cfg: &TrainConfig, step: usize)
     match (sources.demos, sources.records) {
         (Some(data), _) if !cfg.is_grounding_step(step) => {
             let items = (0..cfg.batch)
-                .map(|i| make_item(data, prep, cfg.seed, step, i))
+                .map(|i| make_item(data, prep, cfg, step, i))
                 .collect::<Result<Vec<_>>>()?;
             Ok(Work::Actions(Batch::stack(&items)?))
         }

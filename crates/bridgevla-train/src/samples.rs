@@ -2,10 +2,12 @@
 //! augmentation (every 10th frame also starts a chain), the collision flag read from
 //! the frame before each keyframe.
 
+use crate::config::KeyframeSampling;
 use crate::{Result, TrainError};
 use bridgevla_data::{Episode, LazyEpisode, keyframes, training_pairs};
 use bridgevla_geom::{Bounds, PointCloud, Pose, World};
 use bridgevla_policy::RobotState;
+use rand::Rng;
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -60,6 +62,9 @@ pub struct Dataset {
     pub pairs: Vec<Pair>,
     /// Pair indices per task (same order as `tasks`), for task-uniform sampling.
     pub by_task: Vec<Vec<usize>>,
+    /// Per task, the pair indices of each (episode, keyframe) target: the groups
+    /// [`KeyframeSampling::Keyframes`] draws among.
+    pub by_keyframe: Vec<Vec<Vec<usize>>>,
     cache: Mutex<CloudCache>,
 }
 
@@ -84,10 +89,12 @@ impl Dataset {
             keyframes: Vec::new(),
             pairs: Vec::new(),
             by_task: Vec::new(),
+            by_keyframe: Vec::new(),
             cache: Mutex::default(),
         };
         for task in tasks {
             let mut mine = Vec::new();
+            let first_episode = data.episodes.len();
             for root in roots {
                 let before = mine.len();
                 data.add_episodes(root, task, max_episodes, &mut mine)?;
@@ -99,6 +106,8 @@ impl Dataset {
                     )));
                 }
             }
+            data.by_keyframe
+                .push(data.keyframe_groups(&mine, first_episode));
             data.by_task.push(mine);
         }
         Ok(data)
@@ -142,6 +151,39 @@ impl Dataset {
             found += 1;
         }
         Ok(())
+    }
+
+    /// The pairs among `pairs` grouped by target, (episode, keyframe) in order, for the
+    /// episodes from `first_episode` on.
+    fn keyframe_groups(&self, pairs: &[usize], first_episode: usize) -> Vec<Vec<usize>> {
+        let mut groups = Vec::new();
+        for (episode, keys) in self.keyframes.iter().enumerate().skip(first_episode) {
+            for &keyframe in keys {
+                let group: Vec<usize> = pairs
+                    .iter()
+                    .copied()
+                    .filter(|&i| {
+                        self.pairs[i].episode == episode && self.pairs[i].keyframe == keyframe
+                    })
+                    .collect();
+                if !group.is_empty() {
+                    groups.push(group);
+                }
+            }
+        }
+        groups
+    }
+
+    /// A training pair of task `task` (an index into `tasks`) drawn as `sampling` says.
+    pub fn draw(&self, task: usize, sampling: KeyframeSampling, rng: &mut impl Rng) -> Pair {
+        let pairs = match sampling {
+            KeyframeSampling::Chains => &self.by_task[task],
+            KeyframeSampling::Keyframes => {
+                let groups = &self.by_keyframe[task];
+                &groups[rng.random_range(0..groups.len())]
+            }
+        };
+        self.pairs[pairs[rng.random_range(0..pairs.len())]]
     }
 
     /// Checks every image of every episode ([`LazyEpisode::verify`]), in parallel, and
@@ -209,11 +251,6 @@ impl Dataset {
             keyframe,
         })
         .collect()
-    }
-
-    /// Loads pair `index` of [`Dataset::pairs`] (see [`Dataset::sample_pair`]).
-    pub fn sample(&self, index: usize, phrasing: usize, bounds: &Bounds) -> Result<Sample> {
-        self.sample_pair(self.pairs[index], phrasing, bounds)
     }
 
     /// Loads `pair`: the cropped fused cloud of its observation frame, the instruction

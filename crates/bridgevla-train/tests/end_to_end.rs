@@ -6,6 +6,7 @@ use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::{GenSettings, generate};
 use bridgevla_sim::{Task, task_by_name};
 use bridgevla_train::Policy;
+use bridgevla_train::config::KeyframeSampling;
 use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::optim::learning_rate;
 use bridgevla_train::samples::Dataset;
@@ -14,6 +15,8 @@ use bridgevla_train::train::{
     train,
 };
 use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
 
 /// Stops the run after step `stop_after` (an interruption).
@@ -61,6 +64,43 @@ fn tiny_stage1(steps: usize, batch: usize) -> TrainConfig {
     cfg
 }
 
+/// The keyframe groups split each task's pairs by target; drawn by keyframe, a task's
+/// first action comes up as often as its others, where the chains draw it less.
+fn keyframe_sampling_draws_each_action_alike(demos: &Dataset) {
+    for (task, groups) in demos.by_keyframe.iter().enumerate() {
+        let mut grouped = groups.concat();
+        let mut all = demos.by_task[task].clone();
+        grouped.sort_unstable();
+        all.sort_unstable();
+        assert_eq!(grouped, all);
+        for group in groups {
+            let target = |i: &usize| (demos.pairs[*i].episode, demos.pairs[*i].keyframe);
+            assert!(group.iter().all(|i| target(i) == target(&group[0])));
+        }
+    }
+    let stack_blocks = 1;
+    let first_share = |sampling| {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let draws = 4000;
+        let first = (0..draws)
+            .map(|_| demos.draw(stack_blocks, sampling, &mut rng))
+            .filter(|p| demos.keyframes[p.episode][0] == p.keyframe)
+            .count();
+        first as f64 / draws as f64
+    };
+    let keys = demos.keyframes[demos.pairs[demos.by_task[stack_blocks][0]].episode].len();
+    let by_keyframe = first_share(KeyframeSampling::Keyframes);
+    let by_chains = first_share(KeyframeSampling::Chains);
+    assert!(
+        (by_keyframe - 1.0 / keys as f64).abs() < 0.03,
+        "{by_keyframe} of {keys}"
+    );
+    assert!(
+        by_chains < by_keyframe - 0.05,
+        "{by_chains} against {by_keyframe}"
+    );
+}
+
 #[test]
 fn train_checkpoint_resume_evaluate() {
     let data_tmp = tempfile::tempdir().unwrap();
@@ -82,6 +122,7 @@ fn train_checkpoint_resume_evaluate() {
     }
     let chain: Vec<_> = demos.first_chain(0).into_iter().map(taken).collect();
     assert_eq!(chain, (0..chain.len()).map(Some).collect::<Vec<_>>());
+    keyframe_sampling_draws_each_action_alike(&demos);
 
     let mut cfg = TrainConfig::new(data.clone(), tasks.map(String::from).to_vec(), "tiny");
     cfg.steps = 6;

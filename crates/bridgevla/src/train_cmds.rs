@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
 use bridgevla_sim::grounding::GroundingObjects;
 use bridgevla_train::Policy;
+use bridgevla_train::config::KeyframeSampling;
 use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
@@ -82,6 +83,10 @@ pub fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjec
     GroundingObjects::from_name(name).map_err(|e| e.to_string())
 }
 
+fn parse_keyframe_sampling(name: &str) -> std::result::Result<KeyframeSampling, String> {
+    KeyframeSampling::from_name(name).map_err(|e| e.to_string())
+}
+
 impl ScheduleArgs {
     fn apply(&self, cfg: &mut TrainConfig) {
         cfg.preset = self.preset.clone();
@@ -141,6 +146,12 @@ pub struct TrainArgs {
     /// observation.
     #[arg(long, value_name = "BOOL")]
     step_prompt: Option<bool>,
+    /// How a step draws a task's demo samples: `chains` (the reference's overlapping
+    /// chains, where an episode's first action is the rarest) or `keyframes` (each
+    /// keyframe of each episode alike).
+    #[arg(long, value_name = "HOW", value_parser = parse_keyframe_sampling,
+          default_value = defaults().keyframe_sampling.name())]
+    keyframe_sampling: KeyframeSampling,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -148,7 +159,7 @@ pub struct TrainArgs {
     /// config it was started with; only --steps, --save-every, --workers, --eval-every
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
-        "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt",
+        "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -331,6 +342,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.grounding_every = args.grounding_every;
     cfg.gripper_state_prompt = args.gripper_state_prompt;
     cfg.step_prompt = args.step_prompt;
+    cfg.keyframe_sampling = args.keyframe_sampling;
     run_training(out, &cfg, false, &args.device.open()?)
 }
 
