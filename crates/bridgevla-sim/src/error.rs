@@ -15,7 +15,7 @@ pub enum SimError {
 
 /// The entry of `all` whose `name_of` is `name`; otherwise the names of all, joined by
 /// commas, for the caller's error message.
-pub(crate) fn by_name<T: Copy>(
+pub fn by_name<T: Copy>(
     all: &[T],
     name_of: fn(T) -> &'static str,
     name: &str,

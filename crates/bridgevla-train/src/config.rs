@@ -48,14 +48,11 @@ impl KeyframeSampling {
 
     /// The one named `name`; the error lists the names.
     pub fn from_name(name: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|s| s.name() == name)
-            .ok_or_else(|| {
-                TrainError::Invalid(format!(
-                    "unknown keyframe sampling {name:?}; the choices are chains, keyframes"
-                ))
-            })
+        bridgevla_sim::choice_by_name(&Self::ALL, Self::name, name).map_err(|names| {
+            TrainError::Invalid(format!(
+                "unknown keyframe sampling {name:?}; the choices are {names}"
+            ))
+        })
     }
 }
 
@@ -416,6 +413,23 @@ mod tests {
         let back: TrainConfig =
             serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
         assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn keyframe_sampling_is_named_and_an_unknown_name_lists_the_choices() {
+        for sampling in KeyframeSampling::ALL {
+            assert_eq!(
+                KeyframeSampling::from_name(sampling.name()).unwrap(),
+                sampling
+            );
+        }
+        let err = KeyframeSampling::from_name("uniform")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("\"uniform\"; the choices are chains, keyframes"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -8,7 +8,7 @@ use bridgevla_data::{Episode, LazyEpisode, keyframes, training_pairs};
 use bridgevla_geom::{Bounds, PointCloud, Pose, World};
 use bridgevla_policy::RobotState;
 use rand::Rng;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
@@ -94,7 +94,6 @@ impl Dataset {
         };
         for task in tasks {
             let mut mine = Vec::new();
-            let first_episode = data.episodes.len();
             for root in roots {
                 let before = mine.len();
                 data.add_episodes(root, task, max_episodes, &mut mine)?;
@@ -106,8 +105,7 @@ impl Dataset {
                     )));
                 }
             }
-            data.by_keyframe
-                .push(data.keyframe_groups(&mine, first_episode));
+            data.by_keyframe.push(data.keyframe_groups(&mine));
             data.by_task.push(mine);
         }
         Ok(data)
@@ -153,25 +151,17 @@ impl Dataset {
         Ok(())
     }
 
-    /// The pairs among `pairs` grouped by target, (episode, keyframe) in order, for the
-    /// episodes from `first_episode` on.
-    fn keyframe_groups(&self, pairs: &[usize], first_episode: usize) -> Vec<Vec<usize>> {
-        let mut groups = Vec::new();
-        for (episode, keys) in self.keyframes.iter().enumerate().skip(first_episode) {
-            for &keyframe in keys {
-                let group: Vec<usize> = pairs
-                    .iter()
-                    .copied()
-                    .filter(|&i| {
-                        self.pairs[i].episode == episode && self.pairs[i].keyframe == keyframe
-                    })
-                    .collect();
-                if !group.is_empty() {
-                    groups.push(group);
-                }
-            }
+    /// The pairs among `pairs` grouped by target, in (episode, keyframe) order.
+    fn keyframe_groups(&self, pairs: &[usize]) -> Vec<Vec<usize>> {
+        let mut groups: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
+        for &i in pairs {
+            let pair = self.pairs[i];
+            groups
+                .entry((pair.episode, pair.keyframe))
+                .or_default()
+                .push(i);
         }
-        groups
+        groups.into_values().collect()
     }
 
     /// A training pair of task `task` (an index into `tasks`) drawn as `sampling` says.

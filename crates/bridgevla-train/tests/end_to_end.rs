@@ -78,7 +78,9 @@ fn keyframe_sampling_draws_each_action_alike(demos: &Dataset) {
             assert!(group.iter().all(|i| target(i) == target(&group[0])));
         }
     }
-    let stack_blocks = 1;
+    let stack_blocks = (demos.tasks.iter())
+        .position(|t| t == "stack_blocks")
+        .expect("the demos hold stack_blocks");
     let first_share = |sampling| {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let draws = 4000;
