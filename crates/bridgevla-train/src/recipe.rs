@@ -2,7 +2,7 @@
 //! many demos, stage 1, fine-tuning and the final evaluation, so that each reported
 //! number is one command away from being reproduced (`bridgevla recipe NAME`).
 
-use crate::config::TrainConfig;
+use crate::config::{KeyframeSampling, TrainConfig};
 use crate::{Result, TrainError};
 use bridgevla_model::Precision;
 use bridgevla_sim::grounding::GroundingObjects;
@@ -57,6 +57,9 @@ pub struct Finetune {
     pub eval_every: Option<usize>,
     /// Episodes per task of those evaluations.
     pub eval_episodes: usize,
+    /// How a step draws its demo samples (absent: the reference's chains).
+    #[serde(default)]
+    pub keyframe_sampling: KeyframeSampling,
 }
 
 /// The final evaluation: episodes per task and seed, and seeds.
@@ -131,6 +134,7 @@ impl Recipe {
         cfg.step_prompt = self.finetune.step_prompt;
         cfg.eval_every = self.finetune.eval_every;
         cfg.eval_episodes = self.finetune.eval_episodes;
+        cfg.keyframe_sampling = self.finetune.keyframe_sampling;
         let Some(stage1) = &self.stage1 else {
             return (None, cfg);
         };
@@ -211,6 +215,11 @@ mod tests {
         let (_, ft) = quick.configs(Path::new("/r"), 0, Precision::F32);
         assert_eq!(ft.step_prompt, Some(true));
         assert_eq!(ft.data, Path::new("/r/demos"));
+        assert_eq!(ft.keyframe_sampling, KeyframeSampling::Chains);
+        let mut drawn = quick.clone();
+        drawn.finetune.keyframe_sampling = KeyframeSampling::Keyframes;
+        let (_, ft) = drawn.configs(Path::new("/r"), 0, Precision::F32);
+        assert_eq!(ft.keyframe_sampling, KeyframeSampling::Keyframes);
         let mut scratch = six.clone();
         scratch.stage1 = None;
         let (none, ft) = scratch.configs(Path::new("/r"), 0, Precision::F32);

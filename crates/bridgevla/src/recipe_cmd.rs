@@ -3,9 +3,10 @@
 
 use crate::device::{DeviceArgs, DtypeArgs};
 use crate::sim_cmds::parse_tasks;
-use crate::train_cmds::{bar, load_policy, run_evaluation, run_training};
+use crate::train_cmds::{bar, load_policy, parse_keyframe_sampling, run_evaluation, run_training};
 use anyhow::{Context, Result, bail};
 use bridgevla_sim::{demos, task_by_name};
+use bridgevla_train::config::KeyframeSampling;
 use bridgevla_train::eval::{Agent, EvalReport, Protocol};
 use bridgevla_train::recipe::{Layout, Recipe, Stage1, recipe, recipes};
 use bridgevla_train::train::{TrainConfig, checkpoint_dir};
@@ -236,6 +237,10 @@ pub struct QuickstartArgs {
     /// Fine-tuning steps, batch 8 (default: the recipe's).
     #[arg(long)]
     steps: Option<usize>,
+    /// How fine-tuning draws demo samples, `chains` or `keyframes` (as `train
+    /// --keyframe-sampling`; default: the recipe's).
+    #[arg(long, value_name = "HOW", value_parser = parse_keyframe_sampling)]
+    keyframe_sampling: Option<KeyframeSampling>,
     /// Seed of both stages' random weights and batches; the demos and the evaluation
     /// episodes stay the same, so another seed measures the recipe's spread.
     #[arg(long, default_value_t = 0)]
@@ -256,6 +261,9 @@ fn quickstart_recipe(args: &QuickstartArgs) -> Result<Recipe> {
     }
     r.demos = args.demos.unwrap_or(r.demos);
     r.finetune.steps = args.steps.unwrap_or(r.finetune.steps);
+    if let Some(sampling) = args.keyframe_sampling {
+        r.finetune.keyframe_sampling = sampling;
+    }
     r.finetune.eval_every = None;
     r.eval.seeds = 1;
     let recipe_stage1 = r.stage1.take();
@@ -336,11 +344,21 @@ mod tests {
             "30",
             "--steps",
             "7",
+            "--keyframe-sampling",
+            "keyframes",
         ];
         let changed = recipe_of(&[&flags[..], &["--demos", "2", "--tasks", "turn_tap"]].concat());
         let stage1 = changed.stage1.clone().unwrap();
         assert_eq!((stage1.steps, stage1.lr), (30, 2e-4));
         assert_eq!((changed.finetune.steps, changed.demos), (7, 2));
+        assert_eq!(
+            changed.finetune.keyframe_sampling,
+            KeyframeSampling::Keyframes
+        );
+        assert_eq!(
+            plain.finetune.keyframe_sampling,
+            file.finetune.keyframe_sampling
+        );
         assert_eq!(changed.tasks, ["turn_tap"]);
         let (grounding, ft) = changed.configs(Path::new("/q"), 3, Default::default());
         assert_eq!((grounding.unwrap().lr, ft.seed), (2e-4, 3));

@@ -83,7 +83,7 @@ pub fn parse_grounding_objects(name: &str) -> std::result::Result<GroundingObjec
     GroundingObjects::from_name(name).map_err(|e| e.to_string())
 }
 
-fn parse_keyframe_sampling(name: &str) -> std::result::Result<KeyframeSampling, String> {
+pub fn parse_keyframe_sampling(name: &str) -> std::result::Result<KeyframeSampling, String> {
     KeyframeSampling::from_name(name).map_err(|e| e.to_string())
 }
 
