@@ -2,6 +2,7 @@
 //! of a config on its own and against the run it would continue.
 
 use crate::{Result, TrainError};
+use bridgevla_geom::RigidAugmentation;
 use bridgevla_model::{Precision, TranslationHead};
 use bridgevla_sim::grounding::GroundingObjects;
 use serde::{Deserialize, Serialize};
@@ -116,6 +117,11 @@ pub struct TrainConfig {
     pub step_prompt: Option<bool>,
     /// How stage 2 draws a task's demo samples.
     pub keyframe_sampling: KeyframeSampling,
+    /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
+    /// samples ([`RigidAugmentation`]; the grounding steps keep the reference's). An
+    /// object with a quarter-turn symmetry (a square ring) turned past 45 degrees looks
+    /// like one turned the other way, whose grasp label is a quarter turn apart.
+    pub augment_yaw_deg: f32,
     /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
     /// for the grounding steps, beside or instead of the generated 3D scenes.
     pub grounding_data: Option<PathBuf>,
@@ -159,6 +165,7 @@ impl Default for TrainConfig {
             gripper_state_prompt: None,
             step_prompt: None,
             keyframe_sampling: KeyframeSampling::Chains,
+            augment_yaw_deg: RigidAugmentation::default().max_yaw_deg,
             grounding_data: None,
             grounding_mix: None,
             grounding_objects: GroundingObjects::Primitives,
@@ -260,6 +267,12 @@ impl TrainConfig {
         if !(self.clip.is_finite() && self.clip > 0.0) {
             return bad(format!("--clip must be positive, got {}", self.clip));
         }
+        if !(0.0..=180.0).contains(&self.augment_yaw_deg) {
+            return bad(format!(
+                "--augment-yaw must be between 0 and 180 degrees, got {}",
+                self.augment_yaw_deg
+            ));
+        }
         if let Some(span) = self.schedule_steps.filter(|&span| span < self.steps) {
             return bad(format!(
                 "--schedule-steps ({span}) must be at least --steps ({})",
@@ -303,6 +316,7 @@ impl TrainConfig {
             gripper_state_prompt,
             step_prompt,
             keyframe_sampling,
+            augment_yaw_deg,
             grounding_data,
             grounding_mix,
             grounding_objects,
@@ -337,6 +351,7 @@ impl TrainConfig {
                 keyframe_sampling,
                 &s.keyframe_sampling,
             ),
+            differs("--augment-yaw", augment_yaw_deg, &s.augment_yaw_deg),
             differs(
                 "--data (grounding records)",
                 grounding_data,
@@ -368,6 +383,14 @@ impl TrainConfig {
     /// Steps the learning-rate schedule spans.
     pub fn schedule_span(&self) -> usize {
         self.schedule_steps.unwrap_or(self.steps)
+    }
+
+    /// The rigid augmentation of stage 2's action samples.
+    pub fn augmentation(&self) -> RigidAugmentation {
+        RigidAugmentation {
+            max_yaw_deg: self.augment_yaw_deg,
+            ..RigidAugmentation::default()
+        }
     }
 }
 
@@ -455,6 +478,22 @@ mod tests {
     }
 
     #[test]
+    fn the_augmentation_yaw_is_checked_and_reaches_the_augmentation() {
+        let mut cfg = started();
+        assert_eq!(cfg.augmentation(), RigidAugmentation::default());
+        cfg.augment_yaw_deg = 15.0;
+        assert_eq!(cfg.augmentation().max_yaw_deg, 15.0);
+        for bad in [-1.0, 181.0, f32::NAN] {
+            cfg.augment_yaw_deg = bad;
+            let err = cfg.check().unwrap_err().to_string();
+            assert!(
+                err.contains("--augment-yaw") && err.contains(&bad.to_string()),
+                "{err}"
+            );
+        }
+    }
+
+    #[test]
     fn a_run_continues_only_under_the_config_that_made_it() {
         let stored = started();
         let mut longer = started();
@@ -464,10 +503,11 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 13] = [
+        let changes: [(&str, Change); 14] = [
             ("--keyframe-sampling", |c| {
                 c.keyframe_sampling = KeyframeSampling::Keyframes
             }),
+            ("--augment-yaw", |c| c.augment_yaw_deg = 15.0),
             ("--data (the further roots)", |c| {
                 c.more_data.push("/perturbed".into())
             }),

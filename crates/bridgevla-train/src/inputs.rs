@@ -3,7 +3,8 @@
 //! Pass 1 renders the whole workspace cube; pass 2 renders the cloud zoomed by 4
 //! around the ground truth plus uniform noise (+-0.1 cube units, the reference's
 //! training recipe). The cloud and target are first moved together by one random
-//! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees).
+//! rigid transform (translation +-12.5 % of the workspace, yaw +-45 degrees unless the
+//! run's config says otherwise).
 
 pub use bridgevla_policy::{Preparer, SIGMA};
 
@@ -60,24 +61,37 @@ fn targets(prep: &Preparer, point: CubePoint) -> Result<Tensor> {
     Ok(Tensor::from_vec(values, (3, size, size), &prep.device)?)
 }
 
-/// `cloud` and `pose` moved by the random rigid transform of `seed` (the reference's
-/// [`RigidAugmentation`]), the cloud cropped to the workspace and in cube coordinates.
+/// `cloud` and `pose` moved by the random rigid transform of `seed`, the cloud cropped
+/// to the workspace and in cube coordinates.
 fn augmented(
     prep: &Preparer,
+    augmentation: &RigidAugmentation,
     cloud: &PointCloud<World>,
     pose: &Pose,
     seed: u64,
 ) -> (PointCloud<Cube>, Pose) {
-    let (mut cloud, pose) = RigidAugmentation::default().apply(cloud, pose, &prep.bounds, seed);
+    let (mut cloud, pose) = augmentation.apply(cloud, pose, &prep.bounds, seed);
     cloud.crop(&prep.bounds);
     (cloud.to_cube(&prep.bounds), pose)
 }
 
 impl Inputs {
-    /// A training example from `sample`, augmentation and zoom noise drawn from `seed`.
-    pub fn training(prep: &Preparer, sample: &Sample, seed: u64) -> Result<Self> {
+    /// A training example from `sample`, moved by `augmentation`, its transform and the
+    /// zoom noise drawn from `seed`.
+    pub fn training(
+        prep: &Preparer,
+        sample: &Sample,
+        augmentation: &RigidAugmentation,
+        seed: u64,
+    ) -> Result<Self> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (cube, pose) = augmented(prep, &sample.cloud, &sample.target.pose, rng.random());
+        let (cube, pose) = augmented(
+            prep,
+            augmentation,
+            &sample.cloud,
+            &sample.target.pose,
+            rng.random(),
+        );
         let target = prep.bounds.to_cube(WorldPoint(pose.translation));
         let (pixels1, _) = prep.views(&cube)?;
         let targets1 = targets(prep, target)?;
@@ -106,7 +120,7 @@ impl Inputs {
 
 impl GroundingInputs {
     /// A grounding example: `cloud` and the named object's `centre` moved by one random
-    /// rigid transform (as in fine-tuning), the workspace rendered, `phrase` as prompt.
+    /// rigid transform (the reference's ranges), the workspace rendered, `phrase` as prompt.
     pub fn of_scene(
         prep: &Preparer,
         cloud: &PointCloud<World>,
@@ -114,7 +128,13 @@ impl GroundingInputs {
         phrase: &str,
         seed: u64,
     ) -> Result<Self> {
-        let (cube, pose) = augmented(prep, cloud, &Pose::from_translation(centre.0), seed);
+        let (cube, pose) = augmented(
+            prep,
+            &RigidAugmentation::default(),
+            cloud,
+            &Pose::from_translation(centre.0),
+            seed,
+        );
         let (pixels, _) = prep.views(&cube)?;
         let target = prep.bounds.to_cube(WorldPoint(pose.translation));
         Ok(GroundingInputs {
@@ -216,5 +236,62 @@ impl Batch {
             collision: items.iter().map(|i| i.collision).collect(),
             prompts: items.iter().map(|i| i.prompt.clone()).collect(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::samples::Target;
+    use bridgevla_geom::rotation::angle_between;
+    use bridgevla_model::preset::preset;
+    use bridgevla_model::tokenizer::instruction_tokenizer;
+    use bridgevla_model::{PromptTokenizer, RobotState};
+    use glam::{Quat, Vec3};
+
+    /// The rotation label of `seed`'s example, degrees from the demo's orientation.
+    fn label_turn(prep: &Preparer, sample: &Sample, aug: &RigidAugmentation, seed: u64) -> f64 {
+        let inputs = Inputs::training(prep, sample, aug, seed).unwrap();
+        let label = prep.bins.bins_to_quat(inputs.rotation).unwrap();
+        angle_between(label, sample.target.pose.rotation.as_dquat()).to_degrees()
+    }
+
+    #[test]
+    fn the_rotation_label_turns_within_the_augmentation_yaw() {
+        let config = preset("tiny").unwrap();
+        let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
+        let prep = Preparer::new(&config, tokenizer, &Device::Cpu).unwrap();
+        let centre = prep.bounds.center();
+        let points: Vec<Vec3> = (0..64)
+            .map(|i| centre + Vec3::new((i % 8) as f32, (i / 8) as f32, 0.0) * 0.02)
+            .collect();
+        let sample = Sample {
+            cloud: PointCloud::new(points, vec![[200, 40, 40]; 64]).unwrap(),
+            instruction: "pick up the ring".into(),
+            state: RobotState::at(true, 0),
+            target: Target {
+                pose: Pose::new(
+                    Quat::from_rotation_z(1.2) * Quat::from_rotation_x(std::f32::consts::PI),
+                    centre,
+                ),
+                gripper_open: false,
+                ignore_collisions: false,
+            },
+        };
+        // Bins of 5 degrees on three axes: a label is within 5 degrees of its pose.
+        let turns = |max_yaw_deg: f32| {
+            let aug = RigidAugmentation {
+                max_yaw_deg,
+                ..RigidAugmentation::default()
+            };
+            (0..24)
+                .map(|seed| label_turn(&prep, &sample, &aug, seed))
+                .fold(0.0, f64::max)
+        };
+        assert!(turns(0.0) < 5.0, "{}", turns(0.0));
+        let small = turns(15.0);
+        assert!((8.0..20.0).contains(&small), "{small}");
+        let reference = turns(45.0);
+        assert!(reference > 30.0, "{reference}");
     }
 }

@@ -40,7 +40,7 @@ fn make_item(
     let task = rng.random_range(0..data.by_task.len());
     let pair = data.draw(task, cfg.keyframe_sampling, &mut rng);
     let sample = data.sample_pair(pair, rng.random_range(0..16), &prep.bounds)?;
-    Inputs::training(prep, &sample, rng.random())
+    Inputs::training(prep, &sample, &cfg.augmentation(), rng.random())
 }
 
 /// Objects asked about per grounding scene in one batch: the same views with different

@@ -100,8 +100,9 @@ fn first_observation_batch(task: &str, batch: usize, prep: &Preparer) -> Result<
             ignore_collisions: target.ignore_collisions,
         },
     };
+    let augmentation = TrainConfig::default().augmentation();
     let items = (0..batch)
-        .map(|i| Inputs::training(prep, &sample, i as u64))
+        .map(|i| Inputs::training(prep, &sample, &augmentation, i as u64))
         .collect::<bridgevla_train::Result<Vec<_>>>()?;
     Ok(Batch::stack(&items)?)
 }

@@ -152,6 +152,12 @@ pub struct TrainArgs {
     #[arg(long, value_name = "HOW", value_parser = parse_keyframe_sampling,
           default_value = defaults().keyframe_sampling.name())]
     keyframe_sampling: KeyframeSampling,
+    /// The yaw range of the demo samples' rigid augmentation, +- degrees (the
+    /// reference's 45 by default; grounding steps always use 45). Past 45, an object with
+    /// a quarter-turn symmetry (the square ring) looks turned the other way while its
+    /// grasp label is a quarter turn apart.
+    #[arg(long, value_name = "DEG", default_value_t = defaults().augment_yaw_deg)]
+    augment_yaw: f32,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -160,6 +166,7 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
+        "augment_yaw",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -343,6 +350,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.gripper_state_prompt = args.gripper_state_prompt;
     cfg.step_prompt = args.step_prompt;
     cfg.keyframe_sampling = args.keyframe_sampling;
+    cfg.augment_yaw_deg = args.augment_yaw;
     run_training(out, &cfg, false, &args.device.open()?)
 }
 
