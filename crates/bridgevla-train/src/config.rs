@@ -118,9 +118,7 @@ pub struct TrainConfig {
     /// How stage 2 draws a task's demo samples.
     pub keyframe_sampling: KeyframeSampling,
     /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
-    /// samples ([`RigidAugmentation`]; the grounding steps keep the reference's). An
-    /// object with a quarter-turn symmetry (a square ring) turned past 45 degrees looks
-    /// like one turned the other way, whose grasp label is a quarter turn apart.
+    /// samples ([`RigidAugmentation`]; the grounding steps keep the reference's).
     pub augment_yaw_deg: f32,
     /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
     /// for the grounding steps, beside or instead of the generated 3D scenes.

@@ -242,6 +242,7 @@ impl Batch {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::TrainConfig;
     use crate::samples::Target;
     use bridgevla_geom::rotation::angle_between;
     use bridgevla_model::preset::preset;
@@ -279,16 +280,18 @@ mod tests {
             },
         };
         // Bins of 5 degrees on three axes: a label is within 5 degrees of its pose.
-        let turns = |max_yaw_deg: f32| {
-            let aug = RigidAugmentation {
-                max_yaw_deg,
-                ..RigidAugmentation::default()
-            };
+        let turns = |augment_yaw_deg: f32| {
+            let aug = TrainConfig {
+                augment_yaw_deg,
+                ..TrainConfig::default()
+            }
+            .augmentation();
             (0..24)
                 .map(|seed| label_turn(&prep, &sample, &aug, seed))
                 .fold(0.0, f64::max)
         };
-        assert!(turns(0.0) < 5.0, "{}", turns(0.0));
+        let none = turns(0.0);
+        assert!(none < 5.0, "{none}");
         let small = turns(15.0);
         assert!((8.0..20.0).contains(&small), "{small}");
         let reference = turns(45.0);

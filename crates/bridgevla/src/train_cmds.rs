@@ -153,9 +153,7 @@ pub struct TrainArgs {
           default_value = defaults().keyframe_sampling.name())]
     keyframe_sampling: KeyframeSampling,
     /// The yaw range of the demo samples' rigid augmentation, +- degrees (the
-    /// reference's 45 by default; grounding steps always use 45). Past 45, an object with
-    /// a quarter-turn symmetry (the square ring) looks turned the other way while its
-    /// grasp label is a quarter turn apart.
+    /// reference's 45 by default; grounding steps always use 45).
     #[arg(long, value_name = "DEG", default_value_t = defaults().augment_yaw_deg)]
     augment_yaw: f32,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
