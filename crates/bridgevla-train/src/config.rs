@@ -120,6 +120,9 @@ pub struct TrainConfig {
     /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
     /// samples ([`RigidAugmentation`]; the grounding steps keep the reference's).
     pub augment_yaw_deg: f32,
+    /// Keep a moving average of the weights with this decay per step ([`crate::ema`]),
+    /// which checkpoints hold and evaluations use; `None`: the weights as trained.
+    pub ema_decay: Option<f64>,
     /// 2D grounding records (RoboPoint, COCO or JSONL: [`bridgevla_data::grounding`])
     /// for the grounding steps, beside or instead of the generated 3D scenes.
     pub grounding_data: Option<PathBuf>,
@@ -164,6 +167,7 @@ impl Default for TrainConfig {
             step_prompt: None,
             keyframe_sampling: KeyframeSampling::Chains,
             augment_yaw_deg: RigidAugmentation::default().max_yaw_deg,
+            ema_decay: None,
             grounding_data: None,
             grounding_mix: None,
             grounding_objects: GroundingObjects::Primitives,
@@ -271,6 +275,11 @@ impl TrainConfig {
                 self.augment_yaw_deg
             ));
         }
+        if let Some(decay) = self.ema_decay.filter(|d| !(*d > 0.0 && *d < 1.0)) {
+            return bad(format!(
+                "--ema must be between 0 and 1 (a decay per step, 0.999 say), got {decay}"
+            ));
+        }
         if let Some(span) = self.schedule_steps.filter(|&span| span < self.steps) {
             return bad(format!(
                 "--schedule-steps ({span}) must be at least --steps ({})",
@@ -315,6 +324,7 @@ impl TrainConfig {
             step_prompt,
             keyframe_sampling,
             augment_yaw_deg,
+            ema_decay,
             grounding_data,
             grounding_mix,
             grounding_objects,
@@ -350,6 +360,7 @@ impl TrainConfig {
                 &s.keyframe_sampling,
             ),
             differs("--augment-yaw", augment_yaw_deg, &s.augment_yaw_deg),
+            differs("--ema", ema_decay, &s.ema_decay),
             differs(
                 "--data (grounding records)",
                 grounding_data,
@@ -492,6 +503,21 @@ mod tests {
     }
 
     #[test]
+    fn the_average_decay_is_checked() {
+        let mut cfg = started();
+        cfg.ema_decay = Some(0.999);
+        assert!(cfg.check().is_ok());
+        for bad in [0.0, 1.0, -0.5, f64::NAN] {
+            cfg.ema_decay = Some(bad);
+            let err = cfg.check().unwrap_err().to_string();
+            assert!(
+                err.contains("--ema") && err.contains(&bad.to_string()),
+                "{err}"
+            );
+        }
+    }
+
+    #[test]
     fn a_run_continues_only_under_the_config_that_made_it() {
         let stored = started();
         let mut longer = started();
@@ -501,7 +527,8 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 14] = [
+        let changes: [(&str, Change); 15] = [
+            ("--ema", |c| c.ema_decay = Some(0.999)),
             ("--keyframe-sampling", |c| {
                 c.keyframe_sampling = KeyframeSampling::Keyframes
             }),

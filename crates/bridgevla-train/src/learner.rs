@@ -3,6 +3,7 @@
 //! update it.
 
 use crate::config::TrainConfig;
+use crate::ema::{Ema, TRAINING_WEIGHTS, load_training_weights};
 use crate::inputs::{Batch, GroundingBatch};
 use crate::optim::{AdamW, learning_rate};
 use crate::run::{CheckpointState, StepMetrics, checkpoint_dir, resolve_checkpoint};
@@ -23,6 +24,8 @@ pub struct Learner {
     pub tokenizer: PromptTokenizer,
     /// Steps taken.
     pub step: usize,
+    /// The weights' moving average, with `--ema`.
+    pub(crate) ema: Option<Ema>,
 }
 
 impl Learner {
@@ -37,6 +40,15 @@ impl Learner {
         let m = actions_step(self, cfg, batch)?;
         self.step += 1;
         Ok(m)
+    }
+
+    /// Runs `f` with the weights a checkpoint holds and evaluation uses: the moving
+    /// average with `--ema`, else the optimiser's own.
+    pub(crate) fn with_policy_weights<T>(&self, f: impl FnOnce(&Self) -> Result<T>) -> Result<T> {
+        match &self.ema {
+            Some(ema) => ema.with_average(&self.params.trainable, || f(self)),
+            None => f(self),
+        }
     }
 }
 
@@ -68,6 +80,7 @@ fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learne
         opt,
         tokenizer,
         step: 0,
+        ema: None,
     })
 }
 
@@ -83,6 +96,10 @@ pub(crate) fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     if let Some(on) = cfg.step_prompt {
         learner.model.set_step_prompt(on);
     }
+    learner.ema = cfg
+        .ema_decay
+        .map(|decay| Ema::new(decay, &learner.params.trainable))
+        .transpose()?;
     Ok(learner)
 }
 
@@ -106,6 +123,7 @@ fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
         params,
         opt,
         step: 0,
+        ema: None,
     })
 }
 
@@ -119,12 +137,22 @@ pub(crate) fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
     let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
     opt.load(&dir.join("optimizer.safetensors"), saved.step)?;
+    // With an average, model.safetensors is the average; the optimiser's weights lie beside.
+    let ema = match cfg.ema_decay {
+        Some(decay) => {
+            let ema = Ema::new(decay, &params.trainable)?;
+            load_training_weights(&dir.join(TRAINING_WEIGHTS), &params.trainable)?;
+            Some(ema)
+        }
+        None => None,
+    };
     Ok(Learner {
         model,
         params,
         opt,
         tokenizer,
         step: saved.step,
+        ema,
     })
 }
 
@@ -139,6 +167,9 @@ fn apply_gradients(state: &mut Learner, cfg: &TrainConfig, total: &Tensor) -> Re
     };
     let lr = learning_rate(state.step, cfg.schedule_span(), cfg.warmup, cfg.lr);
     state.opt.update(&grads, lr, scale)?;
+    if let Some(ema) = &mut state.ema {
+        ema.update(&state.params.trainable, state.step)?;
+    }
     Ok((norm, lr))
 }
 

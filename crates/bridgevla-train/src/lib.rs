@@ -5,6 +5,7 @@
 //! - [`inputs`]: one sample -> the two passes' views, target heatmaps and labels
 //!   (joint rigid augmentation, zoom around the target plus noise).
 //! - [`optim`]: AdamW with a saveable state, warmup + cosine schedule, clipping.
+//! - [`ema`]: the moving average of the weights that `train --ema` evaluates and saves.
 //! - [`config`]: what defines a run, its defaults and checks.
 //! - [`run`]: the run folder (config, checkpoints, metrics, evaluations).
 //! - [`learner`]: model + optimiser, how a run gets one, the training steps.
@@ -17,6 +18,7 @@
 //! - [`record`]: what an episode's recorder (`eval --record`) is told.
 
 pub mod config;
+pub mod ema;
 mod error;
 pub mod eval;
 pub mod inputs;

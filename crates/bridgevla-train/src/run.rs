@@ -8,7 +8,8 @@
 //! RUN/success.jsonl       with `eval_every`: success (or grounding accuracy) per evaluation
 //! RUN/success.png         its curves
 //! RUN/checkpoint/         config.json, model.safetensors, tokenizer.json,
-//!                         optimizer.safetensors, state.json (written aside, then
+//!                         optimizer.safetensors, state.json, and with --ema
+//!                         training_weights.safetensors (written aside, then
 //!                         swapped in by bridgevla_geom::atomic: a kill -9 at any step
 //!                         leaves the last whole one, which a resume finds)
 //! ```
@@ -89,7 +90,11 @@ pub(crate) fn save_checkpoint_with_hook(
     hook: atomic::Hook,
 ) -> Result<()> {
     let fill = |tmp: &Path| -> Result<()> {
-        state.model.save(&state.params, tmp)?;
+        if state.ema.is_some() {
+            // model.safetensors gets the average; the optimiser's weights go beside it.
+            state.params.save(&tmp.join(crate::ema::TRAINING_WEIGHTS))?;
+        }
+        state.with_policy_weights(|s| Ok(s.model.save(&s.params, tmp)?))?;
         let tok = tmp.join("tokenizer.json");
         state
             .tokenizer

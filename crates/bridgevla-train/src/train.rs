@@ -101,7 +101,7 @@ pub fn train(
                     .eval_every
                     .is_some_and(|n| state.step % n == 0 || state.step == cfg.steps);
                 if due {
-                    let point = log.evaluate(&state, cfg, device)?;
+                    let point = state.with_policy_weights(|s| log.evaluate(s, cfg, device))?;
                     progress.evaluated(&point);
                 }
             }
@@ -450,6 +450,47 @@ mod tests {
                 "killed at step {n}"
             );
         }
+    }
+
+    #[test]
+    fn a_run_with_an_average_saves_it_as_the_model_and_resumes_from_its_own_weights() {
+        let cfg = TrainConfig {
+            ema_decay: Some(0.9),
+            ..tiny()
+        };
+        let device = Device::Cpu;
+        let mut learner = Learner::new(&cfg, &device).unwrap();
+        // The average starts at the weights; move the weights away from it.
+        let (name, var) = learner.params.trainable[0].clone();
+        let start = var.as_tensor().copy().unwrap();
+        let moved = start.affine(1.0, 1.0).unwrap();
+        var.set(&moved).unwrap();
+        learner.step = 3;
+        let run_tmp = tempfile::tempdir().unwrap();
+        let run = run_tmp.path().to_path_buf();
+        save_checkpoint(&run, &learner).unwrap();
+        let same = |a: &candle_core::Tensor, b: &candle_core::Tensor| {
+            let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            d.to_scalar::<f32>().unwrap() == 0.0
+        };
+        let dir = checkpoint_dir(&run);
+        let load = |file: &str| candle_core::safetensors::load(dir.join(file), &device).unwrap();
+        assert!(
+            same(&load("model.safetensors")[&name], &start),
+            "the model is the average"
+        );
+        assert!(same(&load(crate::ema::TRAINING_WEIGHTS)[&name], &moved));
+        assert!(same(var.as_tensor(), &moved), "saving put the weights back");
+        let resumed = open_learner(&run, &cfg, true, &device).unwrap();
+        let resumed_var = resumed.params.trainable[0].1.clone();
+        assert!(
+            same(resumed_var.as_tensor(), &moved),
+            "resumes from its own weights"
+        );
+        let average = resumed
+            .with_policy_weights(|_| Ok(resumed_var.as_tensor().copy()?))
+            .unwrap();
+        assert!(same(&average, &start), "and from the saved average");
     }
 
     #[test]

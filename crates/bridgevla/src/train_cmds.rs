@@ -156,6 +156,11 @@ pub struct TrainArgs {
     /// reference's 45 by default; grounding steps always use 45).
     #[arg(long, value_name = "DEG", default_value_t = defaults().augment_yaw_deg)]
     augment_yaw: f32,
+    /// Evaluate and save a moving average of the weights, with this decay per step
+    /// (0.999 say: about the last thousand steps); the optimiser's own weights are kept
+    /// beside it for --resume. Default: the weights as trained.
+    #[arg(long, value_name = "DECAY")]
+    ema: Option<f64>,
     /// Run folder (config, metrics.jsonl, loss.png, checkpoint/).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -164,7 +169,7 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
-        "augment_yaw",
+        "augment_yaw", "ema",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -349,6 +354,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.step_prompt = args.step_prompt;
     cfg.keyframe_sampling = args.keyframe_sampling;
     cfg.augment_yaw_deg = args.augment_yaw;
+    cfg.ema_decay = args.ema;
     run_training(out, &cfg, false, &args.device.open()?)
 }
 
