@@ -4,8 +4,8 @@
 //! unchanged); [`TRAINING_WEIGHTS`] beside it holds the weights the optimiser moves,
 //! which `--resume` continues from.
 
+use crate::optim::{checked, load_for};
 use crate::{Result, TrainError};
-use bridgevla_geom::WithPath;
 use candle_core::{Tensor, Var};
 use std::path::Path;
 
@@ -79,25 +79,9 @@ pub(crate) fn load_training_weights(path: &Path, params: &[(String, Var)]) -> Re
             path.display()
         )));
     }
-    let device = params
-        .first()
-        .map(|(_, var)| var.device().clone())
-        .unwrap_or(candle_core::Device::Cpu);
-    let map = candle_core::safetensors::load(path, &device)
-        .map_err(Box::new)
-        .with_path(path)?;
+    let map = load_for(path, params)?;
     for (name, var) in params {
-        let t = map.get(name).ok_or_else(|| {
-            TrainError::Invalid(format!("{} lacks the tensor {name}", path.display()))
-        })?;
-        if t.dims() != var.dims() {
-            return Err(TrainError::Invalid(format!(
-                "{}: {name} has shape {:?}, the parameter {:?}",
-                path.display(),
-                t.dims(),
-                var.dims()
-            )));
-        }
+        let t = checked(&map, path, name, var)?;
         var.set(&t.to_dtype(var.dtype())?)?;
     }
     Ok(())
@@ -177,6 +161,6 @@ mod tests {
         let err = load_training_weights(&path, &renamed)
             .unwrap_err()
             .to_string();
-        assert!(err.contains("lacks the tensor v"), "{err}");
+        assert!(err.contains("lacks v"), "{err}");
     }
 }

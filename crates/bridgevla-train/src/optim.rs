@@ -256,35 +256,46 @@ impl AdamW {
 
     /// Restores moments written by [`AdamW::save`] for the same parameters.
     pub fn load(&mut self, path: &Path, step: usize) -> Result<()> {
-        let device = self
-            .params
-            .first()
-            .map(|(_, var)| var.device().clone())
-            .unwrap_or(candle_core::Device::Cpu);
-        let map = candle_core::safetensors::load(path, &device)
-            .map_err(Box::new)
-            .with_path(path)?;
+        let map = load_for(path, &self.params)?;
         for ((name, var), moments) in self.params.iter().zip(&mut self.moments) {
-            let get = |prefix: &str| {
-                let key = format!("{prefix}.{name}");
-                let t = map.get(&key).ok_or_else(|| {
-                    TrainError::Invalid(format!("{}: optimiser state lacks {key}", path.display()))
-                })?;
-                if t.dims() != var.dims() {
-                    return Err(TrainError::Invalid(format!(
-                        "{}: {key} has shape {:?}, the parameter {:?}",
-                        path.display(),
-                        t.dims(),
-                        var.dims()
-                    )));
-                }
-                Ok(t)
-            };
+            let get = |prefix: &str| checked(&map, path, &format!("{prefix}.{name}"), var);
             moments.set(get("m")?, get("v")?)?;
         }
         self.step = step;
         Ok(())
     }
+}
+
+/// The safetensors file `path`, read onto the device of `params`.
+pub(crate) fn load_for(path: &Path, params: &[(String, Var)]) -> Result<HashMap<String, Tensor>> {
+    let device = params
+        .first()
+        .map(|(_, var)| var.device().clone())
+        .unwrap_or(candle_core::Device::Cpu);
+    Ok(candle_core::safetensors::load(path, &device)
+        .map_err(Box::new)
+        .with_path(path)?)
+}
+
+/// `map[key]`, of `var`'s shape; the error names the file, the key and both shapes.
+pub(crate) fn checked<'a>(
+    map: &'a HashMap<String, Tensor>,
+    path: &Path,
+    key: &str,
+    var: &Var,
+) -> Result<&'a Tensor> {
+    let t = map
+        .get(key)
+        .ok_or_else(|| TrainError::Invalid(format!("{} lacks {key}", path.display())))?;
+    if t.dims() != var.dims() {
+        return Err(TrainError::Invalid(format!(
+            "{}: {key} has shape {:?}, the parameter {:?}",
+            path.display(),
+            t.dims(),
+            var.dims()
+        )));
+    }
+    Ok(t)
 }
 
 /// Linear warmup to `peak` over `warmup` steps, then cosine decay to 10 % of it.
