@@ -494,11 +494,7 @@ mod tests {
         assert_eq!(cfg.augmentation().max_yaw_deg, 15.0);
         for bad in [-1.0, 181.0, f32::NAN] {
             cfg.augment_yaw_deg = bad;
-            let err = cfg.check().unwrap_err().to_string();
-            assert!(
-                err.contains("--augment-yaw") && err.contains(&bad.to_string()),
-                "{err}"
-            );
+            assert_refused(&cfg, "--augment-yaw", bad);
         }
     }
 
@@ -509,12 +505,17 @@ mod tests {
         assert!(cfg.check().is_ok());
         for bad in [0.0, 1.0, -0.5, f64::NAN] {
             cfg.ema_decay = Some(bad);
-            let err = cfg.check().unwrap_err().to_string();
-            assert!(
-                err.contains("--ema") && err.contains(&bad.to_string()),
-                "{err}"
-            );
+            assert_refused(&cfg, "--ema", bad);
         }
+    }
+
+    /// `cfg.check()` refuses `cfg` with an error naming `flag` and the value `bad`.
+    fn assert_refused(cfg: &TrainConfig, flag: &str, bad: impl std::fmt::Display) {
+        let err = cfg.check().unwrap_err().to_string();
+        assert!(
+            err.contains(flag) && err.contains(&bad.to_string()),
+            "{err}"
+        );
     }
 
     #[test]

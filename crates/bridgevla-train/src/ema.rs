@@ -35,9 +35,10 @@ impl Ema {
         self.decay.min((1 + updates) as f64 / (10 + updates) as f64)
     }
 
-    /// Folds the parameters' values after `updates` optimiser updates into the average.
-    pub(crate) fn update(&mut self, params: &[(String, Var)], updates: usize) -> Result<()> {
-        let d = self.decay_after(updates);
+    /// Folds the parameters' values into the average after the optimiser's update of
+    /// step `step` (0 for the first), at [`Ema::decay_after`]`(step)`.
+    pub(crate) fn update(&mut self, params: &[(String, Var)], step: usize) -> Result<()> {
+        let d = self.decay_after(step);
         for (average, (_, var)) in self.average.iter_mut().zip(params) {
             let now = var.as_tensor().detach();
             *average = (average.affine(d, 0.0)? + now.affine(1.0 - d, 0.0)?)?;
