@@ -46,6 +46,12 @@ pub enum GeomError {
         "target at pixel ({u:.2}, {v:.2}) lies outside the {size}x{size} view: its heatmap would be empty"
     )]
     TargetOutsideView { u: f32, v: f32, size: usize },
+    #[error("unknown {what} {name:?}: choose one of {choices}")]
+    UnknownName {
+        what: &'static str,
+        name: String,
+        choices: String,
+    },
     #[error("{path}: {message}")]
     Ply { path: PathBuf, message: String },
     #[error(transparent)]

@@ -167,6 +167,22 @@ impl Heatmap {
         }
     }
 
+    /// Log-softmax over all pixels of a map of logits: the `ln` of [`Heatmap::softmax`],
+    /// computed so that no pixel underflows to `-inf`.
+    pub fn log_softmax(&self) -> Self {
+        let max = self
+            .values
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max);
+        let total: f32 = self.values.iter().map(|&v| (v - max).exp()).sum();
+        let offset = max + total.ln();
+        Self {
+            size: self.size,
+            values: self.values.iter().map(|&v| v - offset).collect(),
+        }
+    }
+
     /// `(col, row)` of the largest value (first on ties).
     pub fn argmax(&self) -> (usize, usize) {
         let mut best = 0;
@@ -195,13 +211,73 @@ pub fn grid_coordinate(i: usize, size: usize) -> f32 {
     -1.0 + (2 * i + 1) as f32 / size as f32
 }
 
+/// How decoding combines the three views' probabilities at a grid point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ViewFusion {
+    /// The reference's: their mean. One confident view can carry a point that the other
+    /// two find unlikely, so where the views disagree it lands between objects.
+    Mean,
+    /// Their product (the sum of their logs): the point all three views find likely, the
+    /// most likely point if the views are independent. Ours, measured against the mean on
+    /// the same checkpoints (docs/results.md, "Decoding").
+    #[default]
+    Product,
+}
+
+impl ViewFusion {
+    pub const ALL: [ViewFusion; 2] = [ViewFusion::Mean, ViewFusion::Product];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ViewFusion::Mean => "mean",
+            ViewFusion::Product => "product",
+        }
+    }
+
+    /// The fusion called `name`; the error lists the names.
+    pub fn from_name(name: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|f| f.name() == name)
+            .ok_or_else(|| GeomError::UnknownName {
+                what: "view fusion",
+                name: name.to_string(),
+                choices: Self::ALL.map(Self::name).join(", "),
+            })
+    }
+
+    /// The grid point of highest fused probability for three maps of logits (a softmax
+    /// over each map's pixels gives its probabilities).
+    pub fn decode_logits(self, logits: &[Heatmap; 3]) -> Result<Decoded> {
+        match self {
+            ViewFusion::Mean => decode(&logits.each_ref().map(Heatmap::softmax)),
+            ViewFusion::Product => decode(&logits.each_ref().map(Heatmap::log_softmax)),
+        }
+    }
+}
+
+impl std::str::FromStr for ViewFusion {
+    type Err = GeomError;
+
+    fn from_str(name: &str) -> Result<Self> {
+        Self::from_name(name)
+    }
+}
+
+impl std::fmt::Display for ViewFusion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The decoded 3D point of three heatmaps.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Decoded {
     pub point: CubePoint,
     /// Grid indices `[x, y, z]`.
     pub cell: [usize; 3],
-    /// Mean of the three views' values at the point.
+    /// Mean of the three views' values at the point (log-probabilities under
+    /// [`ViewFusion::Product`]).
     pub score: f32,
 }
 
@@ -466,6 +542,103 @@ mod tests {
         let maps = [Heatmap::zeros(8), Heatmap::zeros(8), Heatmap::zeros(9)];
         assert!(decode(&maps).is_err());
         assert!(Heatmap::new(4, vec![0.0; 15]).is_err());
+    }
+
+    /// Logits of a map peaked (`height` above the rest) at the pixels of `points`.
+    fn peaks(n: usize, pixels: &[(PixelCoord, f32)]) -> Heatmap {
+        let mut logits = Heatmap::zeros(n);
+        for (c, height) in pixels {
+            if let Some((col, row)) = c.pixel(n) {
+                logits.values[row * n + col] = *height;
+            }
+        }
+        logits
+    }
+
+    #[test]
+    fn log_softmax_is_the_log_of_softmax_and_never_infinite() {
+        let logits = Heatmap::new(2, vec![0.0, 1.0, -3.0, 200.0]).unwrap();
+        let (p, lp) = (logits.softmax(), logits.log_softmax());
+        for (a, b) in p.values().iter().zip(lp.values()) {
+            assert!(b.is_finite());
+            if *a > 1e-30 {
+                assert!((a.ln() - b).abs() < 1e-4, "{a} {b}");
+            }
+        }
+        // exp(-203) underflows f32, its log does not.
+        assert!((lp.get(0, 1) + 203.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn product_fusion_picks_the_point_the_views_agree_on() {
+        // Top is sure of A; front and right both point at B, and see nothing at A.
+        let n = 32;
+        let r = Renderer::new(n);
+        let at =
+            |cell: [usize; 3]| CubePoint(Vec3::from_array(cell.map(|i| grid_coordinate(i, n))));
+        let (a, b) = (at([8, 8, 8]), at([24, 20, 18]));
+        let [ta, fa, ra] = r.project(a);
+        let [tb, fb, rb] = r.project(b);
+        let logits = [
+            peaks(n, &[(ta, 12.0), (tb, 9.0)]),
+            peaks(n, &[(fb, 6.0), (fa, -5.0)]),
+            peaks(n, &[(rb, 6.0), (ra, -5.0)]),
+        ];
+        let mean = ViewFusion::Mean.decode_logits(&logits).unwrap();
+        let product = ViewFusion::Product.decode_logits(&logits).unwrap();
+        // The mean follows the one sure view to A's column; the product goes to B.
+        assert_eq!(mean.cell[..2], [8, 8], "{mean:?}");
+        assert_eq!(product.cell, [24, 20, 18], "{product:?}");
+    }
+
+    #[test]
+    fn view_fusions_go_by_name() {
+        for f in ViewFusion::ALL {
+            assert_eq!(ViewFusion::from_name(f.name()).unwrap(), f);
+            assert_eq!(f.to_string(), f.name());
+        }
+        let e = ViewFusion::from_name("median").unwrap_err().to_string();
+        assert!(
+            e.contains("\"median\"") && e.contains("mean, product"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn product_fusion_finds_the_largest_product_of_probabilities() {
+        // Brute force: every grid point's product of the three softmax values.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for n in [6, 11, 16] {
+            let logits: [Heatmap; 3] = std::array::from_fn(|_| {
+                Heatmap::new(n, (0..n * n).map(|_| rng.random_range(-4.0..4.0)).collect()).unwrap()
+            });
+            let p = logits.each_ref().map(Heatmap::softmax);
+            let product_at = |q: Vec3| -> f32 {
+                View::ALL
+                    .iter()
+                    .zip(&p)
+                    .map(|(view, map)| {
+                        let (col, row) = view.project(q, n).0.pixel(n).unwrap();
+                        map.get(col, row)
+                    })
+                    .product()
+            };
+            let mut best = 0.0f32;
+            for i in 0..n {
+                for j in 0..n {
+                    for k in 0..n {
+                        let q = [i, j, k].map(|c| grid_coordinate(c, n));
+                        best = best.max(product_at(Vec3::from_array(q)));
+                    }
+                }
+            }
+            let found = ViewFusion::Product.decode_logits(&logits).unwrap();
+            let got = product_at(found.point.0);
+            assert!(
+                (got - best).abs() <= 1e-5 * best,
+                "n {n}: {got} against {best}"
+            );
+        }
     }
 
     proptest! {

@@ -29,7 +29,7 @@ pub use augment::RigidAugmentation;
 pub use camera::{Camera, DepthImage, Intrinsics, RgbImage};
 pub use cloud::{Cube, Frame, PointCloud, World};
 pub use error::{FileError, GeomError, WithPath};
-pub use heatmap::{Decoded, Heatmap};
+pub use heatmap::{Decoded, Heatmap, ViewFusion};
 pub use pose::Pose;
 pub use render::{PixelCoord, Renderer, View, ViewImage};
 pub use rotation::{EulerXyz, RotationBins};

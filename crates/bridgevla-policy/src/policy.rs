@@ -5,9 +5,10 @@
 use crate::preparer::{Preparer, SIGMA};
 use crate::{Action, PolicyError, Result, RobotState};
 use bridgevla_data::{CameraFrame, fused_cloud};
-use bridgevla_geom::heatmap::{decode, target_heatmaps};
+use bridgevla_geom::heatmap::target_heatmaps;
 use bridgevla_geom::{
-    Cube, CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewImage, World, WorldPoint, Zoom,
+    Cube, CubePoint, Heatmap, PointCloud, Pose, Quat, Vec3, ViewFusion, ViewImage, World,
+    WorldPoint, Zoom,
 };
 use bridgevla_model::{BridgeVla, PromptTokenizer, Translation};
 use candle_core::{D, Device, Tensor};
@@ -18,6 +19,8 @@ use std::path::Path;
 pub struct Policy {
     pub model: BridgeVla,
     pub preparer: Preparer,
+    /// How each pass's three heatmaps decode to one point (default: [`ViewFusion::Product`]).
+    pub view_fusion: ViewFusion,
 }
 
 /// One observation to act on, as [`Policy::act_batch`] takes it.
@@ -45,7 +48,17 @@ pub struct Prediction {
 impl Policy {
     pub fn new(model: BridgeVla, tokenizer: PromptTokenizer, device: &Device) -> Result<Self> {
         let preparer = Preparer::new(model.config(), tokenizer, device)?;
-        Ok(Self { model, preparer })
+        Ok(Self {
+            model,
+            preparer,
+            view_fusion: ViewFusion::default(),
+        })
+    }
+
+    /// The same policy decoding its heatmaps by `fusion`.
+    pub fn with_view_fusion(mut self, fusion: ViewFusion) -> Self {
+        self.view_fusion = fusion;
+        self
     }
 
     /// Loads a checkpoint folder (`config.json`, `model.safetensors`, `tokenizer.json`).
@@ -74,16 +87,16 @@ impl Policy {
         for b in 0..pixels.len() {
             found.push(match &out.translation {
                 Translation::Heatmaps(heatmaps) => {
-                    let mut maps = Vec::with_capacity(3);
+                    let mut logits = Vec::with_capacity(3);
                     for v in 0..3 {
-                        let logits: Vec<f32> = heatmaps.get(b)?.get(v)?.flatten_all()?.to_vec1()?;
-                        maps.push(Heatmap::new(renderer.size(), logits)?.softmax());
+                        let values: Vec<f32> = heatmaps.get(b)?.get(v)?.flatten_all()?.to_vec1()?;
+                        logits.push(Heatmap::new(renderer.size(), values)?);
                     }
-                    let maps: [Heatmap; 3] = maps
+                    let logits: [Heatmap; 3] = logits
                         .try_into()
                         .map_err(|_| PolicyError::Observation("expected three heatmaps".into()))?;
-                    let point = decode(&maps)?.point;
-                    (maps, point)
+                    let point = self.view_fusion.decode_logits(&logits)?.point;
+                    (logits.each_ref().map(Heatmap::softmax), point)
                 }
                 Translation::Position(position) => {
                     let p: Vec<f32> = position.get(b)?.to_vec1()?;

@@ -55,6 +55,16 @@ pub struct DtypeArgs {
     pub dtype: Precision,
 }
 
+/// `--view-fusion`: how the policy decodes its heatmaps, for every command that acts.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DecodeArgs {
+    /// How each pass's three heatmaps become one 3D point: `product` scores a point by
+    /// the product of the three views' probabilities (the point they agree on), `mean` by
+    /// their mean (the reference's, to reproduce its numbers).
+    #[arg(long, default_value_t = bridgevla_geom::ViewFusion::default(), value_name = "product|mean")]
+    pub view_fusion: bridgevla_geom::ViewFusion,
+}
+
 impl DtypeArgs {
     pub fn dtype(&self) -> candle_core::DType {
         self.dtype.dtype()

@@ -13,6 +13,8 @@ pub struct ServeArgs {
     precision: crate::device::DtypeArgs,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
+    #[command(flatten)]
+    decode: crate::device::DecodeArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long)]
     checkpoint: PathBuf,
@@ -42,7 +44,8 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         &args.checkpoint,
         &args.device.open()?,
         args.precision.dtype(),
-    )?;
+    )?
+    .with_view_fusion(args.decode.view_fusion);
     let name = args.checkpoint.display().to_string();
     let server = Server::start(policy, &name, &config, true)
         .with_context(|| format!("cannot serve on {}:{}", config.host, config.port))?;

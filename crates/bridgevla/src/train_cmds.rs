@@ -414,6 +414,8 @@ pub struct EvalArgs {
     #[command(flatten)]
     precision: crate::device::DtypeArgs,
     #[command(flatten)]
+    decode: crate::device::DecodeArgs,
+    #[command(flatten)]
     device: DeviceArgs,
     /// A run folder (its checkpoint/) or a checkpoint folder.
     #[arg(long, required_unless_present_any = ["policy", "remote"])]
@@ -583,7 +585,8 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let remote;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
-            policy = load_policy(dir, &args.device.open()?, args.precision.dtype())?;
+            policy = load_policy(dir, &args.device.open()?, args.precision.dtype())?
+                .with_view_fusion(args.decode.view_fusion);
             Agent::Model(&policy)
         }
         (None, None) if args.remote.is_some() => {
