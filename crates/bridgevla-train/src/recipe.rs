@@ -216,9 +216,9 @@ mod tests {
         assert_eq!(ft.step_prompt, Some(true));
         assert_eq!(ft.data, Path::new("/r/demos"));
         assert_eq!(ft.keyframe_sampling, KeyframeSampling::Chains);
-        let mut drawn = quick.clone();
-        drawn.finetune.keyframe_sampling = KeyframeSampling::Keyframes;
-        let (_, ft) = drawn.configs(Path::new("/r"), 0, Precision::F32);
+        let (_, ft) = recipe("twelve-task")
+            .unwrap()
+            .configs(Path::new("/r"), 0, Precision::F32);
         assert_eq!(ft.keyframe_sampling, KeyframeSampling::Keyframes);
         let mut scratch = six.clone();
         scratch.stage1 = None;
