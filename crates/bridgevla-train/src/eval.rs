@@ -60,6 +60,10 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
     pub mean: f64,
+    /// How a local model's heatmaps were decoded (`product` or `mean`); absent for
+    /// every other agent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub view_fusion: Option<&'static str>,
     /// Every episode, in task, seed, episode order (`eval --json F` writes them to
     /// `F_episodes.jsonl`).
     #[serde(skip)]
@@ -436,9 +440,14 @@ pub fn evaluate(
     }
     let mean =
         tasks_out.values().map(|r| r.success_mean).sum::<f64>() / tasks_out.len().max(1) as f64;
+    let view_fusion = match agent {
+        Agent::Model(policy) => Some(policy.view_fusion.name()),
+        _ => None,
+    };
     Ok(EvalReport {
         tasks: tasks_out,
         mean,
+        view_fusion,
         episodes: records,
     })
 }

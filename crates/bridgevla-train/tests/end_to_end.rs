@@ -214,6 +214,7 @@ fn train_checkpoint_resume_evaluate() {
     assert_eq!(r.episodes, 1);
     assert!((0.0..=1.0).contains(&r.success_mean));
     assert!(pictures.join("push_buttons.png").is_file());
+    assert_eq!(report.view_fusion, Some("product"));
     // Reference points: the expert succeeds, doing nothing does not.
     let expert = evaluate(
         &Agent::Expert,
@@ -223,7 +224,7 @@ fn train_checkpoint_resume_evaluate() {
         &|| {},
     )
     .unwrap();
-    assert_eq!(expert.mean, 1.0);
+    assert_eq!((expert.mean, expert.view_fusion), (1.0, None));
     let noop = evaluate(&Agent::Noop, &list, &Protocol::new(2, 1, 16), None, &|| {}).unwrap();
     assert_eq!(noop.mean, 0.0);
     for dir in [data, whole, part, pictures] {

@@ -194,10 +194,14 @@ fn write_summary(recipe: &Recipe, seed: u64, out: &Path, report: &EvalReport) ->
         );
     }
     md += &format!(
-        "| **mean** | **{:.1} %** | |\n\n{} episodes per task x {} seeds (`eval.json`).\n",
+        "| **mean** | **{:.1} %** | |\n\n{} episodes per task x {} seeds (`eval.json`){}.\n",
         100.0 * report.mean,
         recipe.eval.episodes,
-        recipe.eval.seeds
+        recipe.eval.seeds,
+        report
+            .view_fusion
+            .map(|f| format!(", the views' heatmaps decoded by their {f}"))
+            .unwrap_or_default()
     );
     let curve = Layout::new(out).finetune.join("success.png");
     if curve.is_file() {

@@ -438,7 +438,7 @@ pub struct EvalArgs {
     /// refuses another).
     #[arg(long)]
     image_size: Option<usize>,
-    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean"}`
+    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean", "view_fusion"}`
     /// (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
     /// and a heat-table PNG beside it).
     #[arg(long, value_name = "FILE.json")]
