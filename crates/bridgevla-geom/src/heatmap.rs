@@ -152,13 +152,16 @@ impl Heatmap {
         })
     }
 
-    /// Softmax over all pixels of a map of logits.
-    pub fn softmax(&self) -> Self {
-        let max = self
-            .values
+    fn max_value(&self) -> f32 {
+        self.values
             .iter()
             .copied()
-            .fold(f32::NEG_INFINITY, f32::max);
+            .fold(f32::NEG_INFINITY, f32::max)
+    }
+
+    /// Softmax over all pixels of a map of logits.
+    pub fn softmax(&self) -> Self {
+        let max = self.max_value();
         let exp: Vec<f32> = self.values.iter().map(|&v| (v - max).exp()).collect();
         let total: f32 = exp.iter().sum();
         Self {
@@ -170,11 +173,7 @@ impl Heatmap {
     /// Log-softmax over all pixels of a map of logits: the `ln` of [`Heatmap::softmax`],
     /// computed so that no pixel underflows to `-inf`.
     pub fn log_softmax(&self) -> Self {
-        let max = self
-            .values
-            .iter()
-            .copied()
-            .fold(f32::NEG_INFINITY, f32::max);
+        let max = self.max_value();
         let total: f32 = self.values.iter().map(|&v| (v - max).exp()).sum();
         let offset = max + total.ln();
         Self {
