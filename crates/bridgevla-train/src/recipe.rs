@@ -216,10 +216,12 @@ mod tests {
         assert_eq!(ft.step_prompt, Some(true));
         assert_eq!(ft.data, Path::new("/r/demos"));
         assert_eq!(ft.keyframe_sampling, KeyframeSampling::Chains);
-        let (_, ft) = recipe("twelve-task")
-            .unwrap()
-            .configs(Path::new("/r"), 0, Precision::F32);
-        assert_eq!(ft.keyframe_sampling, KeyframeSampling::Keyframes);
+        for name in ["twelve-task", "twelve-task-3-demos"] {
+            let (_, ft) = recipe(name)
+                .unwrap()
+                .configs(Path::new("/r"), 0, Precision::F32);
+            assert_eq!(ft.keyframe_sampling, KeyframeSampling::Keyframes, "{name}");
+        }
         let mut scratch = six.clone();
         scratch.stage1 = None;
         let (none, ft) = scratch.configs(Path::new("/r"), 0, Precision::F32);
