@@ -235,14 +235,13 @@ impl ViewFusion {
 
     /// The fusion called `name`; the error lists the names.
     pub fn from_name(name: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|f| f.name() == name)
-            .ok_or_else(|| GeomError::UnknownName {
+        crate::choice_by_name(&Self::ALL, Self::name, name).map_err(|choices| {
+            GeomError::UnknownName {
                 what: "view fusion",
                 name: name.to_string(),
-                choices: Self::ALL.map(Self::name).join(", "),
-            })
+                choices,
+            }
+        })
     }
 
     /// The grid point of highest fused probability for three maps of logits (a softmax

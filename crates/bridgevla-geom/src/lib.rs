@@ -28,7 +28,7 @@ pub mod workspace;
 pub use augment::RigidAugmentation;
 pub use camera::{Camera, DepthImage, Intrinsics, RgbImage};
 pub use cloud::{Cube, Frame, PointCloud, World};
-pub use error::{FileError, GeomError, WithPath};
+pub use error::{FileError, GeomError, WithPath, choice_by_name};
 pub use heatmap::{Decoded, Heatmap, ViewFusion};
 pub use pose::Pose;
 pub use render::{PixelCoord, Renderer, View, ViewImage};

@@ -12,19 +12,3 @@ pub enum SimError {
     #[error(transparent)]
     Io(#[from] bridgevla_geom::FileError<std::io::Error>),
 }
-
-/// The entry of `all` whose `name_of` is `name`; otherwise the names of all, joined by
-/// commas, for the caller's error message.
-pub fn by_name<T: Copy>(
-    all: &[T],
-    name_of: fn(T) -> &'static str,
-    name: &str,
-) -> Result<T, String> {
-    all.iter()
-        .copied()
-        .find(|&t| name_of(t) == name)
-        .ok_or_else(|| {
-            let names: Vec<&str> = all.iter().map(|&t| name_of(t)).collect();
-            names.join(", ")
-        })
-}

@@ -5,7 +5,6 @@
 //! its expert or its success.
 
 use crate::camera::CameraRig;
-use crate::error::by_name;
 use crate::gripper::{FINGER_Z, Gripper, top_down};
 use crate::scene::{BodyKind, Part, Scene, TABLE_TOP, colours};
 use crate::tasks::close_jar::{JAR_HALF, jar_part};
@@ -49,7 +48,7 @@ impl GroundingObjects {
 
     /// The one named `name`; the error lists the names.
     pub fn from_name(name: &str) -> Result<Self> {
-        by_name(&Self::ALL, Self::name, name).map_err(|names| {
+        bridgevla_geom::choice_by_name(&Self::ALL, Self::name, name).map_err(|names| {
             SimError::Config(format!(
                 "unknown grounding objects {name:?}; the choices are {names}"
             ))

@@ -21,7 +21,7 @@ pub mod texture;
 
 pub use camera::{CAMERA_NAMES, CameraRig};
 pub use env::{Demo, Env, Observation, StepOutcome, record_expert};
-pub use error::{SimError, by_name as choice_by_name};
+pub use error::SimError;
 pub use motion::Action;
 pub use tasks::{Task, all as all_tasks, by_name as task_by_name, gembench as gembench_levels};
 

@@ -10,7 +10,6 @@
 //! instruction names) says why ([`not_applicable`]) instead of silently passing.
 
 use crate::camera::CameraRig;
-use crate::error::by_name;
 use crate::motion::Action;
 use crate::scene::{Rgb, Scene, TABLE_TOP, colours};
 use crate::tasks::Roles;
@@ -135,7 +134,7 @@ impl std::fmt::Display for Factor {
 impl std::str::FromStr for Factor {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Self> {
-        by_name(&Self::ALL, Self::name, s).map_err(|names| {
+        bridgevla_geom::choice_by_name(&Self::ALL, Self::name, s).map_err(|names| {
             SimError::Config(format!(
                 "unknown perturbation factor {s:?}; the factors are {names} (or all)"
             ))

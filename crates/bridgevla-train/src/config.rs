@@ -49,7 +49,7 @@ impl KeyframeSampling {
 
     /// The one named `name`; the error lists the names.
     pub fn from_name(name: &str) -> Result<Self> {
-        bridgevla_sim::choice_by_name(&Self::ALL, Self::name, name).map_err(|names| {
+        bridgevla_geom::choice_by_name(&Self::ALL, Self::name, name).map_err(|names| {
             TrainError::Invalid(format!(
                 "unknown keyframe sampling {name:?}; the choices are {names}"
             ))
