@@ -58,11 +58,18 @@ pub struct DtypeArgs {
 /// `--view-fusion`: how the policy decodes its heatmaps, for every command that acts.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DecodeArgs {
-    /// How each pass's three heatmaps become one 3D point: `product` scores a point by
-    /// the product of the three views' probabilities (the point they agree on), `mean` by
-    /// their mean (the reference's, to reproduce its numbers).
-    #[arg(long, default_value_t = bridgevla_geom::ViewFusion::default(), value_name = "product|mean")]
-    pub view_fusion: bridgevla_geom::ViewFusion,
+    /// How each pass's three heatmaps become one 3D point: `product` (the default) scores
+    /// a point by the product of the three views' probabilities (the point they agree
+    /// on), `mean` by their mean (the reference's, to reproduce its numbers).
+    #[arg(long, value_name = "product|mean")]
+    pub view_fusion: Option<bridgevla_geom::ViewFusion>,
+}
+
+impl DecodeArgs {
+    /// The fusion asked for, else the default.
+    pub fn view_fusion(&self) -> bridgevla_geom::ViewFusion {
+        self.view_fusion.unwrap_or_default()
+    }
 }
 
 impl DtypeArgs {

@@ -45,7 +45,7 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         &args.device.open()?,
         args.precision.dtype(),
     )?
-    .with_view_fusion(args.decode.view_fusion);
+    .with_view_fusion(args.decode.view_fusion());
     let name = args.checkpoint.display().to_string();
     let server = Server::start(policy, &name, &config, true)
         .with_context(|| format!("cannot serve on {}:{}", config.host, config.port))?;

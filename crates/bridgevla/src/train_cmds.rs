@@ -581,12 +581,18 @@ pub fn load_policy(dir: &Path, device: &Device, dtype: candle_core::DType) -> Re
 
 pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let tasks = parse_tasks(&args.tasks)?;
+    if let (Some(fusion), None) = (args.decode.view_fusion, &args.checkpoint) {
+        bail!(
+            "--view-fusion {fusion} decodes the heatmaps of a --checkpoint run here; a reference \
+             policy has none, and a server (--remote) decodes by its own `serve --view-fusion`"
+        );
+    }
     let policy;
     let remote;
     let agent = match (&args.checkpoint, args.policy.as_deref()) {
         (Some(dir), _) => {
             policy = load_policy(dir, &args.device.open()?, args.precision.dtype())?
-                .with_view_fusion(args.decode.view_fusion);
+                .with_view_fusion(args.decode.view_fusion());
             Agent::Model(&policy)
         }
         (None, None) if args.remote.is_some() => {

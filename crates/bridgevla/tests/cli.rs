@@ -1091,6 +1091,20 @@ fn an_unknown_kernel_path_is_refused_naming_it() {
         .succeeds();
 }
 
+/// `--view-fusion` decodes a local checkpoint's heatmaps; asked of a reference policy it
+/// is refused, not ignored.
+#[test]
+fn eval_refuses_a_view_fusion_it_would_ignore() {
+    let err = bridgevla()
+        .args(["eval", "--policy", "expert", "--tasks", "open_drawer"])
+        .args(["--episodes", "1", "--seeds", "1", "--view-fusion", "mean"])
+        .fails();
+    assert!(
+        err.contains("--view-fusion mean") && err.contains("--remote"),
+        "{err}"
+    );
+}
+
 /// `eval --record DIR`: a rerun file per episode when built with the `record` feature,
 /// otherwise an error that says how to build it.
 #[test]
