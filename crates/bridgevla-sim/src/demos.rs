@@ -114,6 +114,14 @@ pub struct GenSettings {
 }
 
 impl GenSettings {
+    /// The settings a demo folder was recorded with (its `gen.json`).
+    pub fn read(out: &Path) -> Result<Self> {
+        let path = out.join("gen.json");
+        let text = std::fs::read_to_string(&path).with_path(&path)?;
+        serde_json::from_str(&text)
+            .map_err(|e| SimError::Config(format!("{} is not a gen.json: {e}", path.display())))
+    }
+
     /// Records these settings in `out`, or checks them against those recorded there.
     pub fn claim(&self, out: &Path) -> Result<()> {
         let path = out.join("gen.json");
@@ -121,9 +129,7 @@ impl GenSettings {
             let text = serde_json::to_string_pretty(self).unwrap_or_default();
             return Ok(bridgevla_geom::atomic::write(&path, text.as_bytes()).with_path(&path)?);
         }
-        let text = std::fs::read_to_string(&path).with_path(&path)?;
-        let stored: GenSettings = serde_json::from_str(&text)
-            .map_err(|e| SimError::Config(format!("{} is not a gen.json: {e}", path.display())))?;
+        let stored = Self::read(out)?;
         for (flag, was, now) in [
             ("--seed", stored.seed.to_string(), self.seed.to_string()),
             (

@@ -64,6 +64,10 @@ pub struct EvalReport {
     /// every other agent.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub view_fusion: Option<&'static str>,
+    /// The `gen --seed` whose demos' scenes the episodes replayed ([`Scenes::Demos`]);
+    /// absent for held-out scenes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demo_scenes: Option<u64>,
     /// Every episode, in task, seed, episode order (`eval --json F` writes them to
     /// `F_episodes.jsonl`).
     #[serde(skip)]
@@ -209,6 +213,34 @@ pub fn eval_seed(seed: usize, episode: usize) -> u64 {
     0x00e7_a100_0000_0000 | ((seed as u64) << 20) | episode as u64
 }
 
+/// Which scenes the episodes are set in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Scenes {
+    /// Scenes no demo was recorded in ([`eval_seed`]): what every result quotes.
+    #[default]
+    HeldOut,
+    /// The scenes of the demos of `bridgevla gen --seed gen_seed`: episode `e` of seed
+    /// `s` is demo `s * episodes + e` of its task, so `--episodes N --seeds 1` replays
+    /// the scenes a `train --demos N` run learnt from. Their gap to the held-out scenes
+    /// is how much a policy learnt its demos rather than its tasks.
+    Demos { gen_seed: u64 },
+}
+
+impl Scenes {
+    /// The variation and simulator seed of episode `episode` of `seed`, of `episodes`
+    /// per seed.
+    pub fn scene(self, task: &Task, seed: usize, episode: usize, episodes: usize) -> (usize, u64) {
+        let index = seed * episodes + episode;
+        let sim_seed = match self {
+            Scenes::HeldOut => eval_seed(seed, episode),
+            Scenes::Demos { gen_seed } => {
+                bridgevla_sim::demos::episode_seed(gen_seed, task.name(), index)
+            }
+        };
+        (index % task.variations(), sim_seed)
+    }
+}
+
 /// A model's first prediction of an episode, with what a picture of it names.
 pub struct FirstPrediction {
     pub instruction: String,
@@ -227,10 +259,11 @@ pub struct Protocol {
     pub camera_size: usize,
     pub perturbation: Perturbation,
     pub recorder: Option<Arc<dyn Recorder>>,
+    pub scenes: Scenes,
 }
 
 impl Protocol {
-    /// Unperturbed episodes, not recorded.
+    /// Unperturbed held-out episodes, not recorded.
     pub fn new(episodes: usize, seeds: usize, camera_size: usize) -> Self {
         Self {
             episodes,
@@ -238,6 +271,7 @@ impl Protocol {
             camera_size,
             perturbation: Perturbation::None,
             recorder: None,
+            scenes: Scenes::HeldOut,
         }
     }
 }
@@ -380,7 +414,7 @@ pub fn evaluate(
         .map(|i| {
             let (t, s, e) = (i / (seeds * episodes), i / episodes % seeds, i % episodes);
             let task = tasks[t];
-            let variation = (e + s * episodes) % task.variations();
+            let (variation, sim_seed) = protocol.scenes.scene(task, s, e, episodes);
             let mut first = None;
             let want_picture = pictures.is_some() && s == 0 && e == 0;
             let slot = if want_picture { Some(&mut first) } else { None };
@@ -394,7 +428,6 @@ pub fn evaluate(
                 })?),
                 None => None,
             };
-            let sim_seed = eval_seed(s, e);
             let open = log.as_mut().map(|l| &mut **l as &mut dyn EpisodeLog);
             let outcome = run_episode(agent, task, variation, sim_seed, protocol, slot, open)?;
             if let Some(log) = log {
@@ -448,6 +481,10 @@ pub fn evaluate(
         tasks: tasks_out,
         mean,
         view_fusion,
+        demo_scenes: match protocol.scenes {
+            Scenes::HeldOut => None,
+            Scenes::Demos { gen_seed } => Some(gen_seed),
+        },
         episodes: records,
     })
 }
@@ -493,6 +530,39 @@ mod tests {
         };
         assert_eq!(counts["open_drawer"], BTreeMap::from([(Some(at_once), 4)]));
         assert!(departures(&expert).is_empty());
+    }
+
+    #[test]
+    fn demo_scenes_are_the_scenes_gen_recorded_and_held_out_ones_are_not() {
+        use bridgevla_data::episode::{Episode, LazyEpisode};
+        use bridgevla_sim::demos::{GenSettings, generate_episode};
+        let task = bridgevla_sim::tasks::by_name("push_buttons").expect("a task");
+        let tmp = tempfile::tempdir().expect("a temporary folder");
+        let settings = GenSettings {
+            seed: 7,
+            image_size: 16,
+            perturbation: Perturbation::None,
+        };
+        let demos = Scenes::Demos { gen_seed: 7 };
+        let (episodes, seeds) = (2, 2);
+        for index in 0..episodes * seeds {
+            generate_episode(task, index, &settings, tmp.path()).expect("a demo");
+            let dir = Episode::dir(tmp.path(), task.name(), index);
+            let demo = LazyEpisode::open(&dir).expect("the demo").episode;
+            let (s, e) = (index / episodes, index % episodes);
+            assert_eq!(
+                demos.scene(task, s, e, episodes),
+                (demo.variation, demo.seed)
+            );
+            let held_out = Scenes::HeldOut.scene(task, s, e, episodes);
+            assert_eq!(held_out.0, demo.variation, "the variations cycle alike");
+            assert_ne!(held_out.1, demo.seed, "episode {index}");
+        }
+        let mut protocol = Protocol::new(episodes, seeds, 16);
+        protocol.scenes = demos;
+        let report = evaluate(&Agent::Expert, &[task], &protocol, None, &|| {}).expect("it runs");
+        assert_eq!(report.demo_scenes, Some(7));
+        assert!(report.episodes.iter().all(|r| r.success));
     }
 
     #[test]

@@ -4,10 +4,11 @@ use crate::device::DeviceArgs;
 use crate::sim_cmds::parse_tasks;
 use anyhow::{Context, Result, bail};
 use bridgevla_model::TranslationHead;
+use bridgevla_sim::demos::GenSettings;
 use bridgevla_sim::grounding::GroundingObjects;
 use bridgevla_train::Policy;
 use bridgevla_train::config::KeyframeSampling;
-use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, evaluate};
+use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, Scenes, evaluate};
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
 use bridgevla_train::train::{
@@ -439,6 +440,7 @@ pub struct EvalArgs {
     #[arg(long)]
     image_size: Option<usize>,
     /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean", "view_fusion"}`
+    /// (and `"demo_scenes": <gen seed>` with --demo-scenes)
     /// (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
     /// and a heat-table PNG beside it).
     #[arg(long, value_name = "FILE.json")]
@@ -460,6 +462,13 @@ pub struct EvalArgs {
     /// `--features record`.
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
+    /// Set the episodes in the scenes of the demos under DIR (a `gen` folder; its
+    /// gen.json names their seed and perturbations) instead of held-out ones: episode e
+    /// of seed s is demo s x episodes + e, so `--episodes 10 --seeds 1` replays the
+    /// scenes a `train --demos 10` run learnt from. The gap to the held-out result is
+    /// how much the policy learnt its demos rather than its tasks.
+    #[arg(long, value_name = "DIR", conflicts_with = "suite")]
+    demo_scenes: Option<PathBuf>,
 }
 
 /// The recorder of `eval --record DIR`.
@@ -493,6 +502,11 @@ fn print_report(report: &EvalReport) {
         );
     }
     println!("{:<30} {:>8} {:>8.1}%", "mean", "", 100.0 * report.mean);
+    if let Some(seed) = report.demo_scenes {
+        println!(
+            "(in the scenes of `gen --seed {seed}`'s demos: the training scenes, not held out)"
+        );
+    }
     print_departures(report);
 }
 
@@ -627,6 +641,14 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let mut protocol = Protocol::new(args.episodes, args.seeds, image_size);
     if let Some(dir) = &args.record {
         protocol.recorder = Some(recorder(dir)?);
+    }
+    if let Some(dir) = &args.demo_scenes {
+        let recorded = GenSettings::read(dir)
+            .with_context(|| format!("--demo-scenes {}: not a demo folder", dir.display()))?;
+        protocol.scenes = Scenes::Demos {
+            gen_seed: recorded.seed,
+        };
+        protocol.perturbation = recorded.perturbation;
     }
     let outcome = run_suite_or_tasks(args, &agent, &tasks, &protocol);
     if let (Some(dir), Ok(())) = (&args.record, &outcome) {

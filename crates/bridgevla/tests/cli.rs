@@ -1105,6 +1105,34 @@ fn eval_refuses_a_view_fusion_it_would_ignore() {
     );
 }
 
+/// `eval --demo-scenes DIR` replays the scenes of DIR's demos and says so in eval.json;
+/// a folder without a gen.json is refused by name.
+#[test]
+fn eval_replays_the_demo_scenes_of_a_gen_folder() {
+    let tmp = temp_dir("demo_scenes");
+    let (data, json) = (tmp.path().join("demos"), tmp.path().join("eval.json"));
+    gen_one_demo(&data, "16").args(["--seed", "5"]).succeeds();
+    bridgevla()
+        .args(["eval", "--policy", "expert", "--tasks", "push_buttons"])
+        .args(["--episodes", "1", "--seeds", "1", "--image-size", "16"])
+        .arg("--demo-scenes")
+        .arg(&data)
+        .arg("--json")
+        .arg(&json)
+        .succeeds();
+    let text = std::fs::read_to_string(&json).expect("eval.json");
+    let report: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    assert_eq!(report["demo_scenes"], 5, "{text}");
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).expect("a folder");
+    let err = bridgevla()
+        .args(["eval", "--policy", "expert", "--tasks", "push_buttons"])
+        .arg("--demo-scenes")
+        .arg(&empty)
+        .fails();
+    assert!(err.contains("gen.json") && err.contains("empty"), "{err}");
+}
+
 /// `eval --record DIR`: a rerun file per episode when built with the `record` feature,
 /// otherwise an error that says how to build it.
 #[test]
