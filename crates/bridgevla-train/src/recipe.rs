@@ -101,6 +101,8 @@ pub struct Layout {
     pub stage1: PathBuf,
     pub finetune: PathBuf,
     pub eval: PathBuf,
+    /// The evaluation in the scenes of the demos (what the policy learnt from).
+    pub eval_demo_scenes: PathBuf,
 }
 
 impl Layout {
@@ -110,6 +112,7 @@ impl Layout {
             stage1: out.join("stage1"),
             finetune: out.join("run"),
             eval: out.join("eval.json"),
+            eval_demo_scenes: out.join("eval_demo_scenes.json"),
         }
     }
 }

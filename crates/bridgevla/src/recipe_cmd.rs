@@ -7,7 +7,7 @@ use crate::train_cmds::{bar, load_policy, parse_keyframe_sampling, run_evaluatio
 use anyhow::{Context, Result, bail};
 use bridgevla_sim::{demos, task_by_name};
 use bridgevla_train::config::KeyframeSampling;
-use bridgevla_train::eval::{Agent, EvalReport, Protocol};
+use bridgevla_train::eval::{Agent, EvalReport, Protocol, Scenes, evaluate};
 use bridgevla_train::recipe::{Layout, Recipe, Stage1, recipe, recipes};
 use bridgevla_train::train::{TrainConfig, checkpoint_dir};
 use candle_core::Device;
@@ -26,7 +26,8 @@ pub struct RecipeArgs {
     /// List the recipes and what each runs.
     #[arg(long, conflicts_with = "name")]
     list: bool,
-    /// Folder for the demos, both runs, `eval.json`, `summary.md` and `success.png`
+    /// Folder for the demos, both runs, `eval.json` (held-out scenes),
+    /// `eval_demo_scenes.json` (the demos' own), `summary.md` and `success.png`
     /// (default: `runs/<name>`). Run again to resume.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -159,8 +160,38 @@ pub fn run_steps(
     let agent = Agent::Model(&policy);
     let protocol = Protocol::new(plan.episodes, plan.seeds, 128);
     let report = run_evaluation(&agent, &tasks, &protocol, Some(&layout.eval))?;
-    write_summary(recipe, seed, &out, &report)?;
+    let fit = evaluate_in_demo_scenes(&agent, &tasks, recipe.demos, &layout)?;
+    write_summary(recipe, seed, &out, &report, &fit)?;
     Ok(report)
+}
+
+/// The `gen --seed` of a recipe's demos.
+const DEMO_SEED: u64 = 0;
+
+/// The policy in the scenes of its own demos, one episode each, into
+/// `eval_demo_scenes.json`: beside the held-out result, how much of it was learnt for
+/// the tasks rather than for these scenes.
+fn evaluate_in_demo_scenes(
+    agent: &Agent,
+    tasks: &[&'static bridgevla_sim::Task],
+    demos: usize,
+    layout: &Layout,
+) -> Result<EvalReport> {
+    let mut protocol = Protocol::new(demos, 1, 128);
+    protocol.scenes = Scenes::Demos {
+        gen_seed: DEMO_SEED,
+    };
+    let pb = bar("{spinner} the same in its demos' scenes [{bar:30}] {pos}/{len} episodes")?;
+    pb.set_length((tasks.len() * demos) as u64);
+    let fit = evaluate(agent, tasks, &protocol, None, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    crate::write_json(&layout.eval_demo_scenes, &fit)?;
+    println!(
+        "in the scenes of its own demos: {:.1} % -> {}",
+        100.0 * fit.mean,
+        layout.eval_demo_scenes.display()
+    );
+    Ok(fit)
 }
 
 /// The first `demos` of `gen --seed 0` per task, 128-pixel cameras (kept if recorded).
@@ -168,7 +199,7 @@ fn record_demos(tasks: &[&'static bridgevla_sim::Task], demos: usize, dir: &Path
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
     pb.set_length((tasks.len() * demos) as u64);
     let settings = demos::GenSettings {
-        seed: 0,
+        seed: DEMO_SEED,
         image_size: 128,
         perturbation: Default::default(),
     };
@@ -180,28 +211,41 @@ fn record_demos(tasks: &[&'static bridgevla_sim::Task], demos: usize, dir: &Path
     Ok(())
 }
 
-/// `out/summary.md`: the recipe, the per-task table, and the curve beside it.
-fn write_summary(recipe: &Recipe, seed: u64, out: &Path, report: &EvalReport) -> Result<()> {
+/// `out/summary.md`: the recipe, the per-task table (held out, and in the demos'
+/// scenes), and the curve beside it.
+fn write_summary(
+    recipe: &Recipe,
+    seed: u64,
+    out: &Path,
+    report: &EvalReport,
+    fit: &EvalReport,
+) -> Result<()> {
     let mut md = format!(
-        "# {} v{} (training seed {seed})\n\n{}.\n\n| task | success | std |\n| --- | --- | --- |\n",
+        "# {} v{} (training seed {seed})\n\n{}.\n\n| task | success | std | in its demos' scenes |\n| --- | --- | --- | --- |\n",
         recipe.name, recipe.version, recipe.about
     );
+    let seen = |task: &str| fit.tasks.get(task).map_or(f64::NAN, |r| r.success_mean);
     for (task, r) in &report.tasks {
         md += &format!(
-            "| {task} | {:.1} % | {:.1} |\n",
+            "| {task} | {:.1} % | {:.1} | {:.1} % |\n",
             100.0 * r.success_mean,
-            100.0 * r.success_std
+            100.0 * r.success_std,
+            100.0 * seen(task)
         );
     }
     md += &format!(
-        "| **mean** | **{:.1} %** | |\n\n{} episodes per task x {} seeds (`eval.json`){}.\n",
+        "| **mean** | **{:.1} %** | | {:.1} % |\n\n{} held-out episodes per task x {} seeds \
+         (`eval.json`){}; one episode in the scene of each of its {} demos per task \
+         (`eval_demo_scenes.json`).\n",
         100.0 * report.mean,
+        100.0 * fit.mean,
         recipe.eval.episodes,
         recipe.eval.seeds,
         report
             .view_fusion
             .map(|f| format!(", the views' heatmaps decoded by their {f}"))
-            .unwrap_or_default()
+            .unwrap_or_default(),
+        recipe.demos
     );
     let curve = Layout::new(out).finetune.join("success.png");
     if curve.is_file() {
@@ -329,6 +373,35 @@ mod tests {
         claim(dir.path(), &made("other words", 2)).unwrap();
         let err = claim(dir.path(), &made("first words", 3)).unwrap_err();
         assert!(err.to_string().contains("not twelve-task v3"), "{err}");
+    }
+
+    /// The last step on the expert: it succeeds in its demos' scenes, which
+    /// `eval_demo_scenes.json` says they were, and the summary puts both results side by
+    /// side.
+    #[test]
+    fn the_summary_puts_the_demo_scenes_beside_the_held_out_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let layout = Layout::new(dir.path());
+        let tasks = [task_by_name("push_buttons").unwrap()];
+        let fit = evaluate_in_demo_scenes(&Agent::Expert, &tasks, 2, &layout).unwrap();
+        assert_eq!((fit.demo_scenes, fit.mean), (Some(DEMO_SEED), 1.0));
+        let text = std::fs::read_to_string(&layout.eval_demo_scenes).unwrap();
+        assert!(text.contains("\"demo_scenes\": 0"), "{text}");
+        let held_out = EvalReport {
+            mean: 0.25,
+            ..fit.clone()
+        };
+        let quickstart = recipe("quickstart").unwrap();
+        write_summary(&quickstart, 0, dir.path(), &held_out, &fit).unwrap();
+        let summary = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
+        assert!(
+            summary.contains("| **mean** | **25.0 %** | | 100.0 % |"),
+            "{summary}"
+        );
+        assert!(
+            summary.contains("each of its 10 demos per task"),
+            "{summary}"
+        );
     }
 
     /// The flags reach the stage they name, and only that one; the rest is the recipe's.
