@@ -33,21 +33,16 @@ pub enum GroundingObjects {
     /// cubes, jars, buttons, pegs (spokes) in any colour, and the grocery items by name
     /// ("the soup"), so that stage 1 binds every noun a task names to what it looks like.
     Benchmark,
-    /// The primitives, and points named by where they lie against two of them ("the
-    /// side of the red block away from the blue ball", "... facing ..."): the relation
-    /// a push from behind (slide_block_to_color_target) or an approach needs.
-    Relations,
 }
 
 impl GroundingObjects {
-    pub const ALL: [Self; 3] = [Self::Primitives, Self::Benchmark, Self::Relations];
+    pub const ALL: [Self; 2] = [Self::Primitives, Self::Benchmark];
 
     /// The name `--grounding-objects` and config files use.
     pub fn name(self) -> &'static str {
         match self {
             Self::Primitives => "primitives",
             Self::Benchmark => "benchmark",
-            Self::Relations => "relations",
         }
     }
 
@@ -63,7 +58,7 @@ impl GroundingObjects {
     /// The nouns a scene's table objects are drawn from.
     fn nouns(self) -> &'static [&'static str] {
         match self {
-            Self::Primitives | Self::Relations => &PRIMITIVES,
+            Self::Primitives => &PRIMITIVES,
             Self::Benchmark => &BENCHMARK_NOUNS,
         }
     }
@@ -82,7 +77,7 @@ impl GroundingObjects {
     /// The nouns of the objects the gripper may hold (they fit between its fingers).
     fn held_nouns(self) -> &'static [&'static str] {
         match self {
-            Self::Primitives | Self::Relations => &HELD_NOUNS,
+            Self::Primitives => &HELD_NOUNS,
             Self::Benchmark => &HELD_BENCHMARK_NOUNS,
         }
     }
@@ -141,8 +136,7 @@ const OWN_COLOUR_TEMPLATES: [&str; 2] = ["the {n}", "{n}"];
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundedObject {
     pub phrase: String,
-    /// The noun the phrase uses (one of the nouns of [`GroundingObjects`], "gripper", or
-    /// "side" for a point named by its relation to two objects).
+    /// The noun the phrase uses (one of the nouns of [`GroundingObjects`], or "gripper").
     pub noun: &'static str,
     /// The colour's name in [`colours`] (`None` for the gripper and the grocery items,
     /// which are named without one).
@@ -271,49 +265,6 @@ fn phrase(rng: &mut ChaCha8Rng, colour: usize, noun: &str) -> String {
         .replace("{n}", noun)
 }
 
-/// How far from an object's centre, in the table's plane, a relation's point lies:
-/// about where slide_block_to_color_target's expert starts its push (7.5 cm behind the
-/// block).
-pub const RELATION_OFFSET_M: f32 = 0.07;
-/// How a point on the side of `{a}` away from `{b}` is worded, then one on the side
-/// facing `{b}`.
-const AWAY_TEMPLATES: [&str; 2] = [
-    "the side of the {a} away from the {b}",
-    "the far side of the {a} from the {b}",
-];
-const FACING_TEMPLATES: [&str; 2] = [
-    "the side of the {a} facing the {b}",
-    "the side of the {a} toward the {b}",
-];
-
-/// Two relation points of `table` (its objects and their labels, in order): a side of
-/// one object away from another, and a side of one facing another, each pair drawn at
-/// random.
-fn relations(
-    rng: &mut ChaCha8Rng,
-    table: &[GroundedObject],
-    labels: &[(usize, &'static str)],
-) -> Vec<GroundedObject> {
-    let words = |k: usize| format!("{} {}", colours()[labels[k].0].name, labels[k].1);
-    [(&AWAY_TEMPLATES, -1.0f32), (&FACING_TEMPLATES, 1.0)]
-        .into_iter()
-        .map(|(templates, towards)| {
-            let a = rng.random_range(0..table.len());
-            let b = (a + rng.random_range(1..table.len())) % table.len();
-            let along = (table[b].centre - table[a].centre)
-                .with_z(0.0)
-                .normalize_or(Vec3::X);
-            let template = templates.choose(rng).unwrap_or(&templates[0]);
-            GroundedObject {
-                phrase: template.replace("{a}", &words(a)).replace("{b}", &words(b)),
-                noun: "side",
-                colour: None,
-                centre: table[a].centre + along * (towards * RELATION_OFFSET_M),
-            }
-        })
-        .collect()
-}
-
 /// The colour name a label's phrase uses (none for a grocery item).
 fn colour_word(colour: usize, noun: &str) -> Option<&'static str> {
     grocery(noun)
@@ -327,8 +278,7 @@ fn colour_word(colour: usize, noun: &str) -> Option<&'static str> {
 /// pose above the table, in about a third of the scenes holding one more object (so
 /// that a named object is sometimes found in the gripper rather than on the table: what
 /// tells a pick-and-place policy which step it is at), rendered by the benchmark's four
-/// cameras at `camera_size` pixels. Scenes of [`GroundingObjects::Relations`] name two
-/// more points, each beside a table object, after the table objects.
+/// cameras at `camera_size` pixels.
 pub fn grounding_scene(
     seed: u64,
     camera_size: usize,
@@ -338,10 +288,6 @@ pub fn grounding_scene(
     let rig = CameraRig::rlbench(camera_size)?;
     let mut scene = Scene::new();
     let (mut named, mut used) = table_objects(&mut scene, &mut rng, objects)?;
-    if objects == GroundingObjects::Relations {
-        let sides = relations(&mut rng, &named, &used);
-        named.extend(sides);
-    }
     let gripper_at = Vec3::new(
         rng.random_range(0.0..0.5),
         rng.random_range(-0.3..0.3),
@@ -548,53 +494,6 @@ mod tests {
             let near = cloud.points().iter().any(|p| p.distance(o.centre) < 0.07);
             assert!(near, "nothing rendered near {} at {:?}", o.phrase, o.centre);
         }
-    }
-
-    /// Relation scenes: the primitives' scene and two more points, each
-    /// [`RELATION_OFFSET_M`] from the object its phrase names first, away from or towards
-    /// the second (the phrase is matched against every template and pair of objects).
-    #[test]
-    fn relation_points_lie_beside_the_first_object_away_from_or_facing_the_second() {
-        let mut facing_seen = 0;
-        for seed in 0..50 {
-            let s = grounding_scene(seed, 16, GroundingObjects::Relations).unwrap();
-            let table: Vec<_> = s.objects.iter().take_while(|o| o.noun != "side").collect();
-            let sides: Vec<_> = s.objects.iter().filter(|o| o.noun == "side").collect();
-            assert_eq!(sides.len(), 2, "seed {seed}");
-            let words = |o: &GroundedObject| format!("{} {}", o.colour.unwrap_or("?"), o.noun);
-            for side in sides {
-                let templates = AWAY_TEMPLATES.iter().map(|t| (t, false));
-                let templates = templates.chain(FACING_TEMPLATES.iter().map(|t| (t, true)));
-                let mut matches = Vec::new();
-                for (template, facing) in templates {
-                    for a in &table {
-                        for b in &table {
-                            let phrase =
-                                template.replace("{a}", &words(a)).replace("{b}", &words(b));
-                            if phrase == side.phrase {
-                                matches.push((*a, *b, facing));
-                            }
-                        }
-                    }
-                }
-                assert_eq!(matches.len(), 1, "seed {seed}: {}", side.phrase);
-                let (a, b, facing) = matches[0];
-                assert_ne!(a, b);
-                let offset = side.centre - a.centre;
-                assert!(offset.z.abs() < 1e-6);
-                assert!(
-                    (offset.length() - RELATION_OFFSET_M).abs() < 1e-4,
-                    "{}",
-                    side.phrase
-                );
-                let towards = offset.dot(b.centre - a.centre) > 0.0;
-                assert_eq!(towards, facing, "seed {seed}: {}", side.phrase);
-                facing_seen += usize::from(facing);
-            }
-        }
-        assert_eq!(facing_seen, 50, "one of each per scene");
-        let parsed = GroundingObjects::from_name("relations");
-        assert!(matches!(parsed, Ok(GroundingObjects::Relations)));
     }
 
     #[test]

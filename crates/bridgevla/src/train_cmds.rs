@@ -68,10 +68,8 @@ pub struct ScheduleArgs {
     #[arg(long, default_value_t = defaults().workers)]
     workers: usize,
     /// The objects of the generated grounding scenes: `primitives` (blocks, cylinders,
-    /// balls, squares, plates, targets in the benchmark's colours), `benchmark` (those,
-    /// and cubes, jars, buttons, pegs and the grocery items by name) or `relations`
-    /// (the primitives, and points beside them named by another: "the side of the red
-    /// block away from the blue ball").
+    /// balls, squares, plates, targets in the benchmark's colours) or `benchmark`
+    /// (those, and cubes, jars, buttons, pegs and the grocery items by name).
     #[arg(long, value_name = "OBJECTS", value_parser = parse_grounding_objects,
           default_value = default_grounding_objects())]
     grounding_objects: GroundingObjects,
