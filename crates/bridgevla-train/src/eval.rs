@@ -7,6 +7,7 @@ use crate::record::{EpisodeId, EpisodeLog, Recorder, StepSeen};
 use crate::{Result, TrainError};
 use bridgevla_geom::{PointCloud, World, WorldPoint, Zoom, limits};
 use bridgevla_policy::{Policy, Prediction, RobotState};
+use bridgevla_sim::demos::GenSettings;
 use bridgevla_sim::env::MAX_ACTIONS;
 use bridgevla_sim::perturb::Perturbation;
 use bridgevla_sim::{Action, Env, Task};
@@ -239,6 +240,14 @@ impl Scenes {
         };
         (index % task.variations(), sim_seed)
     }
+
+    /// The `gen --seed` whose demos' scenes these are; `None` for held-out scenes.
+    pub fn demo_seed(self) -> Option<u64> {
+        match self {
+            Scenes::HeldOut => None,
+            Scenes::Demos { gen_seed } => Some(gen_seed),
+        }
+    }
 }
 
 /// A model's first prediction of an episode, with what a picture of it names.
@@ -272,6 +281,18 @@ impl Protocol {
             perturbation: Perturbation::None,
             recorder: None,
             scenes: Scenes::HeldOut,
+        }
+    }
+
+    /// The same episodes set in the scenes of the demos `gen` recorded with `demos`
+    /// (their seed, and the perturbations they were recorded under).
+    pub fn in_scenes_of(self, demos: &GenSettings) -> Self {
+        Self {
+            scenes: Scenes::Demos {
+                gen_seed: demos.seed,
+            },
+            perturbation: demos.perturbation.clone(),
+            ..self
         }
     }
 }
@@ -481,10 +502,7 @@ pub fn evaluate(
         tasks: tasks_out,
         mean,
         view_fusion,
-        demo_scenes: match protocol.scenes {
-            Scenes::HeldOut => None,
-            Scenes::Demos { gen_seed } => Some(gen_seed),
-        },
+        demo_scenes: protocol.scenes.demo_seed(),
         episodes: records,
     })
 }
@@ -535,7 +553,7 @@ mod tests {
     #[test]
     fn demo_scenes_are_the_scenes_gen_recorded_and_held_out_ones_are_not() {
         use bridgevla_data::episode::{Episode, LazyEpisode};
-        use bridgevla_sim::demos::{GenSettings, generate_episode};
+        use bridgevla_sim::demos::generate_episode;
         let task = bridgevla_sim::tasks::by_name("push_buttons").expect("a task");
         let tmp = tempfile::tempdir().expect("a temporary folder");
         let settings = GenSettings {
@@ -558,8 +576,8 @@ mod tests {
             assert_eq!(held_out.0, demo.variation, "the variations cycle alike");
             assert_ne!(held_out.1, demo.seed, "episode {index}");
         }
-        let mut protocol = Protocol::new(episodes, seeds, 16);
-        protocol.scenes = demos;
+        let protocol = Protocol::new(episodes, seeds, 16).in_scenes_of(&settings);
+        assert_eq!(protocol.scenes, demos);
         let report = evaluate(&Agent::Expert, &[task], &protocol, None, &|| {}).expect("it runs");
         assert_eq!(report.demo_scenes, Some(7));
         assert!(report.episodes.iter().all(|r| r.success));

@@ -3,11 +3,13 @@
 
 use crate::device::{DeviceArgs, DtypeArgs};
 use crate::sim_cmds::parse_tasks;
-use crate::train_cmds::{bar, load_policy, parse_keyframe_sampling, run_evaluation, run_training};
+use crate::train_cmds::{
+    bar, evaluate_with_bar, load_policy, parse_keyframe_sampling, run_evaluation, run_training,
+};
 use anyhow::{Context, Result, bail};
 use bridgevla_sim::{demos, task_by_name};
 use bridgevla_train::config::KeyframeSampling;
-use bridgevla_train::eval::{Agent, EvalReport, Protocol, Scenes, evaluate};
+use bridgevla_train::eval::{Agent, EvalReport, Protocol};
 use bridgevla_train::recipe::{Layout, Recipe, Stage1, recipe, recipes};
 use bridgevla_train::train::{TrainConfig, checkpoint_dir};
 use candle_core::Device;
@@ -165,8 +167,14 @@ pub fn run_steps(
     Ok(report)
 }
 
-/// The `gen --seed` of a recipe's demos.
-const DEMO_SEED: u64 = 0;
+/// How a recipe records its demos: `gen --seed 0`, 128-pixel cameras, unperturbed.
+fn demo_settings() -> demos::GenSettings {
+    demos::GenSettings {
+        seed: 0,
+        image_size: 128,
+        perturbation: Default::default(),
+    }
+}
 
 /// The policy in the scenes of its own demos, one episode each, into
 /// `eval_demo_scenes.json`: beside the held-out result, how much of it was learnt for
@@ -177,14 +185,8 @@ fn evaluate_in_demo_scenes(
     demos: usize,
     layout: &Layout,
 ) -> Result<EvalReport> {
-    let mut protocol = Protocol::new(demos, 1, 128);
-    protocol.scenes = Scenes::Demos {
-        gen_seed: DEMO_SEED,
-    };
-    let pb = bar("{spinner} the same in its demos' scenes [{bar:30}] {pos}/{len} episodes")?;
-    pb.set_length((tasks.len() * demos) as u64);
-    let fit = evaluate(agent, tasks, &protocol, None, &|| pb.inc(1))?;
-    pb.finish_and_clear();
+    let protocol = Protocol::new(demos, 1, 128).in_scenes_of(&demo_settings());
+    let fit = evaluate_with_bar(agent, tasks, &protocol, None)?;
     crate::write_json(&layout.eval_demo_scenes, &fit)?;
     println!(
         "in the scenes of its own demos: {:.1} % -> {}",
@@ -194,16 +196,11 @@ fn evaluate_in_demo_scenes(
     Ok(fit)
 }
 
-/// The first `demos` of `gen --seed 0` per task, 128-pixel cameras (kept if recorded).
+/// The first `demos` per task, recorded as [`demo_settings`] says (kept if recorded).
 fn record_demos(tasks: &[&'static bridgevla_sim::Task], demos: usize, dir: &Path) -> Result<()> {
     let pb = bar("{spinner} recording demos [{bar:30}] {pos}/{len} ETA {eta}")?;
     pb.set_length((tasks.len() * demos) as u64);
-    let settings = demos::GenSettings {
-        seed: DEMO_SEED,
-        image_size: 128,
-        perturbation: Default::default(),
-    };
-    let report = demos::generate(tasks, demos, &settings, dir, &|_, _| pb.inc(1))?;
+    let report = demos::generate(tasks, demos, &demo_settings(), dir, &|_, _| pb.inc(1))?;
     pb.finish_and_clear();
     for (name, t) in &report.tasks {
         println!("  {name}: {}/{} demos", t.expert_success, t.episodes);
@@ -384,7 +381,10 @@ mod tests {
         let layout = Layout::new(dir.path());
         let tasks = [task_by_name("push_buttons").unwrap()];
         let fit = evaluate_in_demo_scenes(&Agent::Expert, &tasks, 2, &layout).unwrap();
-        assert_eq!((fit.demo_scenes, fit.mean), (Some(DEMO_SEED), 1.0));
+        assert_eq!(
+            (fit.demo_scenes, fit.mean),
+            (Some(demo_settings().seed), 1.0)
+        );
         let text = std::fs::read_to_string(&layout.eval_demo_scenes).unwrap();
         assert!(text.contains("\"demo_scenes\": 0"), "{text}");
         let held_out = EvalReport {

@@ -8,7 +8,7 @@ use bridgevla_sim::demos::GenSettings;
 use bridgevla_sim::grounding::GroundingObjects;
 use bridgevla_train::Policy;
 use bridgevla_train::config::KeyframeSampling;
-use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, Scenes, evaluate};
+use bridgevla_train::eval::{Agent, Departure, EvalReport, Protocol, evaluate};
 use bridgevla_train::samples::Dataset;
 use bridgevla_train::train::{GROUNDING_CAMERA_SIZE, resolve_checkpoint};
 use bridgevla_train::train::{
@@ -439,9 +439,8 @@ pub struct EvalArgs {
     /// refuses another).
     #[arg(long)]
     image_size: Option<usize>,
-    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean", "view_fusion"}`
-    /// (and `"demo_scenes": <gen seed>` with --demo-scenes)
-    /// (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
+    /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean", "view_fusion"}`,
+    /// and `"demo_scenes": <gen seed>` with --demo-scenes (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
     /// and a heat-table PNG beside it).
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
@@ -554,6 +553,21 @@ fn episodes_path(json: &Path) -> PathBuf {
     json.with_file_name(format!("{stem}_episodes.jsonl"))
 }
 
+/// [`evaluate`] under a progress bar of its episodes.
+pub(crate) fn evaluate_with_bar(
+    agent: &Agent,
+    tasks: &[&'static bridgevla_sim::Task],
+    protocol: &Protocol,
+    pictures: Option<&Path>,
+) -> Result<EvalReport> {
+    let total = (tasks.len() * protocol.episodes * protocol.seeds) as u64;
+    let pb = bar("{spinner} evaluating [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
+    pb.set_length(total);
+    let report = evaluate(agent, tasks, protocol, pictures, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    Ok(report)
+}
+
 pub(crate) fn run_evaluation(
     agent: &Agent,
     tasks: &[&'static bridgevla_sim::Task],
@@ -564,11 +578,7 @@ pub(crate) fn run_evaluation(
     if let Some(dir) = &pictures {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let total = (tasks.len() * protocol.episodes * protocol.seeds) as u64;
-    let pb = bar("{spinner} evaluating [{bar:30}] {pos}/{len} episodes ETA {eta}")?;
-    pb.set_length(total);
-    let report = evaluate(agent, tasks, protocol, pictures.as_deref(), &|| pb.inc(1))?;
-    pb.finish_and_clear();
+    let report = evaluate_with_bar(agent, tasks, protocol, pictures.as_deref())?;
     print_report(&report);
     if let Some(path) = json {
         crate::write_json(path, &report)?;
@@ -645,10 +655,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     if let Some(dir) = &args.demo_scenes {
         let recorded = GenSettings::read(dir)
             .with_context(|| format!("--demo-scenes {}: not a demo folder", dir.display()))?;
-        protocol.scenes = Scenes::Demos {
-            gen_seed: recorded.seed,
-        };
-        protocol.perturbation = recorded.perturbation;
+        protocol = protocol.in_scenes_of(&recorded);
     }
     let outcome = run_suite_or_tasks(args, &agent, &tasks, &protocol);
     if let (Some(dir), Ok(())) = (&args.record, &outcome) {
