@@ -181,11 +181,25 @@ impl BridgeVla {
         dtype: DType,
     ) -> Result<(Self, LoadedParams)> {
         let config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
+        Self::from_dir_under(dir, &config, device, train, seed, dtype)
+    }
+
+    /// [`BridgeVla::from_dir_as`] under `config` instead of the folder's own
+    /// `config.json`: the same architecture (the weights' shapes are checked), other
+    /// settings, such as which parts train (`train --freeze-vision`).
+    pub fn from_dir_under(
+        dir: &Path,
+        config: &PaliGemmaConfig,
+        device: &Device,
+        train: bool,
+        seed: u64,
+        dtype: DType,
+    ) -> Result<(Self, LoadedParams)> {
         let mut w = Weights::from_dir(dir, device)?.with_backbone_dtype(dtype);
         if train {
-            w = w.with_trainable(Self::trainable(&config));
+            w = w.with_trainable(Self::trainable(config));
         }
-        let model = Self::load(&mut w, &config, seed)?;
+        let model = Self::load(&mut w, config, seed)?;
         Ok((model, w.finish()?))
     }
 

@@ -115,6 +115,9 @@ pub struct TrainConfig {
     /// Whether prompts carry the step ([`bridgevla_model::BridgeVlaConfig::step_prompt`]);
     /// `None` keeps the preset's (or the `init` checkpoint's) choice.
     pub step_prompt: Option<bool>,
+    /// Whether the vision tower stays as `init` gives it (the paper freezes its
+    /// pre-trained SigLIP in both stages); `None` keeps the `init` checkpoint's choice.
+    pub freeze_vision: Option<bool>,
     /// How stage 2 draws a task's demo samples.
     pub keyframe_sampling: KeyframeSampling,
     /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
@@ -165,6 +168,7 @@ impl Default for TrainConfig {
             grounding_every: None,
             gripper_state_prompt: None,
             step_prompt: None,
+            freeze_vision: None,
             keyframe_sampling: KeyframeSampling::Chains,
             augment_yaw_deg: RigidAugmentation::default().max_yaw_deg,
             ema_decay: None,
@@ -235,6 +239,12 @@ impl TrainConfig {
         }
         if self.tasks.is_empty() && self.stage == Stage::Actions {
             return bad("no tasks to train on".into());
+        }
+        if self.freeze_vision == Some(true) && self.init.is_none() {
+            return bad(
+                "--freeze-vision true needs --init: a vision tower frozen at random weights sees nothing"
+                    .into(),
+            );
         }
         if self.grounding_every.is_some_and(|k| k < 2) {
             return bad(
@@ -322,6 +332,7 @@ impl TrainConfig {
             grounding_every,
             gripper_state_prompt,
             step_prompt,
+            freeze_vision,
             keyframe_sampling,
             augment_yaw_deg,
             ema_decay,
@@ -354,6 +365,7 @@ impl TrainConfig {
                 &s.gripper_state_prompt,
             ),
             differs("--step-prompt", step_prompt, &s.step_prompt),
+            differs("--freeze-vision", freeze_vision, &s.freeze_vision),
             differs(
                 "--keyframe-sampling",
                 keyframe_sampling,
@@ -509,6 +521,18 @@ mod tests {
         }
     }
 
+    #[test]
+    fn a_frozen_vision_tower_needs_weights_to_start_from() {
+        let mut cfg = started();
+        cfg.freeze_vision = Some(true);
+        assert_refused(&cfg, "--freeze-vision", "--init");
+        cfg.init = Some("/stage1".into());
+        assert!(cfg.check().is_ok());
+        cfg.init = None;
+        cfg.freeze_vision = Some(false);
+        assert!(cfg.check().is_ok());
+    }
+
     /// `cfg.check()` refuses `cfg` with an error naming `flag` and the value `bad`.
     fn assert_refused(cfg: &TrainConfig, flag: &str, bad: impl std::fmt::Display) {
         let err = cfg.check().unwrap_err().to_string();
@@ -528,8 +552,9 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 15] = [
+        let changes: [(&str, Change); 16] = [
             ("--ema", |c| c.ema_decay = Some(0.999)),
+            ("--freeze-vision", |c| c.freeze_vision = Some(true)),
             ("--keyframe-sampling", |c| {
                 c.keyframe_sampling = KeyframeSampling::Keyframes
             }),

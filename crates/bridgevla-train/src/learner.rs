@@ -12,7 +12,7 @@ use bridgevla_geom::WithPath;
 use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
 use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::weights::LoadedParams;
-use bridgevla_model::{BridgeVla, PromptTokenizer, Translation, preset};
+use bridgevla_model::{BridgeVla, PaliGemmaConfig, PromptTokenizer, Translation, preset};
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
@@ -55,7 +55,12 @@ impl Learner {
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
-    let (model, params) = BridgeVla::from_dir_as(&dir, device, true, cfg.seed, cfg.dtype.dtype())?;
+    let mut config = PaliGemmaConfig::from_file(&dir.join("config.json"))?;
+    if let Some(on) = cfg.freeze_vision {
+        config.bridgevla.freeze_vision = on;
+    }
+    let (model, params) =
+        BridgeVla::from_dir_under(&dir, &config, device, true, cfg.seed, cfg.dtype.dtype())?;
     // The run records its preset: it must be what the weights are.
     if let Some(diff) = preset::preset(&cfg.preset)?.architecture_differs(model.config()) {
         return Err(TrainError::Invalid(format!(

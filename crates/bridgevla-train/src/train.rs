@@ -531,6 +531,43 @@ mod tests {
     }
 
     #[test]
+    fn a_frozen_vision_tower_leaves_the_trained_set_and_stays_frozen_on_resume() {
+        let device = Device::Cpu;
+        let stage1_tmp = tempfile::tempdir().unwrap();
+        let stage1 = stage1_tmp.path().to_path_buf();
+        save_checkpoint(&stage1, &Learner::new(&tiny(), &device).unwrap()).unwrap();
+        let vision = |l: &Learner| {
+            let names = l.params.trainable.iter().map(|(n, _)| n.as_str());
+            names.filter(|n| n.starts_with("vision_tower.")).count()
+        };
+        let open = |freeze| {
+            let cfg = TrainConfig {
+                init: Some(stage1.clone()),
+                freeze_vision: freeze,
+                ..tiny()
+            };
+            fresh(&cfg, &device).unwrap()
+        };
+        let trained = open(None);
+        assert!(vision(&trained) > 0, "stage 1's choice: the tower trains");
+        let frozen = open(Some(true));
+        assert_eq!(vision(&frozen), 0);
+        assert!(frozen.params.trainable.len() < trained.params.trainable.len());
+        assert!(frozen.model.config().bridgevla.freeze_vision);
+        // The checkpoint records it, so a resumed run keeps the tower frozen.
+        let run_tmp = tempfile::tempdir().unwrap();
+        let run = run_tmp.path().to_path_buf();
+        save_checkpoint(&run, &frozen).unwrap();
+        let cfg = TrainConfig {
+            init: Some(stage1.clone()),
+            freeze_vision: Some(true),
+            ..tiny()
+        };
+        let resumed = open_learner(&run, &cfg, true, &device).unwrap();
+        assert_eq!(vision(&resumed), 0);
+    }
+
+    #[test]
     fn init_from_weights_of_another_preset_is_refused() {
         let device = Device::Cpu;
         let stage1_tmp = tempfile::tempdir().unwrap();

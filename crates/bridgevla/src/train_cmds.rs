@@ -147,6 +147,11 @@ pub struct TrainArgs {
     /// observation.
     #[arg(long, value_name = "BOOL")]
     step_prompt: Option<bool>,
+    /// Keep the `--init` checkpoint's vision tower as it is, `true` or `false` (default:
+    /// that checkpoint's choice), as the paper keeps its pre-trained SigLIP: the demos
+    /// then cannot bend what stage 1 taught it to see, and a step costs less.
+    #[arg(long, value_name = "BOOL", requires = "init")]
+    freeze_vision: Option<bool>,
     /// How a step draws a task's demo samples: `chains` (the reference's overlapping
     /// chains, where an episode's first action is the rarest) or `keyframes` (each
     /// keyframe of each episode alike).
@@ -170,7 +175,7 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
-        "augment_yaw", "ema",
+        "freeze_vision", "augment_yaw", "ema",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -353,6 +358,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.grounding_every = args.grounding_every;
     cfg.gripper_state_prompt = args.gripper_state_prompt;
     cfg.step_prompt = args.step_prompt;
+    cfg.freeze_vision = args.freeze_vision;
     cfg.keyframe_sampling = args.keyframe_sampling;
     cfg.augment_yaw_deg = args.augment_yaw;
     cfg.ema_decay = args.ema;
