@@ -69,6 +69,10 @@ pub struct EvalReport {
     /// absent for held-out scenes.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub demo_scenes: Option<u64>,
+    /// Per task, success in the variations the policy's demos show and in the others
+    /// ([`crate::variations`]); absent when the policy's run is not known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub variations: Option<BTreeMap<String, crate::variations::VariationSplit>>,
     /// Every episode, in task, seed, episode order (`eval --json F` writes them to
     /// `F_episodes.jsonl`).
     #[serde(skip)]
@@ -503,6 +507,7 @@ pub fn evaluate(
         mean,
         view_fusion,
         demo_scenes: protocol.scenes.demo_seed(),
+        variations: None,
         episodes: records,
     })
 }

@@ -13,6 +13,7 @@
 //! - [`policy`]: coarse-to-fine inference, observation -> action.
 //! - [`eval`]: the evaluation protocol against `bridgevla-sim`.
 //! - [`validate`]: per-keyframe errors on held-out demos, without the simulator.
+//! - [`variations`]: success in the variations a run's demos show against the others.
 //! - [`suite`]: the generalisation suites (COLOSSEUM's factors, GemBench's levels).
 //! - [`recipe`]: the measured recipes as named, versioned presets.
 //! - [`record`]: what an episode's recorder (`eval --record`) is told.
@@ -33,6 +34,7 @@ pub mod samples;
 pub mod suite;
 pub mod train;
 pub mod validate;
+pub mod variations;
 
 pub use bridgevla_policy::{Policy, Prediction};
 pub use error::TrainError;

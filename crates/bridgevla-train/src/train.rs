@@ -200,7 +200,7 @@ fn open_learner(run: &Path, cfg: &TrainConfig, resume: bool, device: &Device) ->
 
 /// The config of the run in `run`, when its `config.json` is a run's (a model folder's
 /// `config.json` is not: it has no `save_every`).
-fn stored_config(run: &Path) -> Result<Option<TrainConfig>> {
+pub(crate) fn stored_config(run: &Path) -> Result<Option<TrainConfig>> {
     let path = run.join("config.json");
     if !path.is_file() {
         return Ok(None);

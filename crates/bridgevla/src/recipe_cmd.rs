@@ -161,7 +161,13 @@ pub fn run_steps(
     let policy = load_policy(&checkpoint_dir(&layout.finetune), device, precision.dtype())?;
     let agent = Agent::Model(&policy);
     let protocol = Protocol::new(plan.episodes, plan.seeds, 128);
-    let report = run_evaluation(&agent, &tasks, &protocol, Some(&layout.eval))?;
+    let report = run_evaluation(
+        &agent,
+        &tasks,
+        &protocol,
+        Some(&layout.eval),
+        Some(&layout.finetune),
+    )?;
     let fit = evaluate_in_demo_scenes(&agent, &tasks, recipe.demos, &layout)?;
     write_summary(recipe, seed, &out, &report, &fit)?;
     Ok(report)

@@ -15,6 +15,9 @@ use bridgevla_train::train::{
     Progress, StepMetrics, SuccessPoint, TrainConfig, checkpoint_dir, train,
 };
 use bridgevla_train::validate::{grounding_accuracy, validate};
+use bridgevla_train::variations::{
+    Tally, TrainedVariations, VariationSplit, split_by_variation, trained_variations,
+};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::BTreeMap;
@@ -512,7 +515,32 @@ fn print_report(report: &EvalReport) {
             "(in the scenes of `gen --seed {seed}`'s demos: the training scenes, not held out)"
         );
     }
+    if let Some(split) = &report.variations {
+        print_variations(split);
+    }
     print_departures(report);
+}
+
+/// Success in the variations the demos show against the others, where there are others.
+fn print_variations(split: &BTreeMap<String, VariationSplit>) {
+    let all = bridgevla_train::variations::total(split);
+    if all.unseen.episodes == 0 {
+        println!("(every episode is in a variation the demos show)");
+        return;
+    }
+    let rate = |t: Tally| format!("{:.1} % of {}", 100.0 * t.rate(), t.episodes);
+    println!(
+        "in the variations the demos show: {}; in the others: {}",
+        rate(all.seen),
+        rate(all.unseen)
+    );
+    for (task, s) in split.iter().filter(|(_, s)| s.unseen.episodes > 0) {
+        println!(
+            "  {task:<28} shown {}, others {}",
+            rate(s.seen),
+            rate(s.unseen)
+        );
+    }
 }
 
 /// Per task, the failed episodes counted by the step at which they first left the
@@ -574,17 +602,22 @@ pub(crate) fn evaluate_with_bar(
     Ok(report)
 }
 
+/// Evaluates, prints the report and writes it to `json`; `run` (the agent's training
+/// run, if known) splits the result by the variations its demos show.
 pub(crate) fn run_evaluation(
     agent: &Agent,
     tasks: &[&'static bridgevla_sim::Task],
     protocol: &Protocol,
     json: Option<&Path>,
+    run: Option<&Path>,
 ) -> Result<EvalReport> {
     let pictures = json.and_then(Path::parent).map(|p| p.join("eval_pictures"));
     if let Some(dir) = &pictures {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let report = evaluate_with_bar(agent, tasks, protocol, pictures.as_deref())?;
+    let trained = run.and_then(demo_variations);
+    let mut report = evaluate_with_bar(agent, tasks, protocol, pictures.as_deref())?;
+    report.variations = trained.map(|t| split_by_variation(&report.episodes, &t));
     print_report(&report);
     if let Some(path) = json {
         crate::write_json(path, &report)?;
@@ -600,6 +633,21 @@ pub(crate) fn run_evaluation(
         }
     }
     Ok(report)
+}
+
+/// The variations of the demos `run` trained on, or `None` (said why) when they cannot
+/// be read: the result is still worth having without the split.
+fn demo_variations(run: &Path) -> Option<TrainedVariations> {
+    match trained_variations(run) {
+        Ok(found) => found,
+        Err(e) => {
+            eprintln!(
+                "note: cannot tell which variations the demos of {} show ({e}); no split by them",
+                run.display()
+            );
+            None
+        }
+    }
 }
 
 /// Loads the policy of a run folder (its checkpoint/) or of a checkpoint folder.
@@ -695,7 +743,13 @@ fn run_suite_or_tasks(
             args.json.as_deref(),
         );
     }
-    run_evaluation(agent, tasks, protocol, args.json.as_deref())?;
+    run_evaluation(
+        agent,
+        tasks,
+        protocol,
+        args.json.as_deref(),
+        args.checkpoint.as_deref(),
+    )?;
     Ok(())
 }
 

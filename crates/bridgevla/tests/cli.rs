@@ -526,7 +526,13 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
     };
     let err = eval(Some("64")).fails();
     assert!(err.contains("trained on 32-pixel cameras"), "{err}");
-    eval(None).succeeds();
+    let out = eval(None).succeeds();
+    // A run folder knows its demos: the result is split by the variations they show.
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("variation the demos show") || text.contains("the demos show:"),
+        "{text}"
+    );
 
     // A picture with an unsupported extension fails before the file is touched.
     let episode = data.join("push_buttons/all_variations/episodes/episode0");
