@@ -449,7 +449,8 @@ pub struct EvalArgs {
     #[arg(long)]
     image_size: Option<usize>,
     /// Write the results as JSON: `{"tasks": {"<task>": {"success_mean", "success_std", "episodes"}}, "mean", "view_fusion"}`,
-    /// and `"demo_scenes": <gen seed>` with --demo-scenes (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
+    /// `"demo_scenes": <gen seed>` with --demo-scenes, and for a run folder `"variations": {"<task>": {"seen", "unseen"}}`,
+    /// the episodes in the variations its demos show and in the others (with --suite: `{"suite", "rows": {"<task>": {"<setting>": {...}}}, "mean", "ratio"}`
     /// and a heat-table PNG beside it).
     #[arg(long, value_name = "FILE.json")]
     json: Option<PathBuf>,
