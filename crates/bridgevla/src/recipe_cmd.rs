@@ -250,6 +250,19 @@ fn write_summary(
             .unwrap_or_default(),
         recipe.demos
     );
+    if let Some(split) = &report.variations {
+        let all = bridgevla_train::variations::total(split);
+        if all.unseen.episodes > 0 {
+            md += &format!(
+                "\nIn the variations its demos show: {:.1} % of {} episodes; in the others: \
+                 {:.1} % of {} (`eval.json`'s `variations`, per task).\n",
+                100.0 * all.seen.rate(),
+                all.seen.episodes,
+                100.0 * all.unseen.rate(),
+                all.unseen.episodes
+            );
+        }
+    }
     let curve = Layout::new(out).finetune.join("success.png");
     if curve.is_file() {
         std::fs::copy(&curve, out.join("success.png"))
@@ -346,7 +359,9 @@ pub fn run_quickstart(args: &QuickstartArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bridgevla_train::variations::{Tally, VariationSplit};
     use clap::Parser;
+    use std::collections::BTreeMap;
 
     #[derive(Parser)]
     struct Quickstart {
@@ -393,8 +408,17 @@ mod tests {
         );
         let text = std::fs::read_to_string(&layout.eval_demo_scenes).unwrap();
         assert!(text.contains("\"demo_scenes\": 0"), "{text}");
+        let tally = |episodes, successes| Tally {
+            episodes,
+            successes,
+        };
+        let split = VariationSplit {
+            seen: tally(3, 3),
+            unseen: tally(4, 1),
+        };
         let held_out = EvalReport {
             mean: 0.25,
+            variations: Some(BTreeMap::from([("push_buttons".to_string(), split)])),
             ..fit.clone()
         };
         let quickstart = recipe("quickstart").unwrap();
@@ -402,6 +426,10 @@ mod tests {
         let summary = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
         assert!(
             summary.contains("| **mean** | **25.0 %** | | 100.0 % |"),
+            "{summary}"
+        );
+        assert!(
+            summary.contains("show: 100.0 % of 3 episodes; in the others: 25.0 % of 4"),
             "{summary}"
         );
         assert!(
