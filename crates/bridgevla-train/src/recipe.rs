@@ -60,8 +60,6 @@ pub struct Finetune {
     /// How a step draws its demo samples (absent: the reference's chains).
     #[serde(default)]
     pub keyframe_sampling: KeyframeSampling,
-    /// Whether stage 1's vision tower stays as it is (absent: it trains on).
-    pub freeze_vision: Option<bool>,
 }
 
 /// The final evaluation: episodes per task and seed, and seeds.
@@ -153,7 +151,6 @@ impl Recipe {
         cfg.grounding_objects = stage1.objects;
         cfg.init = Some(layout.stage1);
         cfg.grounding_every = self.finetune.grounding_every;
-        cfg.freeze_vision = self.finetune.freeze_vision;
         (Some(grounding), cfg)
     }
 
@@ -168,9 +165,6 @@ impl Recipe {
         }
         if self.finetune.steps == 0 || self.eval.episodes == 0 || self.eval.seeds == 0 {
             return bad("fine-tuning steps, evaluation episodes and seeds must be at least 1");
-        }
-        if self.finetune.freeze_vision == Some(true) && self.stage1.is_none() {
-            return bad("freeze_vision keeps stage 1's vision tower, and there is no stage 1");
         }
         Ok(())
     }
@@ -235,13 +229,5 @@ mod tests {
         scratch.stage1 = None;
         let (none, ft) = scratch.configs(Path::new("/r"), 0, Precision::F32);
         assert!(none.is_none() && ft.init.is_none() && ft.grounding_every.is_none());
-        scratch.finetune.freeze_vision = Some(true);
-        let err = scratch.check().unwrap_err().to_string();
-        assert!(err.contains("freeze_vision"), "{err}");
-        let mut frozen = six.clone();
-        frozen.finetune.freeze_vision = Some(true);
-        frozen.check().unwrap();
-        let (_, ft) = frozen.configs(Path::new("/r"), 0, Precision::F32);
-        assert_eq!(ft.freeze_vision, Some(true));
     }
 }
