@@ -152,7 +152,8 @@ pub struct TrainArgs {
     step_prompt: Option<bool>,
     /// Keep the `--init` checkpoint's vision tower as it is, `true` or `false` (default:
     /// that checkpoint's choice), as the paper keeps its pre-trained SigLIP: the demos
-    /// then cannot bend what stage 1 taught it to see, and a step costs less.
+    /// then cannot bend what stage 1 taught it to see (docs/results.md has what that did
+    /// to the small preset: better with 3 demos, worse with 10).
     #[arg(long, value_name = "BOOL", requires = "init")]
     freeze_vision: Option<bool>,
     /// How a step draws a task's demo samples: `chains` (the reference's overlapping
