@@ -558,6 +558,10 @@ mod tests {
         let run_tmp = tempfile::tempdir().unwrap();
         let run = run_tmp.path().to_path_buf();
         save_checkpoint(&run, &frozen).unwrap();
+        let saved =
+            bridgevla_model::PaliGemmaConfig::from_file(&checkpoint_dir(&run).join("config.json"))
+                .unwrap();
+        assert!(saved.bridgevla.freeze_vision);
         let cfg = TrainConfig {
             init: Some(stage1.clone()),
             freeze_vision: Some(true),

@@ -56,6 +56,13 @@ impl Tally {
     }
 }
 
+/// "71.7 % of 594": how `eval` and a recipe's summary word a tally.
+impl std::fmt::Display for Tally {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.1} % of {}", 100.0 * self.rate(), self.episodes)
+    }
+}
+
 /// A task's episodes in the variations its demos show and in the others.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct VariationSplit {

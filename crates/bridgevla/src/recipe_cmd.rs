@@ -254,12 +254,9 @@ fn write_summary(
         let all = bridgevla_train::variations::total(split);
         if all.unseen.episodes > 0 {
             md += &format!(
-                "\nIn the variations its demos show: {:.1} % of {} episodes; in the others: \
-                 {:.1} % of {} (`eval.json`'s `variations`, per task).\n",
-                100.0 * all.seen.rate(),
-                all.seen.episodes,
-                100.0 * all.unseen.rate(),
-                all.unseen.episodes
+                "\nIn the variations its demos show: {} episodes; in the others: {} \
+                 (`eval.json`'s `variations`, per task).\n",
+                all.seen, all.unseen
             );
         }
     }

@@ -16,7 +16,7 @@ use bridgevla_train::train::{
 };
 use bridgevla_train::validate::{grounding_accuracy, validate};
 use bridgevla_train::variations::{
-    Tally, TrainedVariations, VariationSplit, split_by_variation, trained_variations,
+    TrainedVariations, VariationSplit, split_by_variation, trained_variations,
 };
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -530,18 +530,12 @@ fn print_variations(split: &BTreeMap<String, VariationSplit>) {
         println!("(every episode is in a variation the demos show)");
         return;
     }
-    let rate = |t: Tally| format!("{:.1} % of {}", 100.0 * t.rate(), t.episodes);
     println!(
         "in the variations the demos show: {}; in the others: {}",
-        rate(all.seen),
-        rate(all.unseen)
+        all.seen, all.unseen
     );
     for (task, s) in split.iter().filter(|(_, s)| s.unseen.episodes > 0) {
-        println!(
-            "  {task:<28} shown {}, others {}",
-            rate(s.seen),
-            rate(s.unseen)
-        );
+        println!("  {task:<28} shown {}, others {}", s.seen, s.unseen);
     }
 }
 

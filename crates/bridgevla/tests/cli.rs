@@ -529,8 +529,9 @@ fn mistakes_fail_cleanly_and_destroy_nothing() {
     let out = eval(None).succeeds();
     // A run folder knows its demos: the result is split by the variations they show.
     let text = String::from_utf8_lossy(&out.stdout);
+    // Its one episode is of variation 0, which the demos show.
     assert!(
-        text.contains("variation the demos show") || text.contains("the demos show:"),
+        text.contains("(every episode is in a variation the demos show)"),
         "{text}"
     );
 
