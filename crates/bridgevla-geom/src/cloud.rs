@@ -90,6 +90,11 @@ impl<F: Frame> PointCloud<F> {
         &self.colors
     }
 
+    /// The colours, to repaint in place (the points stay as they are).
+    pub fn colors_mut(&mut self) -> &mut [[u8; 3]] {
+        &mut self.colors
+    }
+
     /// Errors on the first point with a NaN or infinite coordinate.
     pub fn check_finite(&self) -> Result<()> {
         match self.points.iter().position(|p| !p.is_finite()) {

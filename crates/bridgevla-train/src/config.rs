@@ -123,6 +123,9 @@ pub struct TrainConfig {
     /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
     /// samples ([`RigidAugmentation`]; the grounding steps keep the reference's).
     pub augment_yaw_deg: f32,
+    /// The share of stage 2's action samples whose named colours are permuted, in the
+    /// cloud and the instruction alike ([`crate::colour_swap`]); `None`: none.
+    pub colour_swap: Option<f64>,
     /// Keep a moving average of the weights with this decay per step ([`crate::ema`]),
     /// which checkpoints hold and evaluations use; `None`: the weights as trained.
     pub ema_decay: Option<f64>,
@@ -171,6 +174,7 @@ impl Default for TrainConfig {
             freeze_vision: None,
             keyframe_sampling: KeyframeSampling::Chains,
             augment_yaw_deg: RigidAugmentation::default().max_yaw_deg,
+            colour_swap: None,
             ema_decay: None,
             grounding_data: None,
             grounding_mix: None,
@@ -285,6 +289,11 @@ impl TrainConfig {
                 self.augment_yaw_deg
             ));
         }
+        if let Some(share) = self.colour_swap.filter(|p| !(*p > 0.0 && *p <= 1.0)) {
+            return bad(format!(
+                "--colour-swap must be above 0 and at most 1 (the share of samples repainted), got {share}"
+            ));
+        }
         if let Some(decay) = self.ema_decay.filter(|d| !(*d > 0.0 && *d < 1.0)) {
             return bad(format!(
                 "--ema must be between 0 and 1 (a decay per step, 0.999 say), got {decay}"
@@ -335,6 +344,7 @@ impl TrainConfig {
             freeze_vision,
             keyframe_sampling,
             augment_yaw_deg,
+            colour_swap,
             ema_decay,
             grounding_data,
             grounding_mix,
@@ -372,6 +382,7 @@ impl TrainConfig {
                 &s.keyframe_sampling,
             ),
             differs("--augment-yaw", augment_yaw_deg, &s.augment_yaw_deg),
+            differs("--colour-swap", colour_swap, &s.colour_swap),
             differs("--ema", ema_decay, &s.ema_decay),
             differs(
                 "--data (grounding records)",
@@ -522,6 +533,19 @@ mod tests {
     }
 
     #[test]
+    fn the_colour_swap_share_is_checked() {
+        let mut cfg = started();
+        for good in [0.5, 1.0] {
+            cfg.colour_swap = Some(good);
+            assert!(cfg.check().is_ok());
+        }
+        for bad in [0.0, 1.5, -0.5, f64::NAN] {
+            cfg.colour_swap = Some(bad);
+            assert_refused(&cfg, "--colour-swap", bad);
+        }
+    }
+
+    #[test]
     fn a_frozen_vision_tower_needs_weights_to_start_from() {
         let mut cfg = started();
         cfg.freeze_vision = Some(true);
@@ -552,8 +576,9 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 16] = [
+        let changes: [(&str, Change); 17] = [
             ("--ema", |c| c.ema_decay = Some(0.999)),
+            ("--colour-swap", |c| c.colour_swap = Some(0.5)),
             ("--freeze-vision", |c| c.freeze_vision = Some(true)),
             ("--keyframe-sampling", |c| {
                 c.keyframe_sampling = KeyframeSampling::Keyframes

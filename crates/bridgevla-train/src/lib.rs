@@ -18,6 +18,7 @@
 //! - [`recipe`]: the measured recipes as named, versioned presets.
 //! - [`record`]: what an episode's recorder (`eval --record`) is told.
 
+pub mod colour_swap;
 pub mod config;
 pub mod ema;
 mod error;

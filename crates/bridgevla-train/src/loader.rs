@@ -3,6 +3,7 @@
 //! `s`, so a resumed run sees exactly the data the uninterrupted run would have, whatever
 //! the number of workers.
 
+use crate::colour_swap::ColourSwap;
 use crate::config::{GROUNDING_CAMERA_SIZE, TrainConfig};
 use crate::inputs::{Batch, GroundingBatch, GroundingInputs, Inputs, Preparer};
 use crate::samples::Dataset;
@@ -17,6 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 use std::sync::mpsc::{Receiver, sync_channel};
 use std::thread::Scope;
+
+/// Salts the run seed for the colour swap's random stream.
+const COLOUR_SWAP_STREAM: u64 = 0xc010_0125;
 
 fn mix(seed: u64, step: usize, item: usize) -> u64 {
     let mut z = seed
@@ -39,7 +43,16 @@ fn make_item(
     let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, step, item));
     let task = rng.random_range(0..data.by_task.len());
     let pair = data.draw(task, cfg.keyframe_sampling, &mut rng);
-    let sample = data.sample_pair(pair, rng.random_range(0..16), &prep.bounds)?;
+    let mut sample = data.sample_pair(pair, rng.random_range(0..16), &prep.bounds)?;
+    if let Some(share) = cfg.colour_swap {
+        // Its own stream: the samples and their rigid transforms stay those of the same
+        // run without the swap.
+        let mut swap_rng =
+            ChaCha8Rng::seed_from_u64(mix(cfg.seed ^ COLOUR_SWAP_STREAM, step, item));
+        if swap_rng.random_bool(share) {
+            ColourSwap::benchmark().apply(&mut sample, &mut swap_rng);
+        }
+    }
     Inputs::training(prep, &sample, &cfg.augmentation(), rng.random())
 }
 

@@ -166,6 +166,12 @@ pub struct TrainArgs {
     /// reference's 45 by default; grounding steps always use 45).
     #[arg(long, value_name = "DEG", default_value_t = defaults().augment_yaw_deg)]
     augment_yaw: f32,
+    /// Repaint this share of the demo samples (0 to 1) under a random permutation of the
+    /// named colours, cloud and instruction alike ("push the red button" becomes "push
+    /// the blue button" with the buttons' colours swapped), so that a few demos also
+    /// teach the colour variations they never show. Default: none.
+    #[arg(long, value_name = "SHARE")]
+    colour_swap: Option<f64>,
     /// Evaluate and save a moving average of the weights, with this decay per step
     /// (0.999 say: about the last thousand steps); the optimiser's own weights are kept
     /// beside it for --resume. Default: the weights as trained.
@@ -179,7 +185,7 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
-        "freeze_vision", "augment_yaw", "ema",
+        "freeze_vision", "augment_yaw", "colour_swap", "ema",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -365,6 +371,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.freeze_vision = args.freeze_vision;
     cfg.keyframe_sampling = args.keyframe_sampling;
     cfg.augment_yaw_deg = args.augment_yaw;
+    cfg.colour_swap = args.colour_swap;
     cfg.ema_decay = args.ema;
     run_training(out, &cfg, false, &args.device.open()?)
 }
