@@ -6,6 +6,7 @@ use bridgevla_model::TranslationHead;
 use bridgevla_sim::demos::{GenSettings, generate};
 use bridgevla_sim::{Task, task_by_name};
 use bridgevla_train::Policy;
+use bridgevla_train::colour_swap::ColourSwap;
 use bridgevla_train::config::KeyframeSampling;
 use bridgevla_train::eval::{Agent, EvalReport, Protocol, evaluate};
 use bridgevla_train::optim::learning_rate;
@@ -103,6 +104,33 @@ fn keyframe_sampling_draws_each_action_alike(demos: &Dataset) {
     );
 }
 
+/// The colour swap finds the colours the demos' instructions name in their decoded
+/// clouds (32-pixel cameras), and the colours it renames them to are then on camera.
+fn the_colour_swap_repaints_the_demos(demos: &Dataset) {
+    let swap = ColourSwap::benchmark();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut repainted = 0;
+    for &pair in &demos.pairs {
+        let mut sample = demos.sample_pair(pair, 0, &Bounds::RLBENCH).unwrap();
+        let before = sample.clone();
+        if !swap.apply(&mut sample, &mut rng) {
+            continue;
+        }
+        repainted += 1;
+        assert_eq!(sample.cloud.points(), before.cloud.points());
+        for k in swap.named_in(&sample.instruction) {
+            let shown = sample.cloud.colors().iter();
+            let on_camera = shown.filter(|&&c| swap.shade_of(c).is_some_and(|s| s.0 == k));
+            assert!(on_camera.count() > 0, "{:?}", sample.instruction);
+        }
+    }
+    assert!(
+        2 * repainted >= demos.pairs.len(),
+        "{repainted} of {} samples repainted",
+        demos.pairs.len()
+    );
+}
+
 #[test]
 fn train_checkpoint_resume_evaluate() {
     let data_tmp = tempfile::tempdir().unwrap();
@@ -125,6 +153,7 @@ fn train_checkpoint_resume_evaluate() {
     let chain: Vec<_> = demos.first_chain(0).into_iter().map(taken).collect();
     assert_eq!(chain, (0..chain.len()).map(Some).collect::<Vec<_>>());
     keyframe_sampling_draws_each_action_alike(&demos);
+    the_colour_swap_repaints_the_demos(&demos);
 
     let mut cfg = TrainConfig::new(data.clone(), tasks.map(String::from).to_vec(), "tiny");
     cfg.steps = 6;
