@@ -13,6 +13,7 @@
 //! a pale grey block would pass for white.
 
 use crate::samples::Sample;
+use bridgevla_geom::{Frame, PointCloud};
 use rand::Rng;
 use rand::seq::SliceRandom;
 use std::ops::RangeInclusive;
@@ -124,16 +125,21 @@ impl ColourSwap {
     /// instruction alike, when its instruction names a colour and its cloud shows
     /// every colour the instruction names; returns whether it did.
     pub fn apply(&self, sample: &mut Sample, rng: &mut impl Rng) -> bool {
-        let named = self.named_in(&sample.instruction);
+        self.repaint(&mut sample.cloud, &mut sample.instruction, rng)
+    }
+
+    /// [`ColourSwap::apply`] on a cloud and its instruction.
+    pub fn repaint<F: Frame>(
+        &self,
+        cloud: &mut PointCloud<F>,
+        instruction: &mut String,
+        rng: &mut impl Rng,
+    ) -> bool {
+        let named = self.named_in(instruction);
         if named.is_empty() {
             return false;
         }
-        let shades: Vec<_> = sample
-            .cloud
-            .colors()
-            .iter()
-            .map(|&c| self.shade_of(c))
-            .collect();
+        let shades: Vec<_> = cloud.colors().iter().map(|&c| self.shade_of(c)).collect();
         let mut counts = vec![0usize; self.names.len()];
         for &(k, _) in shades.iter().flatten() {
             counts[k] += 1;
@@ -143,12 +149,12 @@ impl ColourSwap {
         }
         let mut permutation: Vec<usize> = (0..self.names.len()).collect();
         permutation.shuffle(rng);
-        for (colour, shade) in sample.cloud.colors_mut().iter_mut().zip(&shades) {
+        for (colour, shade) in cloud.colors_mut().iter_mut().zip(&shades) {
             if let Some((k, gain)) = *shade {
                 *colour = self.paint(permutation[k], gain);
             }
         }
-        sample.instruction = self.rename(&sample.instruction, &permutation);
+        *instruction = self.rename(instruction, &permutation);
         true
     }
 }
@@ -157,7 +163,7 @@ impl ColourSwap {
 mod tests {
     use super::*;
     use crate::samples::Target;
-    use bridgevla_geom::{PointCloud, Pose};
+    use bridgevla_geom::Pose;
     use bridgevla_policy::RobotState;
     use bridgevla_sim::Env;
     use bridgevla_sim::scene::{collider_colour, collider_object_id};

@@ -3,6 +3,9 @@
 
 use anyhow::{Context, Result, bail};
 use bridgevla_geom::{Bounds, PointCloud, Renderer, Vec3, ViewImage, World, example, limits, ply};
+use bridgevla_train::colour_swap::ColourSwap;
+use rand_chacha::ChaCha8Rng;
+use rand_chacha::rand_core::SeedableRng;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
@@ -20,6 +23,10 @@ pub struct RenderArgs {
     /// Frame of the episode to render.
     #[arg(long, default_value_t = 0, requires = "episode")]
     frame: usize,
+    /// Repaint the episode's frame as `train --colour-swap` repaints a sample, under the
+    /// colour permutation drawn from this seed (its instruction, renamed, is printed).
+    #[arg(long, value_name = "SEED", requires = "episode")]
+    colour_swap: Option<u64>,
     /// Output folder (created if missing).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -32,6 +39,20 @@ pub struct RenderArgs {
     /// Splat radius in cube units (0 draws bare points; at most 12 pixels of the view).
     #[arg(long, default_value_t = Renderer::SPLAT_RADIUS)]
     splat_radius: f32,
+}
+
+/// Repaints `cloud` as training's colour swap of `seed` would, and says what became of
+/// `instruction`.
+fn colour_swap(cloud: &mut PointCloud<World>, instruction: String, seed: u64) {
+    let mut renamed = instruction.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    if ColourSwap::benchmark().repaint(cloud, &mut renamed, &mut rng) {
+        println!("colour swap {seed}: {instruction:?} -> {renamed:?}");
+    } else {
+        println!(
+            "colour swap {seed}: nothing repainted ({instruction:?} names no colour the cloud shows as the benchmark renders it)"
+        );
+    }
 }
 
 fn parse_bounds(text: &str) -> Result<Bounds, String> {
@@ -74,6 +95,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         );
     }
     let bounds = args.bounds.unwrap_or(Bounds::RLBENCH);
+    let mut instruction = None;
     let (mut cloud, source): (PointCloud<World>, String) = match &args.ply {
         Some(path) => {
             let cloud = ply::read_ply(path)?;
@@ -88,6 +110,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
                 // Uncropped: the crop below reports what the workspace drops.
                 let cloud = episode.fused_cloud(args.frame)?;
                 let name = format!("{} frame {} ({})", dir.display(), args.frame, episode.task);
+                instruction = episode.instructions.first().cloned();
                 (cloud, name)
             }
             None => (
@@ -106,6 +129,9 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     );
     if cloud.is_empty() {
         eprintln!("warning: no point lies inside the workspace; the views will be empty");
+    }
+    if let Some(seed) = args.colour_swap {
+        colour_swap(&mut cloud, instruction.unwrap_or_default(), seed);
     }
     let renderer = Renderer::new(args.size as usize).with_splat_radius(args.splat_radius);
     let views = renderer.render(&cloud.to_cube(&bounds));

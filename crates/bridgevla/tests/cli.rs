@@ -272,7 +272,8 @@ fn render_an_episode_frame() {
             rgb: RgbImage {
                 width: w,
                 height: h,
-                data: vec![[200, 50, 50]; w * h],
+                // The benchmark's red (217, 26, 26) lit at 80 %.
+                data: vec![[174, 21, 21]; w * h],
             },
             depth: DepthImage {
                 width: w,
@@ -303,6 +304,21 @@ fn render_an_episode_frame() {
         .succeeds();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("192 points"), "{stdout}");
+    let plain = std::fs::read(root.join("views/top.png")).unwrap();
+    // Repainted as training's colour swap would: instruction and views alike.
+    let out = bridgevla()
+        .args(["render", "--size", "32", "--colour-swap", "1", "--episode"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(root.join("views"))
+        .succeeds();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains(r#"colour swap 1: "reach the red target" -> "reach the "#)
+            && !stdout.contains(r#"-> "reach the red target""#),
+        "{stdout}"
+    );
+    assert_ne!(std::fs::read(root.join("views/top.png")).unwrap(), plain);
     let err = bridgevla()
         .args(["render", "--frame", "3", "--episode"])
         .arg(dir)
