@@ -203,6 +203,52 @@ impl Loader {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bridgevla_model::PromptTokenizer;
+    use bridgevla_model::preset::preset;
+    use bridgevla_model::tokenizer::instruction_tokenizer;
+    use bridgevla_sim::demos::{GenSettings, generate_episode};
+    use bridgevla_sim::task_by_name;
+    use candle_core::Device;
+
+    /// With the colour swap a step's items are the same samples under the same rigid
+    /// transforms as without it; only some colours and the colour words differ.
+    #[test]
+    fn the_colour_swap_changes_colours_and_words_alone() {
+        let tmp = tempfile::tempdir().unwrap();
+        let settings = GenSettings {
+            seed: 0,
+            image_size: 32,
+            perturbation: Default::default(),
+        };
+        let task = task_by_name("stack_blocks").unwrap();
+        generate_episode(task, 0, &settings, tmp.path()).unwrap();
+        let tasks = vec![task.name().to_string()];
+        let data = Dataset::open(tmp.path(), &tasks, None).unwrap();
+        let config = preset("tiny").unwrap();
+        let tokenizer = PromptTokenizer::new(instruction_tokenizer().unwrap(), &config);
+        let prep = Preparer::new(&config, tokenizer, &Device::Cpu).unwrap();
+        let plain = TrainConfig::new(tmp.path().into(), tasks, "tiny");
+        let swapped = TrainConfig {
+            colour_swap: Some(1.0),
+            ..plain.clone()
+        };
+        let mut renamed = 0;
+        for item in 0..6 {
+            let a = make_item(&data, &prep, &plain, 3, item).unwrap();
+            let b = make_item(&data, &prep, &swapped, 3, item).unwrap();
+            assert_eq!(
+                (a.positions, a.rotation, a.gripper, a.collision),
+                (b.positions, b.rotation, b.gripper, b.collision)
+            );
+            assert_eq!(a.points, b.points);
+            if a.prompt != b.prompt {
+                renamed += 1;
+                let pixels = |i: &Inputs| i.pixels[0].flatten_all().unwrap().to_vec1::<f32>();
+                assert_ne!(pixels(&a).unwrap(), pixels(&b).unwrap());
+            }
+        }
+        assert!(renamed >= 3, "{renamed} of 6 prompts renamed");
+    }
 
     #[test]
     fn the_records_share_of_grounding_steps_is_the_mix() {
