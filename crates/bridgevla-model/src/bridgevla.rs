@@ -80,7 +80,7 @@ impl BridgeVla {
         let b = config.bridgevla.clone();
         move |name: &str| {
             !(name.contains("running_")
-                || b.freeze_vision && name.starts_with("vision_tower.")
+                || b.freeze_vision && name.starts_with(crate::siglip::SiglipVision::PREFIX)
                 || b.freeze_embeddings && name == crate::gemma::Gemma::EMBED_TOKENS)
         }
     }

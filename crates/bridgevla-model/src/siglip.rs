@@ -45,6 +45,10 @@ pub(crate) fn layer_norm(w: &mut Weights, prefix: &str, dim: usize, eps: f64) ->
 }
 
 impl SiglipVision {
+    /// What the names of the vision tower's weights start with (in the checkpoint's
+    /// canonical naming).
+    pub const PREFIX: &str = "vision_tower.";
+
     /// Loads the tower from `vision_tower.*` tensors.
     pub fn load(w: &mut Weights, config: &VisionConfig) -> Result<Self> {
         let d = config.hidden_size;

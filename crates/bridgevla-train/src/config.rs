@@ -118,6 +118,9 @@ pub struct TrainConfig {
     /// Whether the vision tower stays as `init` gives it (the paper freezes its
     /// pre-trained SigLIP in both stages); `None` keeps the `init` checkpoint's choice.
     pub freeze_vision: Option<bool>,
+    /// The vision tower's learning rate as a share of `lr` (between freezing it and
+    /// training it as the rest); `None`: the same as the rest.
+    pub vision_lr_share: Option<f64>,
     /// How stage 2 draws a task's demo samples.
     pub keyframe_sampling: KeyframeSampling,
     /// The yaw range (`+-`, degrees) of the rigid augmentation of stage 2's action
@@ -172,6 +175,7 @@ impl Default for TrainConfig {
             gripper_state_prompt: None,
             step_prompt: None,
             freeze_vision: None,
+            vision_lr_share: None,
             keyframe_sampling: KeyframeSampling::Chains,
             augment_yaw_deg: RigidAugmentation::default().max_yaw_deg,
             colour_swap: None,
@@ -289,6 +293,16 @@ impl TrainConfig {
                 self.augment_yaw_deg
             ));
         }
+        if let Some(share) = self.vision_lr_share {
+            if !(share > 0.0 && share <= 1.0) {
+                return bad(format!(
+                    "--vision-lr must be above 0 and at most 1 (a share of --lr; --freeze-vision true is 0), got {share}"
+                ));
+            }
+            if self.freeze_vision == Some(true) {
+                return bad("--vision-lr is for a vision tower that trains; --freeze-vision true freezes it".into());
+            }
+        }
         if let Some(share) = self.colour_swap.filter(|p| !(*p > 0.0 && *p <= 1.0)) {
             return bad(format!(
                 "--colour-swap must be above 0 and at most 1 (the share of samples repainted), got {share}"
@@ -342,6 +356,7 @@ impl TrainConfig {
             gripper_state_prompt,
             step_prompt,
             freeze_vision,
+            vision_lr_share,
             keyframe_sampling,
             augment_yaw_deg,
             colour_swap,
@@ -376,6 +391,7 @@ impl TrainConfig {
             ),
             differs("--step-prompt", step_prompt, &s.step_prompt),
             differs("--freeze-vision", freeze_vision, &s.freeze_vision),
+            differs("--vision-lr", vision_lr_share, &s.vision_lr_share),
             differs(
                 "--keyframe-sampling",
                 keyframe_sampling,
@@ -546,6 +562,21 @@ mod tests {
     }
 
     #[test]
+    fn the_vision_learning_rate_share_is_checked() {
+        let mut cfg = started();
+        cfg.vision_lr_share = Some(0.1);
+        assert!(cfg.check().is_ok());
+        for bad in [0.0, 1.5, f64::NAN] {
+            cfg.vision_lr_share = Some(bad);
+            assert_refused(&cfg, "--vision-lr", bad);
+        }
+        cfg.vision_lr_share = Some(0.1);
+        cfg.init = Some("/stage1".into());
+        cfg.freeze_vision = Some(true);
+        assert_refused(&cfg, "--vision-lr", "--freeze-vision true");
+    }
+
+    #[test]
     fn a_frozen_vision_tower_needs_weights_to_start_from() {
         let mut cfg = started();
         cfg.freeze_vision = Some(true);
@@ -576,7 +607,8 @@ mod tests {
         longer.eval_every = Some(50);
         assert!(longer.check_continues(&stored).is_ok());
         type Change = fn(&mut TrainConfig);
-        let changes: [(&str, Change); 17] = [
+        let changes: [(&str, Change); 18] = [
+            ("--vision-lr", |c| c.vision_lr_share = Some(0.1)),
             ("--ema", |c| c.ema_decay = Some(0.999)),
             ("--colour-swap", |c| c.colour_swap = Some(0.5)),
             ("--freeze-vision", |c| c.freeze_vision = Some(true)),

@@ -10,10 +10,11 @@ use crate::run::{CheckpointState, StepMetrics, checkpoint_dir, resolve_checkpoin
 use crate::{Result, TrainError};
 use bridgevla_geom::WithPath;
 use bridgevla_model::loss::{ActionTargets, bridgevla_loss, heatmap_loss, position_loss};
+use bridgevla_model::siglip::SiglipVision;
 use bridgevla_model::tokenizer::instruction_tokenizer;
 use bridgevla_model::weights::LoadedParams;
 use bridgevla_model::{BridgeVla, PaliGemmaConfig, PromptTokenizer, Translation, preset};
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use std::path::Path;
 
 /// A model, its parameters and optimiser, at some step: what a training step updates.
@@ -52,6 +53,20 @@ impl Learner {
     }
 }
 
+/// AdamW over `trainable`, the vision tower at `cfg.vision_lr_share` of the learning
+/// rate when the run gives one.
+fn optimiser(trainable: &[(String, Var)], cfg: &TrainConfig) -> Result<AdamW> {
+    let mut opt = AdamW::new(trainable.to_vec(), cfg.weight_decay)?;
+    if let Some(share) = cfg.vision_lr_share
+        && opt.share_lr(|name| name.starts_with(SiglipVision::PREFIX), share) == 0
+    {
+        return Err(TrainError::Invalid(format!(
+            "--vision-lr {share}: no vision tower weights train (the --init checkpoint freezes them; pass --freeze-vision false)"
+        )));
+    }
+    Ok(opt)
+}
+
 /// The weights of `cfg.init` (a run folder or a checkpoint folder) with a fresh optimiser.
 fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learner> {
     let dir = resolve_checkpoint(init);
@@ -78,7 +93,7 @@ fn initialised(init: &Path, cfg: &TrainConfig, device: &Device) -> Result<Learne
         )));
     }
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
-    let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    let opt = optimiser(&params.trainable, cfg)?;
     Ok(Learner {
         model,
         params,
@@ -121,7 +136,7 @@ fn from_preset(cfg: &TrainConfig, device: &Device) -> Result<Learner> {
         )));
     }
     let (model, params) = BridgeVla::random_as(&config, cfg.seed, device, true, cfg.dtype.dtype())?;
-    let opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    let opt = optimiser(&params.trainable, cfg)?;
     Ok(Learner {
         tokenizer: PromptTokenizer::new(tokenizer, &config),
         model,
@@ -140,7 +155,7 @@ pub(crate) fn restore(run: &Path, cfg: &TrainConfig, device: &Device) -> Result<
         serde_json::from_str(&text).map_err(|e| TrainError::json(&state_path, e))?;
     let (model, params) = BridgeVla::from_dir_as(&dir, device, true, cfg.seed, cfg.dtype.dtype())?;
     let tokenizer = PromptTokenizer::from_file(&dir.join("tokenizer.json"), model.config())?;
-    let mut opt = AdamW::new(params.trainable.clone(), cfg.weight_decay)?;
+    let mut opt = optimiser(&params.trainable, cfg)?;
     opt.load(&dir.join("optimizer.safetensors"), saved.step)?;
     // With an average, model.safetensors is the average; the optimiser's weights lie beside.
     let ema = match cfg.ema_decay {

@@ -15,6 +15,8 @@ use std::path::Path;
 pub struct AdamW {
     params: Vec<(String, Var)>,
     moments: Vec<Moments>,
+    /// Each parameter's learning rate as a share of the step's (1 unless scaled).
+    lr_shares: Vec<f64>,
     pub step: usize,
     pub beta1: f64,
     pub beta2: f64,
@@ -186,6 +188,7 @@ impl AdamW {
             .map(|(_, var)| Moments::zeros(var))
             .collect::<Result<_>>()?;
         Ok(Self {
+            lr_shares: vec![1.0; params.len()],
             params,
             moments,
             step: 0,
@@ -194,6 +197,20 @@ impl AdamW {
             eps: 1e-8,
             weight_decay,
         })
+    }
+
+    /// Gives the parameters whose names `select` picks `share` of every step's learning
+    /// rate (and so of its weight decay), as a parameter group does in PyTorch; returns
+    /// how many it picked.
+    pub fn share_lr(&mut self, select: impl Fn(&str) -> bool, share: f64) -> usize {
+        let mut picked = 0;
+        for ((name, _), lr_share) in self.params.iter().zip(&mut self.lr_shares) {
+            if select(name) {
+                *lr_share = share;
+                picked += 1;
+            }
+        }
+        picked
     }
 
     /// The global L2 norm of the gradients.
@@ -230,9 +247,18 @@ impl AdamW {
             eps: self.eps,
             weight_decay: self.weight_decay,
         };
-        for ((_, var), moments) in self.params.iter().zip(&mut self.moments) {
+        let groups = self
+            .params
+            .iter()
+            .zip(&mut self.moments)
+            .zip(&self.lr_shares);
+        for (((_, var), moments), &share) in groups {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
+            };
+            let k = Step {
+                lr: lr * share,
+                ..k
             };
             // Detached: a gradient may carry its graph, and moments built on it would keep
             // every step's graph alive (24 GB after 40 steps of the small preset).
@@ -490,5 +516,28 @@ mod tests {
                 .to_string()
                 .contains("shape")
         );
+    }
+
+    #[test]
+    fn a_shared_learning_rate_moves_its_parameters_by_that_share() {
+        let var = |v: f32| Var::new(&[v], &Device::Cpu).unwrap();
+        let (a, b) = (var(0.0), var(0.0));
+        let names = ["vision_tower.w", "language_model.w"];
+        let params = names
+            .iter()
+            .map(|n| n.to_string())
+            .zip([a.clone(), b.clone()]);
+        let mut opt = AdamW::new(params.collect(), 0.0).unwrap();
+        assert_eq!(opt.share_lr(|n| n.starts_with("vision_tower."), 0.25), 1);
+        let loss = ((a.as_tensor() - 3.0).unwrap().sqr().unwrap()
+            + (b.as_tensor() - 3.0).unwrap().sqr().unwrap())
+        .unwrap()
+        .sum_all()
+        .unwrap();
+        opt.update(&loss.backward().unwrap(), 0.1, 1.0).unwrap();
+        // The first Adam step moves each by its learning rate times sign(g).
+        let moved = |x: &Var| x.as_tensor().to_vec1::<f32>().unwrap()[0];
+        assert!((moved(&a) - 0.025).abs() < 1e-6, "{}", moved(&a));
+        assert!((moved(&b) - 0.1).abs() < 1e-6, "{}", moved(&b));
     }
 }

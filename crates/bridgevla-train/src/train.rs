@@ -569,6 +569,22 @@ mod tests {
         };
         let resumed = open_learner(&run, &cfg, true, &device).unwrap();
         assert_eq!(vision(&resumed), 0);
+        // A share of the learning rate for a tower that the weights keep frozen is refused.
+        let cfg = TrainConfig {
+            init: Some(run.clone()),
+            vision_lr_share: Some(0.1),
+            ..tiny()
+        };
+        let err = fresh(&cfg, &device).err().unwrap().to_string();
+        assert!(
+            err.contains("--vision-lr 0.1") && err.contains("--freeze-vision false"),
+            "{err}"
+        );
+        let cfg = TrainConfig {
+            freeze_vision: Some(false),
+            ..cfg
+        };
+        assert!(vision(&fresh(&cfg, &device).unwrap()) > 0);
     }
 
     #[test]

@@ -156,6 +156,11 @@ pub struct TrainArgs {
     /// to the small preset: better with 3 demos, worse with 10).
     #[arg(long, value_name = "BOOL", requires = "init")]
     freeze_vision: Option<bool>,
+    /// Train the vision tower at this share of --lr (0 to 1; default: at --lr, as the
+    /// rest): between freezing it, which keeps what stage 1 taught it to see, and
+    /// training it in full, which makes the grasps precise.
+    #[arg(long, value_name = "SHARE")]
+    vision_lr: Option<f64>,
     /// How a step draws a task's demo samples: `chains` (the reference's overlapping
     /// chains, where an episode's first action is the rarest) or `keyframes` (each
     /// keyframe of each episode alike).
@@ -185,7 +190,7 @@ pub struct TrainArgs {
     /// and --eval-episodes may be given with it (what the run learns cannot change).
     #[arg(long, value_name = "RUN", conflicts_with_all = [
         "data", "out", "tasks", "demos", "init", "grounding_every", "gripper_state_prompt", "step_prompt", "keyframe_sampling",
-        "freeze_vision", "augment_yaw", "colour_swap", "ema",
+        "freeze_vision", "vision_lr", "augment_yaw", "colour_swap", "ema",
         "preset", "dtype", "translation", "schedule_steps", "batch", "lr", "warmup", "weight_decay", "clip",
         "seed", "grounding_objects",
     ])]
@@ -369,6 +374,7 @@ pub fn run_train(args: &TrainArgs, matches: &clap::ArgMatches) -> Result<()> {
     cfg.gripper_state_prompt = args.gripper_state_prompt;
     cfg.step_prompt = args.step_prompt;
     cfg.freeze_vision = args.freeze_vision;
+    cfg.vision_lr_share = args.vision_lr;
     cfg.keyframe_sampling = args.keyframe_sampling;
     cfg.augment_yaw_deg = args.augment_yaw;
     cfg.colour_swap = args.colour_swap;
