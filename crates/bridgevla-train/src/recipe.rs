@@ -60,6 +60,8 @@ pub struct Finetune {
     /// How a step draws its demo samples (absent: the reference's chains).
     #[serde(default)]
     pub keyframe_sampling: KeyframeSampling,
+    /// The share of demo samples repainted by the colour swap (absent: none).
+    pub colour_swap: Option<f64>,
 }
 
 /// The final evaluation: episodes per task and seed, and seeds.
@@ -138,6 +140,7 @@ impl Recipe {
         cfg.eval_every = self.finetune.eval_every;
         cfg.eval_episodes = self.finetune.eval_episodes;
         cfg.keyframe_sampling = self.finetune.keyframe_sampling;
+        cfg.colour_swap = self.finetune.colour_swap;
         let Some(stage1) = &self.stage1 else {
             return (None, cfg);
         };
@@ -225,6 +228,12 @@ mod tests {
                 .configs(Path::new("/r"), 0, Precision::F32);
             assert_eq!(ft.keyframe_sampling, KeyframeSampling::Keyframes, "{name}");
         }
+        let (_, three) =
+            recipe("twelve-task-3-demos")
+                .unwrap()
+                .configs(Path::new("/r"), 0, Precision::F32);
+        assert_eq!((three.demos, three.colour_swap), (Some(3), Some(0.5)));
+        assert_eq!(ft.colour_swap, None, "twelve-task: not measured with it");
         let mut scratch = six.clone();
         scratch.stage1 = None;
         let (none, ft) = scratch.configs(Path::new("/r"), 0, Precision::F32);
