@@ -158,9 +158,14 @@ pub fn collider_colour(user_data: u128) -> [u8; 3] {
     [(c >> 16) as u8, (c >> 8) as u8, c as u8]
 }
 
+/// `colour` as the colliders store it and the cameras shade it (8 bits a channel).
+pub fn colour_bytes(colour: Rgb) -> [u8; 3] {
+    colour.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+}
+
 fn pack_user_data(id: u32, colour: Rgb) -> u128 {
-    let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u32;
-    let c = (byte(colour[0]) << 16) | (byte(colour[1]) << 8) | byte(colour[2]);
+    let [r, g, b] = colour_bytes(colour).map(u32::from);
+    let c = (r << 16) | (g << 8) | b;
     u128::from(id) | (u128::from(c) << 32)
 }
 

@@ -59,8 +59,7 @@ impl ColourSwap {
                 albedos: Vec::new(),
             };
             for colour in bridgevla_sim::scene::colours() {
-                // As the scene packs them into its colliders.
-                let albedo = colour.rgb.map(|v| (v.clamp(0.0, 1.0) * 255.0).round());
+                let albedo = bridgevla_sim::scene::colour_bytes(colour.rgb).map(f32::from);
                 if !(albedo[0] == albedo[1] && albedo[1] == albedo[2]) {
                     swap.names.push(colour.name.clone());
                     swap.albedos.push(albedo);
