@@ -94,11 +94,16 @@ impl ColourSwap {
         self.albedos[k].map(|v| (v * gain).round().min(255.0) as u8)
     }
 
+    /// The index of the colour named `word`, if it names one.
+    fn colour_named(&self, word: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == word)
+    }
+
     /// The named colours `text` names, each once, in the order it names them.
     pub fn named_in(&self, text: &str) -> Vec<usize> {
         let mut named = Vec::new();
         for (word, _) in words(text) {
-            if let Some(k) = self.names.iter().position(|n| n == word)
+            if let Some(k) = self.colour_named(word)
                 && !named.contains(&k)
             {
                 named.push(k);
@@ -111,7 +116,7 @@ impl ColourSwap {
     pub fn rename(&self, text: &str, permutation: &[usize]) -> String {
         let mut out = String::with_capacity(text.len());
         for (word, after) in words(text) {
-            match self.names.iter().position(|n| n == word) {
+            match self.colour_named(word) {
                 Some(k) => out.push_str(&self.names[permutation[k]]),
                 None => out.push_str(word),
             }
